@@ -1,0 +1,142 @@
+"""Architecture configuration of SPIDER, derivable from a checkpoint's tensor shapes.
+
+The released model (``SPIDER_two`` on a MASt3R ViT-Large / ViT-Base backbone) is ``SpiderConfig()``.
+Every width is a field so that reduced models (the ``micro`` and ``tiny`` parity fixtures, the CPU
+training configs) are the same code. ``config_from_shapes`` derives a config from a PyTorch
+state_dict's key → shape table, so a checkpoint defines its own architecture.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import re
+from collections.abc import Mapping, Sequence
+
+SCALES = (16, 8, 4, 2, 1)  # warp-head scales, coarse to fine
+
+
+@dataclasses.dataclass(frozen=True)
+class SpiderConfig:
+    # CroCo / MASt3R backbone
+    patch_size: int = 16
+    enc_dim: int = 1024
+    enc_depth: int = 24
+    enc_heads: int = 16
+    dec_dim: int = 768
+    dec_depth: int = 12
+    dec_heads: int = 12
+    mlp_ratio: int = 4
+    rope_base: float = 100.0
+    # VGG19-BN fine encoders: widths of the blocks tapped at scales 1, 2, 4, 8
+    vgg_widths: tuple[int, ...] = (64, 128, 256, 512)
+    # warp head (RoMa-style); per-scale tuples are ordered like SCALES = (16, 8, 4, 2, 1)
+    gp_dim: int = 512
+    tf_depth: int = 5
+    tf_heads: int = 8
+    cls_res: int = 64
+    proj_dims: tuple[int, ...] = (512, 512, 256, 64, 9)
+    disp_dims: tuple[int, ...] = (128, 64, 32, 16, 6)
+    corr_radius: tuple[int, ...] = (7, 3, 2, 0, 0)
+    hidden_blocks: int = 8
+    refiner_kernel: int = 5
+    # descriptor heads (MultiscaleFeatureRefiner); per-scale tuples ordered (16, 8, 4, 2, 1)
+    msfr_proj_dims: tuple[int, ...] = (256, 128, 128, 64, 64)
+    msfr_hidden: int = 128
+    desc_dim: int = 24
+
+    @property
+    def feat16_dim(self) -> int:
+        return self.enc_dim + self.dec_dim
+
+    def pyramid_dims(self) -> dict[int, int]:
+        """Channels of each fine-pyramid level, ``{1: 64, 2: 128, 4: 256, 8: 512, 16: 1792}``."""
+        dims = {1 << i: w for i, w in enumerate(self.vgg_widths)}
+        dims[16] = self.feat16_dim
+        return dims
+
+    def refiner_dims(self, scale: int) -> int:
+        """Input (= hidden) channels of the refiner at ``scale``: ``2 * proj + disp + (2r + 1)^2``."""
+        i = SCALES.index(scale)
+        r = self.corr_radius[i]
+        return 2 * self.proj_dims[i] + self.disp_dims[i] + ((2 * r + 1) ** 2 if r else 0)
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), indent=1)
+
+    @classmethod
+    def from_json(cls, text: str) -> SpiderConfig:
+        data = json.loads(text)
+        fields = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - fields
+        if unknown:
+            raise ValueError(f"unknown SpiderConfig fields: {sorted(unknown)}")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+
+
+def _count(shapes: Mapping[str, Sequence[int]], pattern: str) -> int:
+    rx = re.compile(pattern)
+    return len({m.group(1) for k in shapes if (m := rx.match(k))})
+
+
+def _head_dim_from_ctor(ctor: str | None, name: str) -> int | None:
+    if not ctor:
+        return None
+    m = re.search(rf"\b{name}\s*=\s*(\d+)", ctor)
+    return int(m.group(1)) if m else None
+
+
+def config_from_shapes(shapes: Mapping[str, Sequence[int]], ctor: str | None = None) -> SpiderConfig:
+    """Derive the architecture from a SPIDER_two state_dict's ``key -> shape`` table.
+
+    Head counts are not visible in shapes: they come from the constructor string ``ctor``
+    (``enc_num_heads``/``dec_num_heads``) when given, else from ``head_dim = 64`` (CroCo's).
+    Raises ``KeyError`` naming the first missing key when the table is not a SPIDER checkpoint.
+    """
+
+    def shape(key: str) -> tuple[int, ...]:
+        if key not in shapes:
+            raise KeyError(f"expected checkpoint key {key!r} is missing; is this a SPIDER_two checkpoint?")
+        return tuple(shapes[key])
+
+    enc_dim = shape("patch_embed.proj.weight")[0]
+    dec_dim = shape("decoder_embed.weight")[0]
+    enc_heads = _head_dim_from_ctor(ctor, "enc_num_heads") or max(enc_dim // 64, 1)
+    dec_heads = _head_dim_from_ctor(ctor, "dec_num_heads") or max(dec_dim // 64, 1)
+    w = "downstream_headwarp.decoder."
+    to_out = shape(w + "embedding_decoder.to_out.weight")
+    cls_res = round((to_out[0] - 1) ** 0.5)
+    proj_dims = tuple(shape(f"{w}proj.{s}.0.weight")[0] for s in SCALES)
+    disp_dims = tuple(shape(f"{w}conv_refiner.{s}.disp_emb.weight")[0] for s in SCALES)
+    corr = []
+    for s, p, d in zip(SCALES, proj_dims, disp_dims):
+        extra = shape(f"{w}conv_refiner.{s}.block1.0.weight")[0] - 2 * p - d
+        r = (round(extra**0.5) - 1) // 2 if extra else 0
+        if (2 * r + 1) ** 2 != extra and extra:
+            raise ValueError(f"refiner {s}: {extra} extra input channels is not a (2r+1)^2 correlation")
+        corr.append(r)
+    vgg = tuple(shape(f"cnn1.layers.{i}.weight")[0] for i in (0, 7, 14, 27))
+    msfr = tuple(shape(f"downstream_head1.proj_blocks.{i}.conv2.weight")[0] for i in range(5))
+    return SpiderConfig(
+        patch_size=shape("patch_embed.proj.weight")[-1],
+        enc_dim=enc_dim,
+        enc_depth=_count(shapes, r"enc_blocks\.(\d+)\."),
+        enc_heads=enc_heads,
+        dec_dim=dec_dim,
+        dec_depth=_count(shapes, r"dec_blocks\.(\d+)\."),
+        dec_heads=dec_heads,
+        mlp_ratio=shape("enc_blocks.0.mlp.fc1.weight")[0] // enc_dim,
+        vgg_widths=vgg,
+        gp_dim=shape(w + "gps.16.pos_conv.weight")[0],
+        tf_depth=_count(shapes, re.escape(w) + r"embedding_decoder\.blocks\.(\d+)\."),
+        tf_heads=8,
+        cls_res=cls_res,
+        proj_dims=proj_dims,
+        disp_dims=disp_dims,
+        corr_radius=tuple(corr),
+        hidden_blocks=_count(shapes, re.escape(w) + r"conv_refiner\.16\.hidden_blocks\.(\d+)\."),
+        refiner_kernel=shape(f"{w}conv_refiner.16.block1.0.weight")[-1],
+        msfr_proj_dims=msfr,
+        msfr_hidden=shape("downstream_head1.to_hidden.0.weight")[0],
+        desc_dim=shape("downstream_head1.head_desc.2.weight")[0],
+    )

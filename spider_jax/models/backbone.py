@@ -1,0 +1,143 @@
+"""CroCo / MASt3R backbone: ViT encoder + two asymmetric cross-attention decoders, RoPE-2D.
+
+Shapes: images ``[B, H, W, 3]`` in ``[-1, 1]`` with ``H, W`` multiples of the patch size; tokens
+``[B, N, C]`` in row-major order of the ``(H/16) x (W/16)`` grid; RoPE positions are ``(row, col)``
+integers starting at 0 for every image (spec §1.3–1.6). Parameter names mirror the PyTorch ones so
+the checkpoint table stays a list of renames (``spider_jax/convert/mapping.py``).
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from flax import nnx
+
+from spider_jax.config import SpiderConfig
+from spider_jax.models.layers import apply_rope, attention, gelu, make_stack, rope_tables, scan_stack
+
+
+def _ln(dim: int, rngs: nnx.Rngs) -> nnx.LayerNorm:
+    return nnx.LayerNorm(dim, epsilon=1e-6, rngs=rngs)
+
+
+class Mlp(nnx.Module):
+    def __init__(self, dim: int, hidden: int, *, rngs: nnx.Rngs):
+        self.fc1 = nnx.Linear(dim, hidden, rngs=rngs)
+        self.fc2 = nnx.Linear(hidden, dim, rngs=rngs)
+
+    def __call__(self, x):
+        return self.fc2(gelu(self.fc1(x)))
+
+
+class SelfAttention(nnx.Module):
+    def __init__(self, dim: int, heads: int, *, rngs: nnx.Rngs):
+        self.heads = heads
+        self.qkv = nnx.Linear(dim, 3 * dim, rngs=rngs)
+        self.proj = nnx.Linear(dim, dim, rngs=rngs)
+
+    def __call__(self, x, rope):
+        b, n, c = x.shape
+        q, k, v = jnp.split(self.qkv(x).reshape(b, n, 3, self.heads, c // self.heads), 3, axis=2)
+        q, k, v = q[:, :, 0], k[:, :, 0], v[:, :, 0]
+        return self.proj(attention(apply_rope(q, rope), apply_rope(k, rope), v))
+
+
+class CrossAttention(nnx.Module):
+    def __init__(self, dim: int, heads: int, *, rngs: nnx.Rngs):
+        self.heads = heads
+        self.projq = nnx.Linear(dim, dim, rngs=rngs)
+        self.projk = nnx.Linear(dim, dim, rngs=rngs)
+        self.projv = nnx.Linear(dim, dim, rngs=rngs)
+        self.proj = nnx.Linear(dim, dim, rngs=rngs)
+
+    def __call__(self, x, mem, rope_x, rope_mem):
+        b, n, c = x.shape
+        m = mem.shape[1]
+        q = self.projq(x).reshape(b, n, self.heads, c // self.heads)
+        k = self.projk(mem).reshape(b, m, self.heads, c // self.heads)
+        v = self.projv(mem).reshape(b, m, self.heads, c // self.heads)
+        return self.proj(attention(apply_rope(q, rope_x), apply_rope(k, rope_mem), v))
+
+
+class EncoderBlock(nnx.Module):
+    """Pre-norm ViT block: ``x += Attn(LN(x))``, ``x += MLP(LN(x))``."""
+
+    def __init__(self, dim: int, heads: int, mlp_ratio: int, *, rngs: nnx.Rngs):
+        self.norm1 = _ln(dim, rngs)
+        self.attn = SelfAttention(dim, heads, rngs=rngs)
+        self.norm2 = _ln(dim, rngs)
+        self.mlp = Mlp(dim, dim * mlp_ratio, rngs=rngs)
+
+    def __call__(self, x, rope):
+        x = x + self.attn(self.norm1(x), rope)
+        return x + self.mlp(self.norm2(x))
+
+
+class DecoderBlock(nnx.Module):
+    """CroCo decoder block (``norm_mem=True``): self-attn, cross-attn to the normalised memory, MLP."""
+
+    def __init__(self, dim: int, heads: int, mlp_ratio: int, *, rngs: nnx.Rngs):
+        self.norm1 = _ln(dim, rngs)
+        self.attn = SelfAttention(dim, heads, rngs=rngs)
+        self.cross_attn = CrossAttention(dim, heads, rngs=rngs)
+        self.norm2 = _ln(dim, rngs)
+        self.norm3 = _ln(dim, rngs)
+        self.mlp = Mlp(dim, dim * mlp_ratio, rngs=rngs)
+        self.norm_y = _ln(dim, rngs)
+
+    def __call__(self, x, mem, rope_x, rope_mem):
+        x = x + self.attn(self.norm1(x), rope_x)
+        y = self.norm_y(mem)
+        x = x + self.cross_attn(self.norm2(x), y, rope_x, rope_mem)
+        return x + self.mlp(self.norm3(x))
+
+
+class Backbone(nnx.Module):
+    """Frozen CroCo/MASt3R ViT: ``encode`` one image batch, ``decode`` a pair of token batches."""
+
+    def __init__(self, cfg: SpiderConfig, *, rngs: nnx.Rngs):
+        self.cfg = cfg
+        p = cfg.patch_size
+        self.patch_embed = nnx.Conv(3, cfg.enc_dim, (p, p), strides=(p, p), padding="VALID", rngs=rngs)
+        self.enc_blocks = make_stack(
+            lambda: EncoderBlock(cfg.enc_dim, cfg.enc_heads, cfg.mlp_ratio, rngs=rngs), cfg.enc_depth
+        )
+        self.enc_norm = _ln(cfg.enc_dim, rngs)
+        self.decoder_embed = nnx.Linear(cfg.enc_dim, cfg.dec_dim, rngs=rngs)
+
+        def dec_block():
+            return DecoderBlock(cfg.dec_dim, cfg.dec_heads, cfg.mlp_ratio, rngs=rngs)
+
+        self.dec_blocks = make_stack(dec_block, cfg.dec_depth)
+        self.dec_blocks2 = make_stack(dec_block, cfg.dec_depth)
+        self.dec_norm = _ln(cfg.dec_dim, rngs)
+
+    def _rope(self, grid_hw, dim: int, heads: int):
+        return rope_tables(*grid_hw, dim // heads, self.cfg.rope_base)
+
+    def encode(self, img, *, collect: bool = False):
+        """``img [B, H, W, 3]`` → ``enc_norm`` tokens ``[B, N, enc_dim]`` (+ per-block outputs)."""
+        x = self.patch_embed(img)
+        b, gh, gw, c = x.shape
+        tokens = x.reshape(b, gh * gw, c)
+        rope = self._rope((gh, gw), c, self.cfg.enc_heads)
+        out, per_block = scan_stack(self.enc_blocks, lambda blk, t: blk(t, rope), tokens, collect=collect)
+        return {"patch_tokens": tokens, "out": self.enc_norm(out), "blocks": per_block}
+
+    def decode(self, enc1, enc2, grid1, grid2, *, collect: bool = False):
+        """Run both decoders for the order (1, 2).
+
+        Image 1 goes through ``dec_blocks`` and image 2 through ``dec_blocks2``; each layer reads both
+        previous outputs. ``grid{k}`` is the ``(h, w)`` token grid of image ``k``. Returns the
+        ``dec_norm``-ed last outputs ``[B, N_k, dec_dim]`` (and the per-block ones when ``collect``).
+        """
+        dim, heads = self.cfg.dec_dim, self.cfg.dec_heads
+        rope1, rope2 = self._rope(grid1, dim, heads), self._rope(grid2, dim, heads)
+        f1, f2 = self.decoder_embed(enc1), self.decoder_embed(enc2)
+        pair = nnx.List([self.dec_blocks, self.dec_blocks2])  # both stacks share the depth axis
+
+        def step(blocks, carry):
+            x1, x2 = carry
+            return blocks[0](x1, x2, rope1, rope2), blocks[1](x2, x1, rope2, rope1)
+
+        (d1, d2), per_block = scan_stack(pair, step, (f1, f2), collect=collect)
+        return {"embed": (f1, f2), "out": (self.dec_norm(d1), self.dec_norm(d2)), "blocks": per_block}

@@ -1,0 +1,141 @@
+"""Shared building blocks: BatchNorm with SPIDER's three modes, attention, 2-D RoPE, block stacking.
+
+All maps are NHWC and all token sequences ``[B, N, C]`` (row-major over the token grid).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+BN_MODES = ("eval", "official", "train")
+
+
+class BatchNorm(nnx.Module):
+    """``torch.nn.BatchNorm2d`` on NHWC maps, with an explicit statistics mode.
+
+    ``mode`` (set for a whole model with :func:`set_bn_mode`):
+
+    * ``'eval'`` — running statistics (normal inference).
+    * ``'official'`` — statistics of the call, as the released evaluation code produces them (it never
+      calls ``model.eval()``). Statistics are taken **per sample** (over H, W), or pooled over
+      ``groups`` equal segments of the batch (sample ``i`` with ``i + B/groups``, …) — this is the
+      official grouping for one pair at a time and makes every pair independent of what else is in
+      the batch. Running statistics are not touched.
+    * ``'train'`` — statistics of the whole batch; running statistics are updated with ``momentum``
+      (PyTorch convention: ``new = (1 - m) * old + m * batch``, unbiased variance).
+    """
+
+    def __init__(self, num_features: int, *, momentum: float = 0.1, eps: float = 1e-5):
+        self.scale = nnx.Param(jnp.ones((num_features,), jnp.float32))
+        self.bias = nnx.Param(jnp.zeros((num_features,), jnp.float32))
+        self.mean = nnx.BatchStat(jnp.zeros((num_features,), jnp.float32))
+        self.var = nnx.BatchStat(jnp.ones((num_features,), jnp.float32))
+        self.momentum = momentum
+        self.eps = eps
+        self.mode = "eval"
+
+    def __call__(self, x, groups: int = 1):
+        if self.mode == "eval":
+            mean, var = self.mean[...], self.var[...]
+        elif self.mode == "official":
+            n = x.shape[0]
+            xs = x.reshape(groups, n // groups, *x.shape[1:])
+            mean = jnp.mean(xs, axis=(0, 2, 3), keepdims=True)
+            var = jnp.mean(jnp.square(xs - mean), axis=(0, 2, 3), keepdims=True)
+            mean = jnp.broadcast_to(mean, (groups, *mean.shape[1:])).reshape(n, 1, 1, -1)
+            var = jnp.broadcast_to(var, (groups, *var.shape[1:])).reshape(n, 1, 1, -1)
+        elif self.mode == "train":
+            mean = jnp.mean(x, axis=(0, 1, 2))
+            var = jnp.mean(jnp.square(x - mean), axis=(0, 1, 2))
+            count = x.size // x.shape[-1]
+            unbiased = var * count / max(count - 1, 1)
+            m = self.momentum
+            self.mean[...] = (1 - m) * self.mean[...] + m * jax.lax.stop_gradient(mean)
+            self.var[...] = (1 - m) * self.var[...] + m * jax.lax.stop_gradient(unbiased)
+        else:
+            raise ValueError(f"unknown BatchNorm mode {self.mode!r}; expected one of {BN_MODES}")
+        inv = jax.lax.rsqrt(var + self.eps) * self.scale[...]
+        return (x - mean) * inv + self.bias[...]
+
+
+def set_bn_mode(model: nnx.Module, mode: str) -> None:
+    """Set the statistics mode of every :class:`BatchNorm` in ``model`` (see its docstring)."""
+    if mode not in BN_MODES:
+        raise ValueError(f"unknown BatchNorm mode {mode!r}; expected one of {BN_MODES}")
+    for _, module in nnx.iter_graph(model):
+        if isinstance(module, BatchNorm):
+            module.mode = mode
+
+
+def conv(cin: int, cout: int, k: int, *, rngs: nnx.Rngs, bias: bool = True, groups: int = 1) -> nnx.Conv:
+    """Stride-1 'same' convolution (PyTorch ``padding=k // 2`` for odd ``k``), NHWC."""
+    return nnx.Conv(
+        cin, cout, (k, k), padding="SAME", use_bias=bias, feature_group_count=groups, rngs=rngs
+    )
+
+
+def gelu(x):
+    """Exact (erf) GELU, as ``torch.nn.GELU()``."""
+    return jax.nn.gelu(x, approximate=False)
+
+
+def attention(q, k, v):
+    """Softmax attention. ``q [B, N, H, D]``, ``k, v [B, M, H, D]`` → ``[B, N, H * D]``."""
+    b, n, h, d = q.shape
+    logits = jnp.einsum("bnhd,bmhd->bhnm", q * (d**-0.5), k)
+    weights = jax.nn.softmax(logits, axis=-1)
+    return jnp.einsum("bhnm,bmhd->bnhd", weights, v).reshape(b, n, h * d)
+
+
+def rope_tables(h: int, w: int, head_dim: int, base: float):
+    """cos/sin tables ``[N, head_dim]`` of CroCo's RoPE2D for an ``h x w`` token grid.
+
+    The first half of each head encodes the row ``y``, the second half the column ``x``; inside each
+    half the rotate-half convention with ``inv_freq_j = base^(-j / (D/4))``, ``j < D/4``.
+    """
+    quarter = head_dim // 4
+    inv_freq = 1.0 / (base ** (jnp.arange(quarter, dtype=jnp.float32) / quarter))
+    ys, xs = jnp.meshgrid(jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32), indexing="ij")
+    ty = ys.reshape(-1, 1) * inv_freq
+    tx = xs.reshape(-1, 1) * inv_freq
+    theta = jnp.concatenate([ty, ty, tx, tx], axis=-1)
+    return jnp.cos(theta), jnp.sin(theta)
+
+
+def apply_rope(t, tables):
+    """Rotate ``t [B, N, H, D]`` with ``tables = rope_tables(...)`` (each ``[N, D]``)."""
+    cos, sin = tables
+    t1, t2, t3, t4 = jnp.split(t, 4, axis=-1)
+    rotated = jnp.concatenate([-t2, t1, -t4, t3], axis=-1)
+    return t * cos[:, None, :] + rotated * sin[:, None, :]
+
+
+def make_stack(make: Callable[[], nnx.Module], depth: int) -> nnx.Module:
+    """Build ``depth`` modules with ``make`` and stack their state along a leading axis.
+
+    The result is a single module whose every array has a leading ``[depth]`` axis; run it with
+    :func:`scan_stack`. One scanned block compiles in a fraction of the time of ``depth`` unrolled
+    ones (24 ViT-L blocks: ~0.3 s instead of ~6 s).
+    """
+    blocks = [make() for _ in range(depth)]
+    graphdef, _ = nnx.split(blocks[0])
+    states = [nnx.state(b) for b in blocks]
+    return nnx.merge(graphdef, jax.tree.map(lambda *xs: jnp.stack(xs), *states))
+
+
+def scan_stack(stack: nnx.Module, step: Callable, carry, *, collect: bool = False):
+    """``carry = step(block_i, carry)`` for every block of a :func:`make_stack` module, in order.
+
+    Returns ``(carry, per_block)`` where ``per_block`` stacks each step's carry when ``collect``.
+    """
+    graphdef, state = nnx.split(stack)
+
+    def body(c, s):
+        c = step(nnx.merge(graphdef, s), c)
+        return c, (c if collect else None)
+
+    return jax.lax.scan(body, carry, state)

@@ -1,0 +1,184 @@
+"""The assembled SPIDER model: backbone + two VGG19-BN trunks + warp head + two descriptor heads.
+
+``model(img0, img1)`` runs one order; ``model.symmetric(img0, img1)`` is the official both-orders
+inference (spec §7.1) done with less work: each image is encoded once (ViT encoder, both VGG trunks,
+and the warp-head projections of the VGG levels), and when both images have the same size the two
+orders run as one batch through the decoders and heads.
+
+Images are ``[B, H, W, 3]`` float arrays in ``[-1, 1]`` (``(x / 255 - 0.5) / 0.5``), ``H`` and ``W``
+multiples of 16. Outputs are NHWC; flows are normalized ``(x, y)`` coordinates in the other image.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from flax import nnx
+
+from spider_jax.config import SpiderConfig
+from spider_jax.models.backbone import Backbone
+from spider_jax.models.desc_head import DescriptorHead
+from spider_jax.models.layers import set_bn_mode
+from spider_jax.models.vgg import VGG19BN
+from spider_jax.models.warp_head import WarpHead
+
+FINE_SCALES = (1, 2, 4, 8)
+
+
+def check_images(img0, img1, patch: int = 16) -> None:
+    """Validate a pair of image batches before any tracing; raises ``ValueError`` naming the problem."""
+    for name, img in (("image0", img0), ("image1", img1)):
+        shape = getattr(img, "shape", None)
+        if shape is None or len(shape) != 4:
+            raise ValueError(f"{name} must be a [B, H, W, 3] array, got shape {shape}")
+        if shape[-1] != 3:
+            raise ValueError(f"{name} must have 3 channels (RGB, channels last), got shape {tuple(shape)}")
+        if not jnp.issubdtype(img.dtype, jnp.floating):
+            raise ValueError(
+                f"{name} must be floating point in [-1, 1] (got {img.dtype}); "
+                "use spider_jax.preprocess to load and normalise uint8 images"
+            )
+        if shape[1] % patch or shape[2] % patch:
+            raise ValueError(f"{name}: H and W must be multiples of {patch}, got {shape[1]}x{shape[2]}")
+    if img0.shape[0] != img1.shape[0]:
+        raise ValueError(f"batch sizes differ: image0 has {img0.shape[0]}, image1 has {img1.shape[0]}")
+
+
+def _swap(x):
+    """``[x_a; x_b] -> [x_b; x_a]`` along the batch axis (pytree-wise)."""
+    from jax import tree
+
+    return tree.map(lambda v: jnp.concatenate(jnp.split(v, 2)[::-1]), x)
+
+
+def _half(x, i: int):
+    from jax import tree
+
+    return tree.map(lambda v: jnp.split(v, 2)[i], x)
+
+
+class SPIDER(nnx.Module):
+    def __init__(self, cfg: SpiderConfig | None = None, *, rngs: nnx.Rngs):
+        self.cfg = cfg = cfg or SpiderConfig()
+        self.backbone = Backbone(cfg, rngs=rngs)
+        self.cnn1 = VGG19BN(cfg.vgg_widths, rngs=rngs)
+        self.cnn2 = VGG19BN(cfg.vgg_widths, rngs=rngs)
+        self.warp_head = WarpHead(cfg, rngs=rngs)
+        self.head1 = DescriptorHead(cfg, rngs=rngs)
+        self.head2 = DescriptorHead(cfg, rngs=rngs)
+
+    def set_bn_mode(self, mode: str) -> None:
+        """``'eval'`` (running stats), ``'official'`` (per-call stats as released) or ``'train'``."""
+        set_bn_mode(self, mode)
+
+    # -- per-image work -------------------------------------------------------------------------
+    def encode(self, img, *, groups: int = 1, collect: bool = False) -> dict:
+        """Everything that depends on one image only.
+
+        ``groups = 2`` when ``img`` stacks ``[images0; images1]`` of the same size, so that official-mode
+        BatchNorm in the VGG trunks pools each pair, as the released code does.
+        """
+        p = self.cfg.patch_size
+        enc = self.backbone.encode(img, collect=collect)
+        vgg_warp = self.cnn1(img, groups)
+        vgg_desc = self.cnn2(img, groups)
+        proj = {s: self.warp_head.project(s, f) for s, f in zip(FINE_SCALES, vgg_warp)}
+        return {
+            "grid": (img.shape[1] // p, img.shape[2] // p),
+            "enc": enc["out"],
+            "patch_tokens": enc["patch_tokens"],
+            "enc_blocks": enc["blocks"],
+            "vgg_warp": vgg_warp,
+            "vgg_desc": vgg_desc,
+            "warp_proj": proj,
+        }
+
+    def _encode_pair(self, img0, img1, collect: bool):
+        """Encode both images, batched when they have the same size. Returns ``(e0, e1, e_both)``."""
+        if img0.shape == img1.shape:
+            both = self.encode(jnp.concatenate([img0, img1]), groups=2, collect=collect)
+            grid = both.pop("grid")
+            e0, e1 = _half(both, 0), _half(both, 1)
+            for e in (e0, e1, both):
+                e["grid"] = grid
+            if collect:  # per-block outputs are stacked [depth, 2B, ...]: split the batch axis
+                e0["enc_blocks"], e1["enc_blocks"] = jnp.split(both["enc_blocks"], 2, axis=1)
+            return e0, e1, both
+        return self.encode(img0, collect=collect), self.encode(img1, collect=collect), None
+
+    # -- per-order work -------------------------------------------------------------------------
+    def _order(self, ea: dict, eb: dict, *, collect: bool = False) -> dict:
+        """Decoders + heads for the order (A, B); ``ea``/``eb`` are :meth:`encode` outputs."""
+        dec = self.backbone.decode(ea["enc"], eb["enc"], ea["grid"], eb["grid"], collect=collect)
+        da, db = dec["out"]
+        b = da.shape[0]
+        fa16 = jnp.concatenate([ea["enc"], da], -1).reshape(b, *ea["grid"], -1)
+        fb16 = jnp.concatenate([eb["enc"], db], -1).reshape(b, *eb["grid"], -1)
+        pa = {**ea["warp_proj"], 16: self.warp_head.project(16, fa16)}
+        pb = {**eb["warp_proj"], 16: self.warp_head.project(16, fb16)}
+        corresps = self.warp_head.decode(pa, pb)
+        res_a = self.head1({**dict(zip(FINE_SCALES, ea["vgg_desc"])), 16: fa16})
+        res_b = self.head2({**dict(zip(FINE_SCALES, eb["vgg_desc"])), 16: fb16})
+        return {
+            "corresps": corresps,
+            "res_a": res_a,
+            "res_b": res_b,
+            "decoder": dec,
+            "feat16": (fa16, fb16),
+            "warp_proj": (pa, pb),
+        }
+
+    def __call__(self, img0, img1, *, collect: bool = False) -> dict:
+        """One order (0 → 1): ``{'corresps': {s: {...}}, 'res_a': head1(img0), 'res_b': head2(img1)}``."""
+        check_images(img0, img1, self.cfg.patch_size)
+        e0, e1, _ = self._encode_pair(img0, img1, collect)
+        out = self._order(e0, e1, collect=collect)
+        out["encodings"] = (e0, e1)
+        return out
+
+    def symmetric(self, img0, img1, *, collect: bool = False) -> dict:
+        """Both orders, as the official ``two_symmetric_inference``.
+
+        Returns ``corresps12`` (warp 0→1), ``corresps21`` (warp 1→0) and the descriptor results
+        ``res11 = head1(img0 | 01)``, ``res21 = head2(img1 | 01)``, ``res22 = head1(img1 | 10)``,
+        ``res12 = head2(img0 | 10)``.
+        """
+        check_images(img0, img1, self.cfg.patch_size)
+        e0, e1, both = self._encode_pair(img0, img1, collect)
+        if both is not None:  # same size: both orders as one batch [order 01; order 10]
+            swapped = {**_swap({k: v for k, v in both.items() if k not in ("grid", "enc_blocks")})}
+            swapped["grid"] = both["grid"]
+            o = self._order(both, swapped, collect=collect)
+            c12, c21 = _half(o["corresps"], 0), _half(o["corresps"], 1)
+            r11, r22 = _half(o["res_a"], 0), _half(o["res_a"], 1)
+            r21, r12 = _half(o["res_b"], 0), _half(o["res_b"], 1)
+            orders = (o,)
+        else:
+            o12, o21 = self._order(e0, e1, collect=collect), self._order(e1, e0, collect=collect)
+            c12, c21 = o12["corresps"], o21["corresps"]
+            r11, r21, r22, r12 = o12["res_a"], o12["res_b"], o21["res_a"], o21["res_b"]
+            orders = (o12, o21)
+        return {
+            "corresps12": c12,
+            "corresps21": c21,
+            "res11": r11,
+            "res21": r21,
+            "res22": r22,
+            "res12": r12,
+            "encodings": (e0, e1),
+            "orders": orders,
+        }
+
+    def refine_highres(self, img0, img1, low12: dict, low21: dict) -> tuple[dict, dict]:
+        """High-resolution warp refinement (spec §3.8): ``cnn1`` on the large images, refiners 8→1
+        seeded by a low-resolution pass's scale-1 ``{'flow', 'certainty'}`` in each direction."""
+        check_images(img0, img1, self.cfg.patch_size)
+        if img0.shape == img1.shape:
+            feats = self.cnn1(jnp.concatenate([img0, img1]), 2)
+            p = {s: self.warp_head.project(s, f) for s, f in zip(FINE_SCALES, feats)}
+            p0, p1 = _half(p, 0), _half(p, 1)
+        else:
+            p0, p1 = (
+                {s: self.warp_head.project(s, f) for s, f in zip(FINE_SCALES, self.cnn1(img))}
+                for img in (img0, img1)
+            )
+        return self.warp_head.decode(p0, p1, init=low12), self.warp_head.decode(p1, p0, init=low21)

@@ -1,0 +1,55 @@
+"""VGG19-BN fine encoder (torchvision ``vgg19_bn().features[:40]``), tapped before each max-pool.
+
+``img [B, H, W, 3]`` (the same ``[-1, 1]`` tensor as the ViT, spec §1.2) → ``[s1, s2, s4, s8]`` maps
+``[B, H/s, W/s, C_s]`` with ``C = vgg_widths``. The final pool (index 39) is discarded, so it is not run.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from spider_jax.models.layers import BatchNorm, conv
+
+BLOCK_CONVS = (2, 2, 4, 4)  # convs per block of features[:40]
+
+
+def torch_layer_indices() -> list[int]:
+    """``features`` indices of the 12 convs (their BN is at ``i + 1``, ReLU at ``i + 2``)."""
+    idx, i = [], 0
+    for n in BLOCK_CONVS:
+        for _ in range(n):
+            idx.append(i)
+            i += 3
+        i += 1  # max-pool
+    return idx
+
+
+class VGG19BN(nnx.Module):
+    def __init__(self, widths: tuple[int, ...], *, rngs: nnx.Rngs):
+        convs, bns, cin = [], [], 3
+        for n, w in zip(BLOCK_CONVS, widths):
+            for _ in range(n):
+                convs.append(conv(cin, w, 3, rngs=rngs))
+                bns.append(BatchNorm(w))
+                cin = w
+        self.convs = nnx.List(convs)
+        self.bns = nnx.List(bns)
+
+    def __call__(self, img, groups: int = 1):
+        """``groups``: BatchNorm 'official' pooling (2 when ``img`` stacks both images of each pair)."""
+        feats, x, layer = [], img, 0
+        for b, n in enumerate(BLOCK_CONVS):
+            for _ in range(n):
+                x = jax.nn.relu(self.bns[layer](self.convs[layer](x), groups))
+                layer += 1
+            feats.append(x)
+            if b + 1 < len(BLOCK_CONVS):
+                x = _max_pool2(x)
+        return feats
+
+
+def _max_pool2(x):
+    b, h, w, c = x.shape
+    return jnp.max(x[:, : h // 2 * 2, : w // 2 * 2].reshape(b, h // 2, 2, w // 2, 2, c), axis=(2, 4))
