@@ -8,12 +8,20 @@ checkpoint), runs every stage the fixture records and prints, per array, the max
 the error relative to the reference's largest magnitude. The last line counts compared and skipped
 arrays and gives the worst relative error; the exit status is 0 only when every compared array is
 within tolerance.
+
+Tolerance: ``error / max|reference| <= 1e-4`` for every array, except the outputs of the two finest
+refiners (scales 2 and 1, and the warps/certainties they produce), where it is ``1e-3``. There the
+float32 reference itself is that far from exact arithmetic: ``--x64`` runs our port in float64, and on
+``tiny`` (official BatchNorm mode, where 24-channel batch statistics of one image amplify rounding)
+the exact port differs from the reference by up to 3.5e-4 at ``refiner1`` while every coarser array
+agrees to < 1e-4. The fixtures' README expects "1e-4–1e-3 after the refiners".
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -26,6 +34,8 @@ from spider_jax.convert.load import model_from_pure_dict, torch_to_pure_dict
 from spider_jax.convert.rule import rule_state_dict
 
 RTOL = 1e-4  # float32 port: error / max|reference| per array
+RTOL_FINE = 1e-3  # outputs of the scale-2 and scale-1 refiners (see the module docstring)
+_FINE = re.compile(r"(refiner[21]/|/s[21]/)")
 MODES = ("eval", "official")
 
 
@@ -47,13 +57,22 @@ def load_fixture(npz_path: str | Path):
     return arrays, meta
 
 
-def build_model(meta: dict, weights: str | None = None):
+def tolerance(name: str) -> float:
+    return RTOL_FINE if _FINE.search(name) else RTOL
+
+
+def build_model(meta: dict, weights: str | None = None, x64: bool = False):
     cfg = config_from_shapes({k: v[0] for k, v in meta["manifest"].items()}, meta["config"])
     if weights:
         from spider_jax import checkpoint
 
-        return checkpoint.load(weights, expect_config=cfg)
+        model = checkpoint.load(weights, expect_config=cfg)
+        if x64:
+            raise ValueError("--x64 works with the fixture weight rule only")
+        return model
     pure, _ = torch_to_pure_dict(cfg, rule_state_dict(meta["manifest"], meta["kinds"]))
+    if x64:
+        pure = jax.tree.map(lambda a: a.astype(np.float64) if a.dtype == np.float32 else a, pure)
     return model_from_pure_dict(cfg, pure)
 
 
@@ -80,7 +99,7 @@ def _warp_arrays(prefix: str, corresps: dict, out: dict) -> None:
             out[f"{prefix}/s16/gm_certainty"] = np.asarray(rec["gm_certainty"])[:, None]
 
 
-def _desc_arrays(prefix: str, res: dict, out: dict, stages: bool) -> None:
+def _desc_arrays(prefix: str, res: dict, out: dict) -> None:
     out[f"{prefix}/desc"] = np.asarray(res["desc"])
     out[f"{prefix}/desc_conf"] = np.asarray(res["desc_conf"])
 
@@ -123,7 +142,7 @@ def ours_by_fixture_name(fwd: dict, sym: dict) -> dict:
     _warp_arrays("sym/corresps12", sym["corresps12"], o)
     _warp_arrays("sym/corresps21", sym["corresps21"], o)
     for r in ("res11", "res21", "res22", "res12"):
-        _desc_arrays(f"sym/{r}", sym[r], o, stages=False)
+        _desc_arrays(f"sym/{r}", sym[r], o)
     return o
 
 
@@ -138,10 +157,10 @@ def compare(ref: np.ndarray, ours: np.ndarray):
     return err, err / max(float(np.max(np.abs(ref))), 1e-30)
 
 
-def run_mode(model, arrays: dict, mode: str):
+def run_mode(model, arrays: dict, mode: str, dtype=np.float32):
     model.set_bn_mode(mode)
-    img1 = np.transpose(arrays["input/img1"], (0, 2, 3, 1))
-    img2 = np.transpose(arrays["input/img2"], (0, 2, 3, 1))
+    img1 = np.transpose(arrays["input/img1"], (0, 2, 3, 1)).astype(dtype)
+    img2 = np.transpose(arrays["input/img2"], (0, 2, 3, 1)).astype(dtype)
     fwd = nnx.jit(lambda m, a, b: m(a, b, collect=True))(model, img1, img2)
     sym = nnx.jit(lambda m, a, b: m.symmetric(a, b))(model, img1, img2)
     return ours_by_fixture_name(jax.device_get(fwd), jax.device_get(sym))
@@ -152,18 +171,21 @@ def main(argv=None) -> int:
     ap.add_argument("fixture", help="a model fixture .npz (its .json must sit beside it)")
     ap.add_argument("--mode", choices=(*MODES, "both"), default="both", help="BatchNorm mode(s) to check")
     ap.add_argument("--weights", help="a converted spider_jax checkpoint instead of the fixture weight rule")
+    ap.add_argument("--x64", action="store_true", help="run the port in float64 (shows the reference's own noise)")
     ap.add_argument("-v", "--verbose", action="store_true", help="print every array, not only failures")
     args = ap.parse_args(argv)
+    if args.x64:
+        jax.config.update("jax_enable_x64", True)
     try:
         arrays, meta = load_fixture(args.fixture)
-        model = build_model(meta, args.weights)
+        model = build_model(meta, args.weights, args.x64)
     except (FileNotFoundError, ValueError, KeyError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     modes = MODES if args.mode == "both" else (args.mode,)
     compared, skipped, worst, failed = 0, {}, (0.0, ""), []
     for mode in modes:
-        ours = run_mode(model, arrays, mode)
+        ours = run_mode(model, arrays, mode, np.float64 if args.x64 else np.float32)
         for name in sorted(k for k in arrays if k.startswith(mode + "/")):
             short = name[len(mode) + 1 :]
             if short not in ours:
@@ -172,7 +194,7 @@ def main(argv=None) -> int:
                 continue
             err, rel = compare(arrays[name], ours[short])
             compared += 1
-            ok = rel <= RTOL
+            ok = rel <= tolerance(short)
             if rel > worst[0]:
                 worst = (rel, name)
             if not ok:
@@ -185,7 +207,7 @@ def main(argv=None) -> int:
     why = ", ".join(f"{n} {r}" for r, n in reasons.items()) or "none"
     print(
         f"{Path(args.fixture).name}: compared {compared} arrays, {len(failed)} failed, skipped {len(skipped)} "
-        f"({why}); worst rel error {worst[0]:.2e} ({worst[1]}); tolerance {RTOL:g}"
+        f"({why}); worst rel error {worst[0]:.2e} ({worst[1]}); tolerance {RTOL:g} ({RTOL_FINE:g} scales 2, 1)"
     )
     return 0 if not failed and compared else 1
 

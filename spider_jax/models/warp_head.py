@@ -56,12 +56,13 @@ class GP(nnx.Module):
         hb, wb = fb.shape[1:3]
         basis = jnp.cos(8 * math.pi * self.pos_conv(normalized_grid(hb, wb)[None]))
         basis = basis.reshape(1, hb * wb, -1)
-        x = fa.reshape(b, ha * wa, c).astype(jnp.float32)
-        y = fb.reshape(b, hb * wb, c).astype(jnp.float32)
-        k_yy = cos_kernel(y, y) + GP_NOISE * jnp.eye(hb * wb, dtype=jnp.float32)
+        dt = jnp.promote_types(fa.dtype, jnp.float32)  # the GP solve always runs in >= float32
+        x = fa.reshape(b, ha * wa, c).astype(dt)
+        y = fb.reshape(b, hb * wb, c).astype(dt)
+        k_yy = cos_kernel(y, y) + GP_NOISE * jnp.eye(hb * wb, dtype=dt)
         # K_yy + sigma*I is symmetric positive definite: a Cholesky solve replaces the explicit inverse.
         chol = jnp.linalg.cholesky(k_yy)
-        alpha = jax.scipy.linalg.cho_solve((chol, True), jnp.broadcast_to(basis, (b, *basis.shape[1:])))
+        alpha = jax.scipy.linalg.cho_solve((chol, True), jnp.broadcast_to(basis, (b, *basis.shape[1:])).astype(dt))
         return (cos_kernel(x, y) @ alpha).reshape(b, ha, wa, -1)
 
 
@@ -164,9 +165,7 @@ class ConvRefiner(nnx.Module):
 class WarpHead(nnx.Module):
     def __init__(self, cfg: SpiderConfig, *, rngs: nnx.Rngs):
         dims = cfg.pyramid_dims()
-        self.proj = nnx.Dict(
-            {f"s{s}": ProjBN(dims[s], cfg.proj_dims[i], rngs=rngs) for i, s in enumerate(SCALES)}
-        )
+        self.proj = nnx.Dict({f"s{s}": ProjBN(dims[s], cfg.proj_dims[i], rngs=rngs) for i, s in enumerate(SCALES)})
         self.gp = GP(cfg.gp_dim, rngs=rngs)
         self.embedding_decoder = EmbeddingDecoder(cfg, rngs=rngs)
         self.refiners = nnx.Dict({f"s{s}": ConvRefiner(cfg, s, rngs=rngs) for s in SCALES})

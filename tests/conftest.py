@@ -1,0 +1,31 @@
+"""Shared test fixtures. Small reference data ship in tests/data; the larger ones come from ../shared."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+DATA = Path(__file__).parent / "data"
+SHARED_FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures"
+
+
+def shared_fixture(name: str) -> Path:
+    """Path of a fixture in ../shared/fixtures, or skip the test with the reason."""
+    path = SHARED_FIXTURES / name
+    if not path.exists():
+        pytest.skip(f"{name} is not bundled (too large); it is read from {SHARED_FIXTURES}, which is absent")
+    return path
+
+
+@pytest.fixture(scope="session")
+def micro_meta():
+    return json.loads((DATA / "micro.json").read_text())
+
+
+@pytest.fixture(scope="session")
+def micro_model(micro_meta):
+    from spider_jax.parity import build_model
+
+    return build_model(micro_meta)

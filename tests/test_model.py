@@ -1,0 +1,182 @@
+"""Model tests: parity with the official outputs, shapes, batching, BatchNorm modes, bad input."""
+
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from spider_jax import parity
+from spider_jax.config import SpiderConfig, config_from_shapes
+from spider_jax.geometry.coords import normalized_grid
+from spider_jax.models.warp_head import GP, cls_to_flow_refine
+from spider_jax.ops.correlation import local_correlation
+
+from .conftest import DATA, shared_fixture
+
+FUNCS = np.load(DATA / "functions.npz")
+
+
+def nhwc(x):
+    return jnp.asarray(np.transpose(x, (0, 2, 3, 1)))
+
+
+def test_parity_micro_both_modes(capsys):
+    assert parity.main([str(DATA / "micro.npz")]) == 0
+    assert "0 failed" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["tiny", "tiny_portrait", "tiny_mixed"])
+def test_parity_tiny_fixtures(name, capsys):
+    path = shared_fixture(f"{name}.npz")
+    assert parity.main([str(path)]) == 0, capsys.readouterr().out
+
+
+@pytest.mark.parametrize("case", ["r2_flow_samesize", "r3_flow_othersize", "r7_flow_outofrange", "r2_noflow"])
+def test_local_correlation_matches_official(case):
+    p = f"local_correlation/{case}/"
+    f0, f1 = nhwc(FUNCS[p + "feature0"]), nhwc(FUNCS[p + "feature1"])
+    flow = (
+        nhwc(FUNCS[p + "flow"])
+        if p + "flow" in FUNCS
+        else jnp.broadcast_to(normalized_grid(*f0.shape[1:3])[None], (*f0.shape[:3], 2))
+    )
+    out = local_correlation(f0, f1, flow, int(FUNCS[p + "radius"]))
+    np.testing.assert_allclose(np.transpose(out, (0, 3, 1, 2)), FUNCS[p + "out"], rtol=0, atol=1e-5)
+
+
+@pytest.mark.parametrize("res", [8, 64])
+def test_cls_to_flow_refine_matches_official(res):
+    p = f"cls_to_flow_refine/res{res}/"
+    np.testing.assert_allclose(cls_to_flow_refine(nhwc(FUNCS[p + "cls"])), FUNCS[p + "flow"], atol=1e-6)
+
+
+def test_cls_to_flow_row_wrap_quirk():
+    """Mode at column 0 of row 1 of an 8x8 anchor grid: its '-1' neighbour is the last anchor of row 0."""
+    cls = jnp.full((1, 1, 1, 64), -1e9).at[0, 0, 0, 8].set(0.0).at[0, 0, 0, 7].set(0.0)
+    flow = cls_to_flow_refine(cls)
+    anchors_x = (2 * np.arange(8) + 1) / 8 - 1
+    np.testing.assert_allclose(flow[0, 0, 0], [(anchors_x[0] + anchors_x[7]) / 2, (-0.625 - 0.875) / 2], atol=1e-6)
+
+
+def test_gp_matches_official():
+    gp = GP(16, rngs=nnx.Rngs(0))
+    gp.pos_conv.kernel[...] = jnp.asarray(np.transpose(FUNCS["gp/pos_conv_weight"], (2, 3, 1, 0)))
+    gp.pos_conv.bias[...] = jnp.asarray(FUNCS["gp/pos_conv_bias"])
+    out = gp(nhwc(FUNCS["gp/x"]), nhwc(FUNCS["gp/y"]))
+    np.testing.assert_allclose(np.transpose(out, (0, 3, 1, 2)), FUNCS["gp/out"], atol=2e-5)
+
+
+def test_rope2d_matches_official():
+    from spider_jax.models.layers import apply_rope, rope_tables
+
+    tokens = FUNCS["rope2d/tokens"]  # (B, heads, N, D); positions are a 3x4 grid
+    pos = FUNCS["rope2d/positions"][0]
+    h, w = pos[:, 0].max() + 1, pos[:, 1].max() + 1
+    out = apply_rope(jnp.asarray(np.transpose(tokens, (0, 2, 1, 3))), rope_tables(h, w, tokens.shape[-1], 100.0))
+    np.testing.assert_allclose(np.transpose(out, (0, 2, 1, 3)), FUNCS["rope2d/out"], atol=1e-5)
+
+
+def _images(b, h, w, seed):
+    return jnp.asarray(np.random.default_rng(seed).uniform(-1, 1, (b, h, w, 3)), jnp.float32)
+
+
+@pytest.fixture(scope="module")
+def sym_fn():
+    return nnx.jit(lambda m, a, b: m.symmetric(a, b))
+
+
+def test_symmetric_shapes_mixed_sizes(micro_model, sym_fn):
+    micro_model.set_bn_mode("eval")
+    out = sym_fn(micro_model, _images(2, 48, 64, 0), _images(2, 64, 32, 1))
+    cfg = micro_model.cfg
+    chex.assert_shape(out["corresps12"][1]["flow"], (2, 48, 64, 2))
+    chex.assert_shape(out["corresps21"][1]["flow"], (2, 64, 32, 2))
+    chex.assert_shape(out["corresps12"][16]["gm_cls"], (2, 3, 4, cfg.cls_res**2))
+    chex.assert_shape(out["corresps21"][8]["certainty"], (2, 8, 4))
+    chex.assert_shape([out["res11"]["desc"], out["res12"]["desc"]], [(2, 48, 64, 24)] * 2)
+    chex.assert_shape([out["res21"]["desc_conf"], out["res22"]["desc_conf"]], [(2, 64, 32)] * 2)
+    chex.assert_type(out["corresps12"][1]["flow"], jnp.float32)
+    chex.assert_tree_all_finite(out["corresps12"])
+    np.testing.assert_allclose(jnp.linalg.norm(out["res11"]["desc"], axis=-1), 1.0, atol=1e-5)
+
+
+@pytest.mark.parametrize("mode", ["eval", "official"])
+def test_batched_pairs_equal_single_pairs(micro_model, sym_fn, mode):
+    """Every pair of a batch gets what it gets alone, in both BatchNorm modes (official: per-pair stats)."""
+    micro_model.set_bn_mode(mode)
+    a, b = _images(3, 48, 64, 2), _images(3, 48, 64, 3)
+    batched = sym_fn(micro_model, a, b)
+    single = sym_fn(micro_model, a[1:2], b[1:2])
+    pick = lambda t: jax.tree.map(lambda x: x[1:2], t)  # noqa: E731
+    for key in ("corresps12", "corresps21"):
+        chex.assert_trees_all_close(pick(batched[key][1]), single[key][1], atol=1e-4, rtol=1e-4)
+    chex.assert_trees_all_close(pick(batched["res22"]), single["res22"], atol=1e-4, rtol=1e-4)
+
+
+def test_forward_equals_first_order_of_symmetric(micro_model, sym_fn):
+    micro_model.set_bn_mode("official")
+    a, b = _images(1, 48, 64, 4), _images(1, 48, 64, 5)
+    fwd = nnx.jit(lambda m, x, y: m(x, y))(micro_model, a, b)
+    sym = sym_fn(micro_model, a, b)
+    chex.assert_trees_all_close(fwd["corresps"][1]["flow"], sym["corresps12"][1]["flow"], atol=1e-5)
+    chex.assert_trees_all_close(fwd["res_b"]["desc"], sym["res21"]["desc"], atol=1e-5)
+
+
+def test_highres_refinement_shapes(micro_model, sym_fn):
+    micro_model.set_bn_mode("eval")
+    lo0, lo1 = _images(1, 48, 64, 6), _images(1, 48, 64, 7)
+    low = sym_fn(micro_model, lo0, lo1)
+    hi0, hi1 = _images(1, 96, 128, 8), _images(1, 96, 128, 9)
+    c12, c21 = nnx.jit(lambda m, a, b, l12, l21: m.refine_highres(a, b, l12, l21))(
+        micro_model, hi0, hi1, low["corresps12"][1], low["corresps21"][1]
+    )
+    assert sorted(c12) == [1, 2, 4, 8]
+    chex.assert_shape([c12[1]["flow"], c21[1]["flow"]], [(1, 96, 128, 2)] * 2)
+    chex.assert_tree_all_finite((c12, c21))
+
+
+@pytest.mark.parametrize(
+    "img0, img1, msg",
+    [
+        (np.zeros((1, 40, 64, 3), np.float32), np.zeros((1, 48, 64, 3), np.float32), "multiples of 16"),
+        (np.zeros((1, 48, 64, 3), np.uint8), np.zeros((1, 48, 64, 3), np.float32), "floating point"),
+        (np.zeros((1, 48, 64, 4), np.float32), np.zeros((1, 48, 64, 3), np.float32), "3 channels"),
+        (np.zeros((2, 48, 64, 3), np.float32), np.zeros((1, 48, 64, 3), np.float32), "batch sizes differ"),
+        (np.zeros((48, 64, 3), np.float32), np.zeros((1, 48, 64, 3), np.float32), r"\[B, H, W, 3\]"),
+    ],
+)
+def test_bad_input_is_a_clear_error(micro_model, img0, img1, msg):
+    with pytest.raises(ValueError, match=msg):
+        micro_model.symmetric(img0, img1)
+
+
+def test_bad_bn_mode(micro_model):
+    with pytest.raises(ValueError, match="unknown BatchNorm mode"):
+        micro_model.set_bn_mode("inference")
+
+
+def test_released_configuration_shapes_without_allocation():
+    """The full model (663 M parameters) built with eval_shape: counts match the released checkpoint."""
+    import json
+
+    from spider_jax.models.spider import SPIDER
+
+    manifest = json.loads(shared_fixture("manifest_spider_two_full.json").read_text())
+    shapes = {k: v[0] for k, v in manifest.items()}
+    assert config_from_shapes(shapes) == SpiderConfig()
+    abstract = nnx.eval_shape(lambda: SPIDER(SpiderConfig(), rngs=nnx.Rngs(0)))
+    n_ours = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(nnx.state(abstract, nnx.Param)))
+    n_torch = sum(
+        int(np.prod(s)) for k, (s, dt) in manifest.items() if k != "mask_token" and "running" not in k and dt != "int64"
+    )
+    assert n_ours == n_torch
+
+
+def test_parity_tool_reports_bad_fixture(tmp_path, capsys):
+    assert parity.main([str(tmp_path / "missing.npz")]) == 2
+    assert "not found" in capsys.readouterr().err
