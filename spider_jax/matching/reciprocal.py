@@ -1,0 +1,175 @@
+"""Reciprocal nearest-neighbour descriptor matching (spec §7.4; MASt3R ``fast_nn.fast_reciprocal_NNs`` and
+``sparse_ga.extract_correspondences``).
+
+Outputs are integer pixel indices ``(x, y)`` (column, row), **not** ``+0.5``-centred.
+
+Speed: every nearest-neighbour query is an exact brute-force scan of the other image's descriptors, jitted
+with static shapes. The scan keeps only each block's maximum score (a plain max-reduce fuses with the matmul
+on XLA:CPU; a variadic argmax over every block is ~6x slower) and re-scores only the winning block to find
+the index. Unlike MASt3R, each query step runs only the seeds that have not converged, de-duplicated and
+padded to a size bucket (16, 24, 32, 48, 64, ...), so that only a handful of shapes get compiled. The work
+is still ~Q x N x D multiply-adds per step (29 GFLOP for 3072 seeds at 384x512x24); see the tests' timing.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+_HIGHEST = jax.lax.Precision.HIGHEST
+# Database rows per scan step. Measured on 2 CPU cores at 384x512x24: 256 is the fastest, or within a few
+# per cent of it, for every query count from 16 to 3072 (1024-8192 are up to 2.5x slower; L2 locality).
+_BLOCK = 256
+
+
+@jax.jit
+def _nearest_kernel(table, query_idx, db, bias):
+    """``argmax_j table[q] . db[j] + bias[j]`` for every ``q`` in ``query_idx`` -> ``[Q]`` int32.
+
+    First index wins ties (strictly greater block maxima, then ``argmax``), like a blockwise torch.max.
+    """
+    queries = table[query_idx]
+    db_blocks = db.reshape(-1, _BLOCK, db.shape[-1])
+    bias_blocks = bias.reshape(-1, _BLOCK)
+
+    def block_max(_, blk):
+        d, bb = blk
+        return None, jnp.max(jnp.dot(queries, d.T, precision=_HIGHEST) + bb, axis=1)
+
+    _, maxima = jax.lax.scan(block_max, None, (db_blocks, bias_blocks))  # [n_blocks, Q]
+    best = jnp.argmax(maxima, axis=0)
+    scores = jnp.einsum("qd,qkd->qk", queries, db_blocks[best], precision=_HIGHEST) + bias_blocks[best]
+    return (best * _BLOCK + jnp.argmax(scores, axis=1)).astype(jnp.int32)
+
+
+class _Database:
+    """One image's descriptors ``[N, D]`` on device, padded, with the score bias of ``dist``.
+
+    ``dist='dot'``: score = q.x (MASt3R's setting). ``dist='l2'``: score = q.x - |x|^2 / 2, whose argmax is
+    the Euclidean nearest neighbour. Padding rows get a bias of ``-inf`` so that they never win.
+    """
+
+    def __init__(self, desc, dist: str):
+        flat = jnp.asarray(desc, jnp.float32).reshape(-1, desc.shape[-1])
+        n = flat.shape[0]
+        if dist == "dot":
+            bias = jnp.zeros(n, jnp.float32)
+        elif dist == "l2":
+            bias = -0.5 * jnp.sum(flat * flat, axis=-1)
+        else:
+            raise ValueError(f"unknown dist {dist!r}; use 'dot' or 'l2'")
+        pad = -n % _BLOCK
+        self.table = flat
+        self.db = jnp.pad(flat, ((0, pad), (0, 0)))
+        self.bias = jnp.pad(bias, (0, pad), constant_values=-jnp.inf)
+
+
+def _bucket(n: int) -> int:
+    """Padded query count: the smallest of 16, 24, 32, 48, 64, 96, ... that holds ``n`` (<= 1/3 waste)."""
+    if n <= 16:
+        return 16
+    pow2 = 1 << (n - 1).bit_length()
+    return pow2 * 3 // 4 if pow2 * 3 // 4 >= n else pow2
+
+
+def _nearest(src: _Database, query_idx: np.ndarray, dst: _Database) -> np.ndarray:
+    """Nearest neighbours in ``dst`` of the ``src`` descriptors at flat indices ``query_idx`` (host ints)."""
+    unique, inverse = np.unique(query_idx, return_inverse=True)
+    padded = np.zeros(_bucket(len(unique)), np.int32)
+    padded[: len(unique)] = unique
+    nn = np.asarray(_nearest_kernel(src.table, padded, dst.db, dst.bias))
+    return nn[: len(unique)][inverse]
+
+
+def grid_seeds(h: int, w: int, subsample: int) -> np.ndarray:
+    """Sorted flat indices ``y * w + x`` of the seed grid ``y, x = S//2, S//2 + S, ...``."""
+    ys, xs = np.mgrid[subsample // 2 : h : subsample, subsample // 2 : w : subsample]
+    return np.unique(xs.ravel() + w * ys.ravel()).astype(np.int64)
+
+
+def _reciprocal_flat(db1: _Database, db2: _Database, seeds: np.ndarray, max_iter: int):
+    """MASt3R's alternating NN iterations from ``seeds`` (flat indices of image 1).
+
+    A seed converges when its match stops moving (then ``(idx1, idx2)`` is a mutual NN pair); the others
+    are dropped after ``max_iter`` rounds. Returns the converged ``(idx1, idx2)``, unsorted.
+    """
+    idx1 = seeds.copy()
+    idx2 = np.full_like(idx1, -1)
+    old1, old2 = idx1.copy(), idx2.copy()
+    active = np.ones(len(idx1), bool)
+    for _ in range(max_iter):
+        if not active.any():
+            break
+        idx2[active] = _nearest(db1, idx1[active], db2)
+        active &= old2 != idx2
+        if active.any():
+            idx1[active] = _nearest(db2, idx2[active], db1)
+        active &= old1 != idx1
+        old1[:], old2[:] = idx1, idx2
+    return idx1[~active], idx2[~active]
+
+
+def unique_pairs(idx1: np.ndarray, idx2: np.ndarray, n2: int):
+    """Unique ``(idx1, idx2)`` pairs sorted by ``idx1`` then ``idx2``, and the index of each pair's first
+    occurrence (MASt3R's ``merge_corres``; ``n2`` = number of pixels of image 2)."""
+    keys, first = np.unique(np.asarray(idx1, np.int64) * n2 + idx2, return_index=True)
+    return keys // n2, keys % n2, first
+
+
+def _to_xy(flat: np.ndarray, w: int) -> np.ndarray:
+    """Flat ``y * w + x`` -> ``[N, 2]`` int64 ``(x, y)``."""
+    return np.stack([flat % w, flat // w], axis=-1).astype(np.int64)
+
+
+def fast_reciprocal_nns(desc1, desc2, subsample: int = 8, max_iter: int = 10, dist: str = "dot", ret_xy=True):
+    """Mutual nearest neighbours reached from a seed grid (MASt3R ``fast_reciprocal_NNs``).
+
+    Args:
+      desc1: ``[H1, W1, D]`` descriptors of image 1 (seeds live here). desc2: ``[H2, W2, D]``.
+      subsample: seed stride S (16 at low resolution, 8 in the hi-res coarse pass).
+      max_iter: alternating NN rounds. dist: ``'dot'`` (SPIDER/MASt3R) or ``'l2'``.
+      ret_xy: return ``(x, y)`` pixel indices; otherwise flat indices ``y * W + x``.
+
+    Returns:
+      ``xy1 [M, 2]``, ``xy2 [M, 2]`` int64 (or ``idx1 [M]``, ``idx2 [M]``): unique converged pairs sorted
+      by flat index in image 1, then in image 2.
+    """
+    (h1, w1, _), (h2, w2, _) = desc1.shape, desc2.shape
+    seeds = grid_seeds(h1, w1, subsample)
+    idx1, idx2 = _reciprocal_flat(_Database(desc1, dist), _Database(desc2, dist), seeds, max_iter)
+    idx1, idx2, _ = unique_pairs(idx1, idx2, h2 * w2)
+    if not ret_xy:
+        return idx1, idx2
+    return _to_xy(idx1, w1), _to_xy(idx2, w2)
+
+
+def extract_correspondences(
+    desc11, desc21, desc12, desc22, conf11, conf21, conf12, conf22, subsample: int = 8, max_iter: int = 10
+):
+    """Symmetric descriptor matches of a pair (MASt3R ``sparse_ga.extract_correspondences``, spec §7.4).
+
+    Naming as in the symmetric inference: ``res11`` = head1(img1 | order 12), ``res21`` = head2(img2 | 12),
+    ``res22`` = head1(img2 | 21), ``res12`` = head2(img1 | 21). The pairs (11, 21) and (12, 22) are
+    matched both ways with MASt3R's iterations (dot product); the four lists are merged into unique pairs,
+    and the first occurrence in the order (11, 21) then (12, 22) provides ``conf = sqrt(q1 q2)``.
+
+    Args:
+      desc11, desc12: ``[H1, W1, D]``; desc21, desc22: ``[H2, W2, D]``; confXY: ``[H, W]`` matching maps.
+
+    Returns:
+      ``xy1 [M, 2]``, ``xy2 [M, 2]`` int64 pixel indices ``(x, y)`` and ``conf [M]`` float32.
+    """
+    (h1, w1), (h2, w2) = desc11.shape[:2], desc21.shape[:2]
+    idx1, idx2, q1, q2 = [], [], [], []
+    for d1, d2, c1, c2 in [(desc11, desc21, conf11, conf21), (desc12, desc22, conf12, conf22)]:
+        db1, db2 = _Database(d1, "dot"), _Database(d2, "dot")
+        a1, a2 = _reciprocal_flat(db1, db2, grid_seeds(h1, w1, subsample), max_iter)
+        b2, b1 = _reciprocal_flat(db2, db1, grid_seeds(h2, w2, subsample), max_iter)
+        idx1.append(np.r_[a1, b1])
+        idx2.append(np.r_[a2, b2])
+        q1.append(np.asarray(c1, np.float32).ravel()[idx1[-1]])
+        q2.append(np.asarray(c2, np.float32).ravel()[idx2[-1]])
+    idx1, idx2, first = unique_pairs(np.concatenate(idx1), np.concatenate(idx2), h2 * w2)
+    conf = np.sqrt(np.concatenate(q1)[first] * np.concatenate(q2)[first])
+    return _to_xy(idx1, w1), _to_xy(idx2, w2), conf

@@ -1,0 +1,180 @@
+"""spider_jax.matching against the official post-processing: functions.npz (``match_single/*``, ``kde/*``,
+``fast_nn/*``) and the micro model's symmetric outputs (micro.npz ``eval/sym/*`` -> ``eval/post/*``).
+The fixtures' maps are NCHW; ours are NHWC."""
+
+from __future__ import annotations
+
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from spider_jax.matching.dense import kde, match_single, matches_to_pixels, sample_threshold_balanced
+from spider_jax.matching.reciprocal import extract_correspondences, fast_reciprocal_nns, grid_seeds
+
+DATA = pathlib.Path(__file__).parent / "data"
+
+
+def _load(name, prefixes):
+    with np.load(DATA / name) as f:
+        return {k: f[k] for k in f.files if k.startswith(prefixes)}
+
+
+@pytest.fixture(scope="module")
+def fx():
+    return _load("functions.npz", ("match_single/", "kde/", "fast_nn/"))
+
+
+@pytest.fixture(scope="module")
+def micro():
+    return _load("micro.npz", ("eval/sym/", "eval/post/"))
+
+
+def _nhwc(a):
+    """NCHW -> NHWC, dropping a singleton channel (certainty maps are [B, h, w] here)."""
+    a = np.moveaxis(a, 1, -1)
+    return a[..., 0] if a.shape[-1] == 1 else a
+
+
+def _micro_match(micro, direction, inverse):
+    g = lambda k: _nhwc(micro[f"eval/sym/corresps{direction}/{k}"])  # noqa: E731
+    return match_single(g("s1/flow"), g("s1/certainty"), g("s16/certainty"), inverse=inverse)
+
+
+def _micro_res(micro, k):
+    return micro[f"eval/sym/res{k}/desc"][0], micro[f"eval/sym/res{k}/desc_conf"][0]
+
+
+# ---------------------------------------------------------------- match_single
+@pytest.mark.parametrize("inverse", [0, 1])
+def test_match_single_functions(fx, inverse):
+    warp, cert = match_single(
+        _nhwc(fx["match_single/in/flow"]),
+        _nhwc(fx["match_single/in/certainty"]),
+        _nhwc(fx["match_single/s16_3x4/in/certainty_s16"]),
+        inverse=bool(inverse),
+    )
+    ref = f"match_single/s16_3x4/inverse{inverse}/"
+    np.testing.assert_allclose(warp[0], fx[ref + "warp"], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(cert[0], fx[ref + "certainty"], rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("name, direction, inverse", [("match12", "12", False), ("match21_inverse", "21", True)])
+def test_match_single_micro(micro, name, direction, inverse):
+    warp, cert = _micro_match(micro, direction, inverse)
+    assert warp.shape == (1, 48, 64, 4) and cert.shape == (1, 48, 64)
+    np.testing.assert_allclose(warp[0], micro[f"eval/post/{name}/warp"], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(cert[0], micro[f"eval/post/{name}/certainty"], rtol=1e-5, atol=1e-6)
+
+
+def test_match_single_out_of_range_and_grid():
+    flow = jnp.array([[[[0.0, 0.0], [1.5, 0.0]], [[0.0, -1.2], [0.5, 0.5]]]])  # [1, 2, 2, 2]
+    warp, cert = match_single(flow, jnp.zeros((1, 2, 2)), jnp.ones((1, 1, 1)))
+    np.testing.assert_allclose(cert[0], [[0.5, 0.0], [0.0, 0.5]])
+    np.testing.assert_allclose(warp[0, ..., :2], [[[-0.5, -0.5], [0.5, -0.5]], [[-0.5, 0.5], [0.5, 0.5]]])
+    np.testing.assert_allclose(warp[0, 0, 1, 2:], [1.0, 0.0])  # clamped
+    _, cert_neg = match_single(flow, jnp.zeros((1, 2, 2)), -2 * jnp.ones((1, 1, 1)))
+    np.testing.assert_allclose(cert_neg[0, 0, 0], jax.nn.sigmoid(1.0), rtol=1e-6)  # 0 - 0.5 * (-2)
+
+
+# ---------------------------------------------------------------- kde and sampling
+def test_kde_matches_official_fp32(fx):
+    # ~1e-5: torch's matmul-based cdist leaves rounding noise in the self-distances (0.99999 vs 1).
+    np.testing.assert_allclose(kde(fx["kde/in"], std=0.1), fx["kde/utils_std0.1"], rtol=2e-5)
+    np.testing.assert_allclose(kde(fx["kde/in"], std=0.1, chunk=7), kde(fx["kde/in"], std=0.1), rtol=1e-6)
+
+
+def test_kde_closed_form():
+    x = jnp.array([[0.0, 0, 0, 0], [0.1, 0, 0, 0], [5, 5, 5, 5]])
+    e = np.exp(-0.5)
+    np.testing.assert_allclose(kde(x, std=0.1), [1 + e, 1 + e, 1], rtol=1e-5)
+
+
+def test_sample_threshold_balanced(micro):
+    warp12, cert12 = _micro_match(micro, "12", False)
+    warp21, cert21 = _micro_match(micro, "21", True)
+    args = (warp12[0], cert12[0], warp21[0], cert21[0])
+    # 2935 of the 6144 pixels have a positive certainty (eval-mode flows often leave the image), so up
+    # to 4 num = 2800 candidates are drawn from positive weights only, as torch requires.
+    matches, cert = sample_threshold_balanced(jax.random.key(0), *args, num=700)
+    assert matches.shape == (700, 4) and cert.shape == (700,)
+    pool = np.concatenate([np.asarray(warp12[0]).reshape(-1, 4), np.asarray(warp21[0]).reshape(-1, 4)])
+    pool_cert = np.concatenate([np.asarray(cert12[0]).ravel(), np.asarray(cert21[0]).ravel()])
+    assert (pool_cert > 0).sum() == 2935
+    pool_cert = np.where(pool_cert > 0.05, 1.0, pool_cert)
+    rows = {tuple(r): i for i, r in enumerate(pool)}
+    idx = np.array([rows[tuple(r)] for r in np.asarray(matches)])
+    assert len(np.unique(idx)) == 700  # without replacement
+    np.testing.assert_array_equal(np.asarray(cert), pool_cert[idx])  # thresholded certainty is returned
+    assert (pool_cert[idx] > 0).all()
+    again, _ = sample_threshold_balanced(jax.random.key(0), *args, num=700)
+    other, _ = sample_threshold_balanced(jax.random.key(1), *args, num=700)
+    np.testing.assert_array_equal(matches, again)
+    assert not np.array_equal(np.asarray(matches), np.asarray(other))
+    kpts1, kpts2 = matches_to_pixels(matches, 48, 64, 48, 64)
+    assert (kpts1 >= 0).all() and (kpts1[:, 0] <= 64).all() and (kpts2[:, 1] <= 48).all()
+
+
+def test_sampling_avoids_isolated_and_zero_weight():
+    rng = np.random.default_rng(0)
+    cluster = rng.normal(0, 0.01, (2000, 4))
+    isolated = rng.uniform(-1, 1, (200, 4)) + 3  # far from everything: density < 10 -> weight 1e-7
+    warp = jnp.asarray(np.concatenate([cluster, isolated]).astype(np.float32))
+    cert = jnp.ones(len(warp)).at[:100].set(0.0)
+    matches, _ = sample_threshold_balanced(jax.random.key(3), warp, cert, warp[:0], cert[:0], num=500)
+    m = np.asarray(matches)
+    assert (np.abs(m).max(1) < 1).all()  # none of the isolated ones
+    assert not np.isin(m, np.asarray(warp[:100])).all(axis=1).any()  # nor the zero-certainty ones
+
+
+# ---------------------------------------------------------------- reciprocal NN
+@pytest.mark.parametrize("case, S", [("dot_sub2", 2), ("dot_sub4", 4), ("dot_sub8", 8), ("dot_sub4_block37", 4)])
+def test_fast_nn_functions(fx, case, S):
+    xy1, xy2 = fast_reciprocal_nns(fx["fast_nn/pts1"], fx["fast_nn/pts2"], subsample=S)
+    np.testing.assert_array_equal(xy1, fx[f"fast_nn/{case}/xy1"])
+    np.testing.assert_array_equal(xy2, fx[f"fast_nn/{case}/xy2"])
+    if f"fast_nn/{case}/idx1" in fx:
+        idx1, idx2 = fast_reciprocal_nns(fx["fast_nn/pts1"], fx["fast_nn/pts2"], subsample=S, ret_xy=False)
+        np.testing.assert_array_equal(idx1, fx[f"fast_nn/{case}/idx1"])
+        np.testing.assert_array_equal(idx2, fx[f"fast_nn/{case}/idx2"])
+
+
+def test_fast_nn_l2_matches_kdtree(fx):
+    xy1, xy2 = fast_reciprocal_nns(fx["fast_nn/pts1"], fx["fast_nn/pts2"], subsample=4, dist="l2")
+    np.testing.assert_array_equal(xy1, fx["fast_nn/kdtree_l2_sub4/xy1"])
+    np.testing.assert_array_equal(xy2, fx["fast_nn/kdtree_l2_sub4/xy2"])
+
+
+@pytest.mark.parametrize("S", [8, 4])
+def test_fast_nn_micro_res11_res21(micro, S):
+    # The fixture's pair is (res11, res21): image 1 in the 1->2 pass against image 2 in the same pass.
+    xy1, xy2 = fast_reciprocal_nns(_micro_res(micro, "11")[0], _micro_res(micro, "21")[0], subsample=S)
+    np.testing.assert_array_equal(xy1, micro[f"eval/post/fast_reciprocal_NNs_sub{S}/xy1"])
+    np.testing.assert_array_equal(xy2, micro[f"eval/post/fast_reciprocal_NNs_sub{S}/xy2"])
+
+
+@pytest.mark.parametrize("S", [8, 16])
+def test_extract_correspondences_micro(micro, S):
+    (d11, q11), (d21, q21), (d12, q12), (d22, q22) = (_micro_res(micro, k) for k in ("11", "21", "12", "22"))
+    xy1, xy2, conf = extract_correspondences(d11, d21, d12, d22, q11, q21, q12, q22, subsample=S)
+    ref = f"eval/post/extract_correspondences_sub{S}/"
+    np.testing.assert_array_equal(xy1, micro[ref + "xy1"])
+    np.testing.assert_array_equal(xy2, micro[ref + "xy2"])
+    np.testing.assert_allclose(conf, micro[ref + "conf"], rtol=1e-6)
+    assert conf.dtype == np.float32
+
+
+def test_fast_nn_returns_mutual_nearest_neighbours():
+    rng = np.random.default_rng(0)
+    d1 = rng.standard_normal((20, 30, 8)).astype(np.float32)
+    d2 = rng.standard_normal((25, 17, 8)).astype(np.float32)
+    idx1, idx2 = fast_reciprocal_nns(d1, d2, subsample=3, ret_xy=False)
+    sim = d1.reshape(-1, 8) @ d2.reshape(-1, 8).T
+    assert len(idx1) > 0
+    np.testing.assert_array_equal(sim[idx1].argmax(1), idx2)
+    np.testing.assert_array_equal(sim[:, idx2].argmax(0), idx1)
+    keys = idx1 * sim.shape[1] + idx2
+    assert (np.diff(keys) > 0).all()  # unique, sorted by idx1 then idx2
+    np.testing.assert_array_equal(grid_seeds(5, 7, 4), [2 * 7 + 2, 2 * 7 + 6])
