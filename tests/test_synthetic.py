@@ -1,0 +1,142 @@
+"""The synthetic two-view generator: determinism, exact GT under get_gt_warp's conventions, and the
+MegaDepth-1500 / ScanNet-1500 file layouts."""
+
+from __future__ import annotations
+
+import os
+
+import cv2
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from spider_jax.data import synthetic as S
+from spider_jax.geometry.coords import normalized_grid, to_pixel_coordinates
+from spider_jax.ops.sampling import grid_sample
+from spider_jax.train import losses as L
+
+H, W = 96, 128
+GEOM = ("depth1", "depth2", "cam2world1", "cam2world2", "K1", "K2")
+
+
+@pytest.fixture(scope="module", params=[0, 1])
+def pair(request):
+    return S.make_pair(request.param, H=H, W=W)
+
+
+def _batched(pair, keys=GEOM):
+    return [pair[k][None] for k in keys]
+
+
+def test_make_pair_is_deterministic_per_index():
+    a, b, c = S.make_pair(5, H=24, W=32), S.make_pair(5, H=24, W=32), S.make_pair(6, H=24, W=32)
+    for key in a:
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    assert not np.array_equal(a["image1"], c["image1"])
+    assert not np.array_equal(a["image1"], S.make_pair(5, H=24, W=32, seed=1)["image1"])
+
+
+def test_pair_types_and_conventions(pair):
+    assert pair["image1"].shape == (H, W, 3) and pair["image1"].dtype == np.uint8
+    assert pair["depth1"].shape == (H, W) and pair["depth1"].dtype == np.float32
+    assert np.all(pair["depth1"] >= 0) and 0 < np.mean(pair["depth1"] > 0) < 1  # some sky, mostly surfaces
+    for k in ("K1", "K2"):  # OpenCV: the image centre is at ((W - 1) / 2, (H - 1) / 2)
+        assert abs(pair[k][0, 2] - (W - 1) / 2) < 0.03 * W and abs(pair[k][1, 2] - (H - 1) / 2) < 0.03 * H
+    for k in ("cam2world1", "cam2world2"):
+        R = pair[k][:3, :3]
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+        assert np.linalg.det(R) > 0
+    baseline = np.linalg.norm(pair["cam2world1"][:3, 3] - pair["cam2world2"][:3, 3])
+    assert 0.3 < baseline < 2.0
+    assert pair["image1"].std() > 30  # textured
+
+
+def test_gt_warp_reproduces_colours(pair):
+    """Image 2 sampled at the GT warp of image 1 matches image 1 where covisible (flat albedo)."""
+    x2, prob = L.get_gt_warp(*_batched(pair), H, W)
+    warped = np.asarray(grid_sample(jnp.asarray(pair["image2"][None], jnp.float32), x2))[0]
+    covisible = np.asarray(prob[0]) > 0
+    assert covisible.mean() > 0.5
+    image1 = pair["image1"].astype(np.float32)
+    err = np.abs(warped - image1)[covisible].mean()
+    no_warp = np.abs(pair["image2"].astype(np.float32) - image1)[covisible].mean()
+    # The residual is resampling / texture aliasing at this small size (~2 at 512x384).
+    assert err < 8 and err < 0.3 * no_warp, (err, no_warp)
+
+
+def test_gt_warp_round_trip(pair):
+    """Warping 1 -> 2 -> 1 with the two depth maps returns to the start (< 0.5 px on 99 % of pixels)."""
+    x2, prob = L.get_gt_warp(*_batched(pair), H, W)
+    R_2to1, t_2to1 = L.relative_pose(*map(jnp.asarray, _batched(pair, ("cam2world2", "cam2world1"))))
+    K1c, K2c = (L.opencv_to_colmap_intrinsics(jnp.asarray(pair[k][None])) for k in ("K1", "K2"))
+    x1_back, valid_back = L.warp_points(
+        x2.reshape(1, -1, 2),
+        jnp.asarray(pair["depth2"][None]),
+        jnp.asarray(pair["depth1"][None]),
+        R_2to1,
+        t_2to1,
+        K2c,
+        K1c,
+    )
+    grid = normalized_grid(H, W).reshape(1, -1, 2)
+    err_px = np.linalg.norm(
+        np.asarray(to_pixel_coordinates(x1_back, H, W) - to_pixel_coordinates(grid, H, W)), axis=-1
+    )[0]
+    both = np.asarray(prob).ravel().astype(bool) & np.asarray(valid_back[0])
+    assert both.mean() > 0.5
+    assert np.median(err_px[both]) < 0.05 and np.quantile(err_px[both], 0.99) < 0.5
+
+
+def _read_depth(path):
+    if path.endswith(".npy"):
+        return np.load(path)
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        return f["depth"][()]
+
+
+def test_megadepth1500_layout(tmp_path):
+    paths = S.write_megadepth1500_layout(str(tmp_path), n_pairs=2, H=24, W=32)
+    assert [os.path.basename(p) for p in paths] == [f"{s}.npz" for s in S.MEGADEPTH1500_SCENES]
+    scene = np.load(tmp_path / "0015_0.1_0.3.npz", allow_pickle=True)
+    assert {"image_paths", "depth_paths", "intrinsics", "poses", "pair_infos"} <= set(scene.files)
+    assert len(np.load(tmp_path / "0022_0.5_0.7.npz", allow_pickle=True)["pair_infos"]) == 0  # round-robin
+    (idx1, idx2), overlap, _ = scene["pair_infos"][0]
+    assert 0 < overlap <= 1
+    pair = S.make_pair(0, H=24, W=32)
+    assert scene["image_paths"][idx1].startswith("Undistorted_SfM/0015/images/")
+    image = cv2.imread(str(tmp_path / scene["image_paths"][idx1]))
+    assert image.shape == (24, 32, 3)
+    err = np.abs(image[..., ::-1].astype(float) - pair["image1"]).mean()  # cv2 reads BGR
+    assert err < 12 and err < np.abs(image.astype(float) - pair["image1"]).mean()  # jpg loss, channel order
+    np.testing.assert_array_equal(_read_depth(str(tmp_path / scene["depth_paths"][idx2])), pair["depth2"])
+    np.testing.assert_allclose(scene["intrinsics"][idx1], pair["K1"])
+    # poses are world->cam: the benchmark's relative pose R2 R1^T, t2 - R t1 is T_1to2.
+    P1, P2 = scene["poses"][idx1], scene["poses"][idx2]
+    np.testing.assert_allclose(
+        P2 @ np.linalg.inv(P1), np.linalg.inv(pair["cam2world2"]) @ pair["cam2world1"], atol=1e-10
+    )
+
+
+def test_scannet1500_layout(tmp_path):
+    S.write_scannet1500_layout(str(tmp_path), n_pairs=2, H=24, W=32)
+    test = np.load(tmp_path / "test.npz")
+    assert test["name"].shape == (2, 4) and test["rel_pose"].shape == (2, 12)
+    scene_id, _, frame_a, frame_b = test["name"][1]
+    scene_dir = tmp_path / "scannet_test_1500" / f"scene0{scene_id}_00"
+    for frame in (frame_a, frame_b):
+        assert cv2.imread(str(scene_dir / "color" / f"{frame}.jpg")).shape == (24, 32, 3)
+    # Parsed the way the benchmark parses it: whitespace-separated floats, one row per line.
+    text = (scene_dir / "intrinsic" / "intrinsic_color.txt").read_text()
+    K = np.stack([np.array([float(v) for v in row.split()]) for row in text.split("\n") if row])
+    pair = S.make_pair(1, H=24, W=32, same_intrinsics=True)
+    np.testing.assert_allclose(K[:3, :3], pair["K1"])
+    np.testing.assert_allclose(pair["K1"], pair["K2"])
+    T_gt = test["rel_pose"][1].reshape(3, 4)
+    np.testing.assert_allclose(T_gt, (np.linalg.inv(pair["cam2world2"]) @ pair["cam2world1"])[:3], atol=1e-10)
+    pose_a = np.loadtxt(scene_dir / "pose" / f"{frame_a}.txt")
+    np.testing.assert_allclose(pose_a, pair["cam2world1"])
+    depth_mm = cv2.imread(str(scene_dir / "depth" / f"{frame_b}.png"), cv2.IMREAD_UNCHANGED)
+    assert depth_mm.dtype == np.uint16
+    np.testing.assert_allclose(depth_mm / 1000.0, pair["depth2"], atol=5e-4)
