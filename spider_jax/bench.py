@@ -63,22 +63,42 @@ def make_model(dtype) -> tuple[nnx.GraphDef, nnx.State]:
 
 
 def stage_fns(graphdef):
-    """Jitted functions of each stage, for the breakdown."""
+    """Jitted functions of each stage of the same-size symmetric pass, for the time breakdown."""
 
     def m(state):
         return nnx.merge(graphdef, state)
 
-    def enc(state, x):
-        return m(state).backbone.encode(x)["out"]
+    def encoder(state, both):
+        return m(state).backbone.encode(both)["out"]
 
-    def vgg(state, x):
+    def vgg(state, both):
         mm = m(state)
-        return mm.cnn1(x, 2), mm.cnn2(x, 2)
+        return mm.cnn1(both, 2), mm.cnn2(both, 2)
+
+    def encode(state, both):
+        e = m(state).encode(both, groups=2)
+        return {k: e[k] for k in ("enc", "vgg_warp", "vgg_desc", "warp_proj")}
+
+    def decoders(state, e):
+        enc = e["enc"]
+        g = int(np.sqrt(enc.shape[1] * 3 / 4))  # 384x512 -> 24x32 token grid
+        grid = (g, enc.shape[1] // g)
+        return m(state).backbone.decode(enc, _swap_batch(enc), grid, grid)["out"]
 
     def full(state, x0, x1):
         return _outputs(m(state).symmetric(x0, x1))
 
-    return {"encoder (both images)": jax.jit(enc), "vgg x2 (both images)": jax.jit(vgg), "total": jax.jit(full)}
+    return {
+        "encoder (both images)": jax.jit(encoder),
+        "vgg x2 (both images)": jax.jit(vgg),
+        "encode (all per-image work)": jax.jit(encode),
+        "decoders (both orders)": jax.jit(decoders),
+        "total": jax.jit(full),
+    }
+
+
+def _swap_batch(x):
+    return jnp.concatenate(jnp.split(x, 2)[::-1])
 
 
 def main(argv=None) -> int:
@@ -86,7 +106,7 @@ def main(argv=None) -> int:
     ap.add_argument("--size", default="384x512", help="HxW of both images (multiples of 16)")
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32")
-    ap.add_argument("--stages", action="store_true", help="also time the encoder and the VGG trunks alone")
+    ap.add_argument("--stages", action="store_true", help="also time the per-image work and the decoders alone")
     args = ap.parse_args(argv)
     h, w = (int(v) for v in args.size.lower().split("x"))
     dtype = jnp.dtype(args.dtype)
@@ -116,9 +136,13 @@ def main(argv=None) -> int:
     print(json.dumps(report), flush=True)
     if args.stages:
         both = jnp.concatenate([x0, x1])
-        for name in ("encoder (both images)", "vgg x2 (both images)"):
+        for name in ("encoder (both images)", "vgg x2 (both images)", "encode (all per-image work)"):
             c, t = timed(fns[name], state, both, runs=args.runs)
             print(json.dumps({"stage": name, "compile_s": round(c, 2), "median_s": round(statistics.median(t), 3)}))
+        enc = jax.jit(fns["encode (all per-image work)"])(state, both)
+        c, t = timed(fns["decoders (both orders)"], state, enc, runs=args.runs)
+        print(json.dumps({"stage": "decoders (both orders)", "compile_s": round(c, 2),
+                          "median_s": round(statistics.median(t), 3)}))  # fmt: skip
     return 0
 
 

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from spider_jax.config import SpiderConfig
-from spider_jax.models.layers import apply_rope, attention, gelu, make_stack, rope_tables, scan_stack
+from spider_jax.models.layers import Conv2d, apply_rope, attention, gelu, make_stack, rope_tables, scan_stack
 
 
 def _ln(dim: int, rngs: nnx.Rngs) -> nnx.LayerNorm:
@@ -97,7 +97,7 @@ class Backbone(nnx.Module):
     def __init__(self, cfg: SpiderConfig, *, rngs: nnx.Rngs):
         self.cfg = cfg
         p = cfg.patch_size
-        self.patch_embed = nnx.Conv(3, cfg.enc_dim, (p, p), strides=(p, p), padding="VALID", rngs=rngs)
+        self.patch_embed = Conv2d(3, cfg.enc_dim, p, stride=p, rngs=rngs)
         self.enc_blocks = make_stack(
             lambda: EncoderBlock(cfg.enc_dim, cfg.enc_heads, cfg.mlp_ratio, rngs=rngs), cfg.enc_depth
         )

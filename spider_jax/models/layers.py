@@ -27,6 +27,11 @@ class BatchNorm(nnx.Module):
       the batch. Running statistics are not touched.
     * ``'train'`` — statistics of the whole batch; running statistics are updated with ``momentum``
       (PyTorch convention: ``new = (1 - m) * old + m * batch``, unbiased variance).
+
+    The default is ``'official'``: the released checkpoint was evaluated (and the paper's numbers
+    produced) with per-call statistics, so that is what "the paper's matches" means. ``'eval'`` is the
+    textbook alternative; the two differ a lot (fine flows by several pixels, descriptors by up to 0.9
+    on the random-weight fixtures), which is why both are tested against the reference.
     """
 
     def __init__(self, num_features: int, *, momentum: float = 0.1, eps: float = 1e-5):
@@ -36,7 +41,7 @@ class BatchNorm(nnx.Module):
         self.var = nnx.BatchStat(jnp.ones((num_features,), jnp.float32))
         self.momentum = momentum
         self.eps = eps
-        self.mode = "eval"
+        self.mode = "official"
 
     def __call__(self, x, groups: int = 1):
         if self.mode == "eval":
@@ -71,11 +76,56 @@ def set_bn_mode(model: nnx.Module, mode: str) -> None:
             module.mode = mode
 
 
-def conv(cin: int, cout: int, k: int, *, rngs: nnx.Rngs, bias: bool = True, groups: int = 1) -> nnx.Conv:
+class Conv2d(nnx.Module):
+    """2-D convolution on NHWC maps with ``kernel [kh, kw, cin / groups, cout]`` (Flax layout).
+
+    Three cases get a faster formulation than XLA's generic convolution (measured on CPU at SPIDER's
+    shapes): 1x1 convolutions are an einsum (2–3x), depthwise convolutions a sum of shifted products
+    (~10x: XLA:CPU has no fast grouped-conv kernel), and the non-overlapping patch embedding a reshape +
+    einsum. Results equal ``lax.conv_general_dilated`` up to float rounding.
+    """
+
+    def __init__(self, cin: int, cout: int, k: int, *, rngs: nnx.Rngs, bias: bool = True, groups: int = 1,
+                 stride: int = 1):  # fmt: skip
+        if groups not in (1, cin) or (groups == cin and cout != cin):
+            raise ValueError("only dense or depthwise (groups == cin == cout) convolutions are supported")
+        init = nnx.initializers.lecun_normal()
+        self.kernel = nnx.Param(init(rngs.params(), (k, k, cin // groups, cout), jnp.float32))
+        self.bias = nnx.Param(jnp.zeros((cout,), jnp.float32)) if bias else None
+        self.k, self.groups, self.stride = k, groups, stride
+
+    def __call__(self, x):
+        w = self.kernel[...]
+        if self.stride == self.k and self.k > 1:  # non-overlapping patches ("VALID")
+            b, h, wd, c = x.shape
+            p = self.k
+            x = x.reshape(b, h // p, p, wd // p, p, c)
+            y = jnp.einsum("bhiwjc,ijcd->bhwd", x, w)
+        elif self.k == 1:
+            y = jnp.einsum("bhwc,cd->bhwd", x, w[0, 0])
+        elif self.groups > 1:
+            y = _depthwise_same(x, w[:, :, 0, :])
+        else:
+            y = jax.lax.conv_general_dilated(x, w, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        return y if self.bias is None else y + self.bias[...]
+
+
+def _depthwise_same(x, w):
+    """Depthwise 'same' convolution as a sum of ``k^2`` shifted, per-channel-scaled copies."""
+    k = w.shape[0]
+    pad = k // 2
+    _, h, wd, _ = x.shape
+    xp = jnp.pad(x, ((0, 0), (pad, pad), (pad, pad), (0, 0)))
+    out = jnp.zeros_like(x)
+    for i in range(k):
+        for j in range(k):
+            out = out + xp[:, i : i + h, j : j + wd, :] * w[i, j]
+    return out
+
+
+def conv(cin: int, cout: int, k: int, *, rngs: nnx.Rngs, bias: bool = True, groups: int = 1) -> Conv2d:
     """Stride-1 'same' convolution (PyTorch ``padding=k // 2`` for odd ``k``), NHWC."""
-    return nnx.Conv(
-        cin, cout, (k, k), padding="SAME", use_bias=bias, feature_group_count=groups, rngs=rngs
-    )
+    return Conv2d(cin, cout, k, rngs=rngs, bias=bias, groups=groups)
 
 
 def gelu(x):

@@ -67,7 +67,8 @@ class SPIDER(nnx.Module):
         self.head2 = DescriptorHead(cfg, rngs=rngs)
 
     def set_bn_mode(self, mode: str) -> None:
-        """``'eval'`` (running stats), ``'official'`` (per-call stats as released) or ``'train'``."""
+        """``'official'`` (default: per-call statistics, as the released evaluation), ``'eval'``
+        (running statistics) or ``'train'`` (see :class:`spider_jax.models.layers.BatchNorm`)."""
         set_bn_mode(self, mode)
 
     # -- per-image work -------------------------------------------------------------------------
@@ -178,7 +179,6 @@ class SPIDER(nnx.Module):
             p0, p1 = _half(p, 0), _half(p, 1)
         else:
             p0, p1 = (
-                {s: self.warp_head.project(s, f) for s, f in zip(FINE_SCALES, self.cnn1(img))}
-                for img in (img0, img1)
+                {s: self.warp_head.project(s, f) for s, f in zip(FINE_SCALES, self.cnn1(img))} for img in (img0, img1)
             )
         return self.warp_head.decode(p0, p1, init=low12), self.warp_head.decode(p1, p0, init=low21)
