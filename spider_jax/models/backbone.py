@@ -99,16 +99,16 @@ class Backbone(nnx.Module):
         p = cfg.patch_size
         self.patch_embed = Conv2d(3, cfg.enc_dim, p, stride=p, rngs=rngs)
         self.enc_blocks = make_stack(
-            lambda: EncoderBlock(cfg.enc_dim, cfg.enc_heads, cfg.mlp_ratio, rngs=rngs), cfg.enc_depth
+            lambda r: EncoderBlock(cfg.enc_dim, cfg.enc_heads, cfg.mlp_ratio, rngs=r), cfg.enc_depth, rngs
         )
         self.enc_norm = _ln(cfg.enc_dim, rngs)
         self.decoder_embed = nnx.Linear(cfg.enc_dim, cfg.dec_dim, rngs=rngs)
 
-        def dec_block():
-            return DecoderBlock(cfg.dec_dim, cfg.dec_heads, cfg.mlp_ratio, rngs=rngs)
+        def dec_block(r):
+            return DecoderBlock(cfg.dec_dim, cfg.dec_heads, cfg.mlp_ratio, rngs=r)
 
-        self.dec_blocks = make_stack(dec_block, cfg.dec_depth)
-        self.dec_blocks2 = make_stack(dec_block, cfg.dec_depth)
+        self.dec_blocks = make_stack(dec_block, cfg.dec_depth, rngs)
+        self.dec_blocks2 = make_stack(dec_block, cfg.dec_depth, rngs)
         self.dec_norm = _ln(cfg.dec_dim, rngs)
 
     def _rope(self, grid_hw, dim: int, heads: int):

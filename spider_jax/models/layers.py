@@ -164,17 +164,17 @@ def apply_rope(t, tables):
     return t * cos[:, None, :] + rotated * sin[:, None, :]
 
 
-def make_stack(make: Callable[[], nnx.Module], depth: int) -> nnx.Module:
-    """Build ``depth`` modules with ``make`` and stack their state along a leading axis.
+def make_stack(make: Callable[[nnx.Rngs], nnx.Module], depth: int, rngs: nnx.Rngs) -> nnx.Module:
+    """``depth`` modules built by ``make(rngs)``, as one module whose arrays have a leading ``[depth]`` axis.
 
-    The result is a single module whose every array has a leading ``[depth]`` axis; run it with
-    :func:`scan_stack`. One scanned block compiles in a fraction of the time of ``depth`` unrolled
-    ones (24 ViT-L blocks: ~0.3 s instead of ~6 s).
+    The blocks are initialised under ``jax.vmap`` (one batched init, no per-block copies to stack); run
+    the result with :func:`scan_stack`. One scanned block compiles in a fraction of the time of
+    ``depth`` unrolled ones (24 ViT-L blocks: ~0.3 s instead of ~6 s).
     """
-    blocks = [make() for _ in range(depth)]
-    graphdef, _ = nnx.split(blocks[0])
-    states = [nnx.state(b) for b in blocks]
-    return nnx.merge(graphdef, jax.tree.map(lambda *xs: jnp.stack(xs), *states))
+    graphdef, _ = nnx.split(nnx.eval_shape(lambda: make(nnx.Rngs(0))))
+    keys = jax.random.split(rngs.params(), depth)
+    state = jax.vmap(lambda k: nnx.state(make(nnx.Rngs(k))))(keys)
+    return nnx.merge(graphdef, state)
 
 
 def scan_stack(stack: nnx.Module, step: Callable, carry, *, collect: bool = False):

@@ -90,7 +90,7 @@ class EmbeddingDecoder(nnx.Module):
 
     def __init__(self, cfg: SpiderConfig, *, rngs: nnx.Rngs):
         dim = cfg.gp_dim + cfg.proj_dims[0]
-        self.blocks = make_stack(lambda: MatchBlock(dim, cfg.tf_heads, rngs=rngs), cfg.tf_depth)
+        self.blocks = make_stack(lambda r: MatchBlock(dim, cfg.tf_heads, rngs=r), cfg.tf_depth, rngs)
         self.to_out = nnx.Linear(dim, cfg.cls_res**2 + 1, rngs=rngs)
 
     def __call__(self, gp_posterior, feats):
