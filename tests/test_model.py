@@ -105,17 +105,20 @@ def test_symmetric_shapes_mixed_sizes(micro_model, sym_fn):
     np.testing.assert_allclose(jnp.linalg.norm(out["res11"]["desc"], axis=-1), 1.0, atol=1e-5)
 
 
-@pytest.mark.parametrize("mode", ["eval", "official"])
-def test_batched_pairs_equal_single_pairs(micro_model, sym_fn, mode):
-    """Every pair of a batch gets what it gets alone, in both BatchNorm modes (official: per-pair stats)."""
+@pytest.mark.parametrize("mode, tol", [("eval", 1e-4), ("official", 1e-3)])
+def test_batched_pairs_equal_single_pairs(micro_model, sym_fn, mode, tol):
+    """Every pair of a batch gets what it gets alone, in both BatchNorm modes (official: per-pair stats).
+
+    Up to float rounding, which per-call BatchNorm statistics amplify at the finest scale (the same
+    1e-3 as the parity tool's tolerance there)."""
     micro_model.set_bn_mode(mode)
     a, b = _images(3, 48, 64, 2), _images(3, 48, 64, 3)
     batched = sym_fn(micro_model, a, b)
     single = sym_fn(micro_model, a[1:2], b[1:2])
     pick = lambda t: jax.tree.map(lambda x: x[1:2], t)  # noqa: E731
     for key in ("corresps12", "corresps21"):
-        chex.assert_trees_all_close(pick(batched[key][1]), single[key][1], atol=1e-4, rtol=1e-4)
-    chex.assert_trees_all_close(pick(batched["res22"]), single["res22"], atol=1e-4, rtol=1e-4)
+        chex.assert_trees_all_close(pick(batched[key][1]), single[key][1], atol=tol, rtol=tol)
+    chex.assert_trees_all_close(pick(batched["res22"]), single["res22"], atol=tol, rtol=tol)
 
 
 def test_forward_equals_first_order_of_symmetric(micro_model, sym_fn):
@@ -164,13 +167,13 @@ def test_released_configuration_shapes_without_allocation():
     """The full model (663 M parameters) built with eval_shape: counts match the released checkpoint."""
     import json
 
-    from spider_jax.models.spider import SPIDER
+    from spider_jax.convert.load import abstract_model
 
     manifest = json.loads(shared_fixture("manifest_spider_two_full.json").read_text())
     shapes = {k: v[0] for k, v in manifest.items()}
     assert config_from_shapes(shapes) == SpiderConfig()
-    abstract = nnx.eval_shape(lambda: SPIDER(SpiderConfig(), rngs=nnx.Rngs(0)))
-    n_ours = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(nnx.state(abstract, nnx.Param)))
+    _, abstract = abstract_model(SpiderConfig())
+    n_ours = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(abstract.filter(nnx.Param)))
     n_torch = sum(
         int(np.prod(s)) for k, (s, dt) in manifest.items() if k != "mask_token" and "running" not in k and dt != "int64"
     )

@@ -1,0 +1,55 @@
+"""Convert a PyTorch SPIDER_two / MASt3R / torchvision VGG19-BN checkpoint into a spider_jax checkpoint.
+
+    python convert_weights.py ckpt.pth --out DIR [--kind KIND] [--dtype float32|bfloat16]
+        [--allow-unmapped] [--allow-missing] [--vgg-into cnn1,cnn2] [--config CONFIG.json]
+        [--backbone-from MAST3R.pth] [--overwrite]
+
+Load the result with ``spider_jax.checkpoint.load(DIR)``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from spider_jax.checkpoint import CheckpointError
+from spider_jax.config import SpiderConfig
+from spider_jax.convert.convert import KINDS, convert, summary
+from spider_jax.convert.load import MappingError
+from spider_jax.convert.pth import PthError
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("checkpoint", help="the .pth file (torch>=1.6 zip format)")
+    ap.add_argument("--out", required=True, help="output checkpoint directory (must not exist)")
+    ap.add_argument("--kind", choices=KINDS, help="source kind (default: detected from keys and args.model)")
+    ap.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32", help="stored weight dtype")
+    ap.add_argument("--allow-unmapped", action="store_true", help="skip (and report) keys without a mapping rule")
+    ap.add_argument("--allow-missing", action="store_true", help="initialise parameters the checkpoint lacks")
+    ap.add_argument("--vgg-into", default="cnn1,cnn2", help="vgg19_bn: which fine encoders to fill")
+    ap.add_argument("--config", help="SpiderConfig JSON for what a mast3r / vgg19_bn checkpoint does not define")
+    ap.add_argument("--backbone-from", help="vgg19_bn / spider_two: take the backbone from this MASt3R .pth")
+    ap.add_argument("--overwrite", action="store_true", help="replace an existing output directory")
+    return ap.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    try:
+        config = SpiderConfig.from_json(Path(args.config).read_text()) if args.config else None
+        result = convert(
+            args.checkpoint, args.out, kind=args.kind, dtype=args.dtype, vgg_into=tuple(args.vgg_into.split(",")),
+            allow_missing=args.allow_missing, allow_unmapped=args.allow_unmapped, config=config,
+            backbone_from=args.backbone_from, overwrite=args.overwrite,
+        )  # fmt: skip
+    except (PthError, MappingError, CheckpointError, FileNotFoundError, FileExistsError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(summary(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

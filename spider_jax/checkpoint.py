@@ -1,0 +1,205 @@
+"""spider_jax checkpoints: an orbax state directory plus the architecture config and provenance.
+
+Layout of a checkpoint directory::
+
+    DIR/state/          orbax PyTree checkpoint of the model's pure dict (all jax arrays)
+    DIR/config.json     the SpiderConfig the state belongs to
+    DIR/metadata.json   format version, storage dtype, source checkpoint, converter report, versions
+
+:func:`save` writes everything into a hidden sibling directory and renames it into place as the last
+step, so ``DIR`` either does not exist or is complete; a crash leaves at most a ``.DIR.partial-*``
+directory, which :func:`load` never accepts (it needs all three entries and orbax's commit marker).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import importlib.metadata
+import json
+import os
+import platform
+import shutil
+import uuid
+from pathlib import Path
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+from flax import nnx
+
+from spider_jax.config import SpiderConfig
+from spider_jax.convert.load import DTYPES, flatten, merge, nest, shape_table, storage_dtype
+
+FORMAT = "spider_jax-checkpoint"
+FORMAT_VERSION = 1
+STATE, CONFIG, METADATA = "state", "config.json", "metadata.json"
+_COMMIT_MARKER = "_CHECKPOINT_METADATA"  # orbax writes it once the state is fully saved
+# GB orbax may have in flight: its default (96) stages host copies of the whole tree at once, which
+# raised the converter's peak RSS from 1.0x to 1.9x of the released checkpoint; 1 GB costs no time.
+_CONCURRENT_GB = 1
+
+
+class CheckpointError(ValueError):
+    """A directory that is not a complete spider_jax checkpoint, or one for another configuration."""
+
+
+def versions() -> dict:
+    """Versions of the packages that wrote a checkpoint (for its metadata)."""
+    out = {"python": platform.python_version()}
+    for pkg in ("spider_jax", "jax", "jaxlib", "flax", "orbax-checkpoint", "numpy", "ml_dtypes"):
+        try:
+            out[pkg] = importlib.metadata.version(pkg)
+        except importlib.metadata.PackageNotFoundError:
+            out[pkg] = None
+    return out
+
+
+def _pure_state(model_or_pure, cfg: SpiderConfig, dtype: str) -> dict:
+    """The model's pure dict as jax arrays in the storage dtype, checked against SPIDER(cfg)'s shapes."""
+    pure = nnx.to_pure_dict(nnx.state(model_or_pure)) if isinstance(model_or_pure, nnx.Module) else model_or_pure
+    flat, table = dict(flatten(pure)), shape_table(cfg)
+    if set(flat) != set(table):
+        extra, missing = sorted(map(str, set(flat) - set(table))), sorted(map(str, set(table) - set(flat)))
+        raise CheckpointError(f"state does not match the configuration: missing {missing[:4]}, extra {extra[:4]}")
+    for path, want in table.items():
+        if tuple(flat[path].shape) != tuple(want.shape):
+            raise CheckpointError(f"{'/'.join(map(str, path))}: shape {flat[path].shape}, config says {want.shape}")
+        value, dt = flat[path], storage_dtype(want.dtype, dtype)
+        if not isinstance(value, jax.Array):  # orbax restores numpy leaves badly: keep the tree all-jax
+            value = jax.device_put(np.asarray(value))
+        flat[path] = value if value.dtype == dt else value.astype(dt)
+    return nest(flat)
+
+
+def _checkpointer() -> ocp.Checkpointer:
+    """A synchronous orbax PyTree checkpointer with bounded memory in flight."""
+    handler = ocp.PyTreeCheckpointHandler(
+        save_concurrent_gb=_CONCURRENT_GB,
+        save_device_host_concurrent_gb=_CONCURRENT_GB,
+        restore_concurrent_gb=_CONCURRENT_GB,
+    )
+    return ocp.Checkpointer(handler)
+
+
+def _write_json(path: Path, data: dict) -> None:
+    path.write_text(json.dumps(data, indent=1, default=str) + "\n")
+
+
+def save(
+    path: str | Path,
+    model_or_pure_dict,
+    cfg: SpiderConfig,
+    *,
+    dtype: str = "float32",
+    metadata: dict | None = None,
+    overwrite: bool = False,
+) -> Path:
+    """Write a checkpoint directory atomically; returns its path.
+
+    ``model_or_pure_dict`` is a SPIDER(cfg) or its ``nnx.to_pure_dict`` (numpy or jax leaves).
+    Floating parameters are stored as ``dtype`` ('float32' or 'bfloat16'). ``metadata`` (JSON-able:
+    source checkpoint, converter report, ...) is stored with the format version and package versions.
+    An existing ``path`` raises ``FileExistsError`` unless ``overwrite``.
+    """
+    if dtype not in DTYPES:
+        raise ValueError(f"dtype must be one of {sorted(DTYPES)}, got {dtype!r}")
+    path = Path(path).absolute()
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path} already exists; pass overwrite=True (--overwrite) to replace it")
+    state = _pure_state(model_or_pure_dict, cfg, dtype)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.partial-{uuid.uuid4().hex[:8]}")
+    try:
+        tmp.mkdir()
+        with _checkpointer() as ck:
+            ck.save(tmp / STATE, args=ocp.args.PyTreeSave(state))
+        (tmp / CONFIG).write_text(cfg.to_json() + "\n")
+        created = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+        info = {"format": FORMAT, "format_version": FORMAT_VERSION, "dtype": dtype, "created": created}
+        _write_json(tmp / METADATA, {**info, "versions": versions(), **(metadata or {})})
+        _move_into_place(tmp, path, overwrite)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)  # only left when something above failed
+    return path
+
+
+def _move_into_place(tmp: Path, path: Path, overwrite: bool) -> None:
+    """Rename the finished ``tmp`` to ``path``; an old ``path`` is moved aside first and removed after."""
+    old = None
+    if overwrite and path.exists():
+        old = path.with_name(f".{path.name}.old-{uuid.uuid4().hex[:8]}")
+        os.rename(path, old)
+    try:
+        os.rename(tmp, path)  # fails (rather than merging) if path reappeared meanwhile
+    except OSError:
+        if old is not None:
+            os.rename(old, path)
+        raise
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def read_metadata(path: str | Path) -> dict:
+    """``metadata.json`` of a complete checkpoint; raises for a missing or partial directory."""
+    path = Path(path)
+    if not path.is_dir():
+        raise FileNotFoundError(f"no spider_jax checkpoint at {path} (not a directory)")
+    absent = [n for n in (STATE, CONFIG, METADATA) if not (path / n).exists()]
+    if not absent and not (path / STATE / _COMMIT_MARKER).exists():
+        absent = [f"{STATE}/{_COMMIT_MARKER}"]
+    if absent:
+        raise CheckpointError(
+            f"{path} is not a complete spider_jax checkpoint (missing {', '.join(absent)}); "
+            "an interrupted save or copy? convert or copy it again"
+        )
+    info = json.loads((path / METADATA).read_text())
+    if info.get("format") != FORMAT or info.get("format_version", 0) > FORMAT_VERSION:
+        raise CheckpointError(
+            f"{path}: unsupported checkpoint format {info.get('format')!r} version "
+            f"{info.get('format_version')!r} (this spider_jax reads {FORMAT} up to version {FORMAT_VERSION})"
+        )
+    return info
+
+
+def read_config(path: str | Path) -> SpiderConfig:
+    """The SpiderConfig stored in a checkpoint directory."""
+    return SpiderConfig.from_json((Path(path) / CONFIG).read_text())
+
+
+def _config_diff(got: SpiderConfig, want: SpiderConfig) -> str:
+    return ", ".join(
+        f"{f.name}={getattr(got, f.name)!r} (expected {getattr(want, f.name)!r})"
+        for f in dataclasses.fields(SpiderConfig)
+        if getattr(got, f.name) != getattr(want, f.name)
+    )
+
+
+def load(path: str | Path, *, expect_config: SpiderConfig | None = None, dtype: str | None = None):
+    """Restore a checkpoint into a ready SPIDER model (BatchNorm modes as ``SPIDER(cfg)`` sets them).
+
+    orbax restores into the shapes of an abstract (``nnx.eval_shape``) SPIDER(cfg) and the restored
+    arrays become the model's parameters as they are, so no parameter is allocated twice. ``dtype``
+    ('float32' / 'bfloat16') casts floating parameters on restore; the default keeps the stored
+    dtype. Raises ``FileNotFoundError`` for a missing directory and :class:`CheckpointError` for a
+    partial one or for a config other than ``expect_config``.
+    """
+    if dtype is not None and dtype not in DTYPES:
+        raise ValueError(f"dtype must be one of {sorted(DTYPES)}, got {dtype!r}")
+    info = read_metadata(path)
+    cfg = read_config(path)
+    if expect_config is not None and cfg != expect_config:
+        raise CheckpointError(f"{path} holds a different SPIDER configuration: {_config_diff(cfg, expect_config)}")
+    sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    stored = dtype or info["dtype"]
+    target = nest({
+        p: jax.ShapeDtypeStruct(s.shape, storage_dtype(s.dtype, stored), sharding=sharding)
+        for p, s in shape_table(cfg).items()
+    })  # fmt: skip
+    try:
+        with _checkpointer() as ck:
+            restore_args = ocp.checkpoint_utils.construct_restore_args(target)
+            restored = ck.restore(Path(path).absolute() / STATE, args=ocp.args.PyTreeRestore(target, restore_args))
+    except (ValueError, KeyError, FileNotFoundError) as e:
+        raise CheckpointError(f"{path}: the stored state does not fit its config.json ({e})") from e
+    return merge(cfg, restored)
