@@ -14,7 +14,11 @@ refiners (scales 2 and 1, and the warps/certainties they produce), where it is `
 float32 reference itself is that far from exact arithmetic: ``--x64`` runs our port in float64, and on
 ``tiny`` (official BatchNorm mode, where 24-channel batch statistics of one image amplify rounding)
 the exact port differs from the reference by up to 3.5e-4 at ``refiner1`` while every coarser array
-agrees to < 1e-4. The fixtures' README expects "1e-4–1e-3 after the refiners".
+agrees to < 1e-4. The fixtures' README expects "1e-4–1e-3 after the refiners". The dense match fields
+(``post/match*``) are functions of the scale-1 outputs and get the same ``1e-3``.
+
+The ``post/*`` arrays (:func:`post_arrays`) are recomputed from *our* symmetric outputs, so they test the
+whole chain; their integer pixel indices (reciprocal nearest neighbours) must match exactly.
 """
 
 from __future__ import annotations
@@ -32,10 +36,12 @@ from flax import nnx
 from spider_jax.config import config_from_shapes
 from spider_jax.convert.load import model_from_pure_dict, torch_to_pure_dict
 from spider_jax.convert.rule import rule_state_dict
+from spider_jax.matching.dense import match_single
+from spider_jax.matching.reciprocal import extract_correspondences, fast_reciprocal_nns
 
 RTOL = 1e-4  # float32 port: error / max|reference| per array
 RTOL_FINE = 1e-3  # outputs of the scale-2 and scale-1 refiners (see the module docstring)
-_FINE = re.compile(r"(refiner[21]/|/s[21]/)")
+_FINE = re.compile(r"(refiner[21]/|/s[21]/|^post/match)")
 MODES = ("eval", "official")
 
 
@@ -146,6 +152,30 @@ def ours_by_fixture_name(fwd: dict, sym: dict) -> dict:
     return o
 
 
+def post_arrays(sym: dict) -> dict:
+    """The official post-processing of a symmetric pass, under the fixtures' ``post/*`` names (batch item 0).
+
+    ``match12`` / ``match21_inverse``: ``match_single`` of each direction's scale-1 flow and certainty with
+    its scale-16 certainty; ``extract_correspondences_sub{8,16}``: descriptor matches of both orders
+    (pairs (res11, res21) and (res12, res22)); ``fast_reciprocal_NNs_sub{8,4}``: one-way reciprocal NN of
+    (res11, res21). Integer pixel indices are int64, as the reference's.
+    """
+    o: dict = {}
+    for name, c, inverse in (("match12", sym["corresps12"], False), ("match21_inverse", sym["corresps21"], True)):
+        warp, cert = match_single(c[1]["flow"], c[1]["certainty"], c[16]["certainty"], inverse=inverse)
+        o[f"post/{name}/warp"], o[f"post/{name}/certainty"] = np.asarray(warp[0]), np.asarray(cert[0])
+    desc = {r: np.asarray(sym[r]["desc"][0]) for r in ("res11", "res21", "res12", "res22")}
+    conf = {r: np.asarray(sym[r]["desc_conf"][0]) for r in ("res11", "res21", "res12", "res22")}
+    for s in (8, 16):
+        xy1, xy2, q = extract_correspondences(*desc.values(), *conf.values(), subsample=s)
+        p = f"post/extract_correspondences_sub{s}/"
+        o[p + "xy1"], o[p + "xy2"], o[p + "conf"] = xy1, xy2, q
+    for s in (8, 4):
+        p = f"post/fast_reciprocal_NNs_sub{s}/"
+        o[p + "xy1"], o[p + "xy2"] = fast_reciprocal_nns(desc["res11"], desc["res21"], subsample=s)
+    return o
+
+
 def compare(ref: np.ndarray, ours: np.ndarray):
     """``(max_abs, rel)`` with ``rel = max_abs / max|ref|``; integers must match exactly."""
     if ref.shape != ours.shape:
@@ -162,8 +192,8 @@ def run_mode(model, arrays: dict, mode: str, dtype=np.float32):
     img1 = np.transpose(arrays["input/img1"], (0, 2, 3, 1)).astype(dtype)
     img2 = np.transpose(arrays["input/img2"], (0, 2, 3, 1)).astype(dtype)
     fwd = nnx.jit(lambda m, a, b: m(a, b, collect=True))(model, img1, img2)
-    sym = nnx.jit(lambda m, a, b: m.symmetric(a, b))(model, img1, img2)
-    return ours_by_fixture_name(jax.device_get(fwd), jax.device_get(sym))
+    sym = jax.device_get(nnx.jit(lambda m, a, b: m.symmetric(a, b))(model, img1, img2))
+    return {**ours_by_fixture_name(jax.device_get(fwd), sym), **post_arrays(sym)}
 
 
 def main(argv=None) -> int:
@@ -189,8 +219,7 @@ def main(argv=None) -> int:
         for name in sorted(k for k in arrays if k.startswith(mode + "/")):
             short = name[len(mode) + 1 :]
             if short not in ours:
-                reason = "matching post-processing (issue 4)" if short.startswith("post/") else "no counterpart"
-                skipped[name] = reason
+                skipped[name] = "no counterpart"
                 continue
             err, rel = compare(arrays[name], ours[short])
             compared += 1
@@ -207,7 +236,8 @@ def main(argv=None) -> int:
     why = ", ".join(f"{n} {r}" for r, n in reasons.items()) or "none"
     print(
         f"{Path(args.fixture).name}: compared {compared} arrays, {len(failed)} failed, skipped {len(skipped)} "
-        f"({why}); worst rel error {worst[0]:.2e} ({worst[1]}); tolerance {RTOL:g} ({RTOL_FINE:g} scales 2, 1)"
+        f"({why}); worst rel error {worst[0]:.2e} ({worst[1]}); tolerance {RTOL:g} ({RTOL_FINE:g} scales 2, 1, "
+        "dense matches)"
     )
     return 0 if not failed and compared else 1
 

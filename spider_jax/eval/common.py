@@ -1,0 +1,267 @@
+"""Shared pieces of the benchmarks: pair records, dataset-file checks, matchers, the pose loop and outputs.
+
+Every benchmark module exposes ``LAYOUT`` (the expected files, printed with any dataset error) and
+``load_pairs(root) -> list[PosePair]`` (or ``HomographyPair``). Matchers expose ``match_pairs(pairs, keys)
+-> list[Matches]`` with keypoints in pixels, centres at ``i + 0.5`` (:mod:`spider_jax.geometry.coords`).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import sys
+import time
+from typing import NamedTuple
+
+import cv2
+import jax
+import numpy as np
+
+from spider_jax.api import Matches, SpiderMatcher
+from spider_jax.geometry.pose import OPENCV_VERSION, benchmark_maps, eval_pair_pose, pose_auc
+from spider_jax.preprocess import load_image
+
+POSE_THRESHOLDS = (5, 10, 20)
+
+
+class DatasetError(Exception):
+    """A missing or malformed benchmark file. The message names the file and the expected layout."""
+
+
+class PosePair(NamedTuple):
+    """One relative-pose pair: image paths, ``[3, 3]`` intrinsics of the stored images (pixels), and the
+    ground-truth ``T_0to1 [3, 4]`` (camera 0 -> camera 1)."""
+
+    name: str
+    image0: str
+    image1: str
+    K0: np.ndarray
+    K1: np.ndarray
+    T_0to1: np.ndarray
+
+
+class HomographyPair(NamedTuple):
+    """One homography pair: image paths and ``H_0to1 [3, 3]`` (image-0 pixels -> image-1 pixels, centres at
+    integers as in HPatches)."""
+
+    name: str
+    image0: str
+    image1: str
+    H_0to1: np.ndarray
+
+
+def dataset_error(path, problem: str, layout: str) -> DatasetError:
+    return DatasetError(f"{path}: {problem}\n\nExpected layout:\n{layout}")
+
+
+def require_file(path, layout: str) -> str:
+    if not os.path.isfile(path):
+        raise dataset_error(path, "file not found", layout)
+    return str(path)
+
+
+def load_npz(path, keys, layout: str) -> dict:
+    """The arrays ``keys`` of an ``.npz`` (pickles allowed: the official files hold object arrays)."""
+    require_file(path, layout)
+    try:
+        with np.load(path, allow_pickle=True) as f:
+            missing = [k for k in keys if k not in f.files]
+            if missing:
+                raise dataset_error(path, f"missing keys {missing} (has {sorted(f.files)})", layout)
+            return {k: f[k] for k in keys}
+    except (OSError, ValueError, EOFError) as e:
+        raise dataset_error(path, f"cannot read as .npz ({e})", layout) from e
+
+
+def check_images(pairs, layout: str) -> None:
+    """Fail early, naming the first missing image and how many are missing."""
+    missing = [p for pair in pairs for p in (pair.image0, pair.image1) if not os.path.isfile(p)]
+    if missing:
+        raise dataset_error(missing[0], f"image not found ({len(set(missing))} missing images in all)", layout)
+
+
+def matrix(value, shape, path, what: str, layout: str) -> np.ndarray:
+    """``value`` as a finite float64 array of ``shape``; a larger 2-D array gives its top-left block
+    (ScanNet's 4x4 intrinsics)."""
+    try:
+        a = np.asarray(value, np.float64)
+    except (TypeError, ValueError):
+        a = None
+    if a is None or a.ndim != 2 or a.shape[0] < shape[0] or a.shape[1] < shape[1]:
+        raise dataset_error(path, f"{what} is not a {shape[0]}x{shape[1]} matrix", layout)
+    a = a[: shape[0], : shape[1]]
+    if not np.isfinite(a).all():
+        raise dataset_error(path, f"{what} has non-finite entries", layout)
+    return a
+
+
+# ---------------------------------------------------------------------------------------------- matchers
+class SpiderPairMatcher:
+    """SPIDER for the benchmarks: :meth:`SpiderMatcher.match_batch` then ``match_keypoints`` per pair."""
+
+    name = "spider"
+
+    def __init__(self, matcher: SpiderMatcher, res: str = "low", num: int = 5000, ensemble: str = "concat"):
+        self.matcher, self.res, self.num, self.ensemble = matcher, res, num, ensemble
+
+    def describe(self) -> dict:
+        m = self.matcher
+        return {
+            "matcher": "spider",
+            "res": self.res,
+            "num_warp_samples": self.num,
+            "ensemble": self.ensemble,
+            "bn_mode": m.bn_mode,
+            "coarse_size": m.coarse_size,
+            "fine_size": m.fine_size,
+            "model_config": json.loads(m.model.cfg.to_json()),
+        }
+
+    def match_pairs(self, pairs, keys) -> list[Matches]:
+        K0s = [getattr(p, "K0", None) for p in pairs]
+        K1s = [getattr(p, "K1", None) for p in pairs]
+        results = self.matcher.match_batch([p.image0 for p in pairs], [p.image1 for p in pairs], K0s, K1s, self.res)
+        return [self.matcher.match_keypoints(r, k, self.num, self.ensemble) for r, k in zip(results, keys)]
+
+
+class SiftPairMatcher:
+    """OpenCV SIFT at the stored resolution + brute-force L2 kNN + Lowe's ratio test. Needs no weights.
+
+    Keypoints are shifted by +0.5 from OpenCV's integer-centred pixels to this project's convention; the
+    confidence is ``1 - d1 / d2``.
+    """
+
+    name = "sift"
+
+    def __init__(self, ratio: float = 0.8, max_features: int = 0):
+        self.ratio, self.max_features = ratio, max_features
+        self._sift = cv2.SIFT_create(nfeatures=max_features)
+
+    def describe(self) -> dict:
+        return {"matcher": "sift", "ratio": self.ratio, "max_features": self.max_features}
+
+    def _features(self, path):
+        gray = cv2.cvtColor(load_image(path), cv2.COLOR_RGB2GRAY)
+        kpts, desc = self._sift.detectAndCompute(gray, None)
+        return np.array([k.pt for k in kpts], np.float32).reshape(-1, 2), desc
+
+    def match_one(self, pair) -> Matches:
+        (k0, d0), (k1, d1) = self._features(pair.image0), self._features(pair.image1)
+        i0, i1, conf = [], [], []
+        if d0 is not None and d1 is not None and len(d1) >= 2:
+            for m in cv2.BFMatcher(cv2.NORM_L2).knnMatch(d0, d1, k=2):
+                if len(m) == 2 and m[0].distance < self.ratio * m[1].distance:
+                    i0.append(m[0].queryIdx)
+                    i1.append(m[0].trainIdx)
+                    conf.append(1 - m[0].distance / max(m[1].distance, 1e-12))
+        kp0, kp1 = k0[np.array(i0, int)] + 0.5, k1[np.array(i1, int)] + 0.5
+        conf, source = np.array(conf, np.float32), np.zeros(len(i0), np.int8)
+        return Matches(kp0, kp1, kp0, kp1, conf, source, getattr(pair, "K0", None), getattr(pair, "K1", None))
+
+    def match_pairs(self, pairs, keys) -> list[Matches]:
+        return [self.match_one(p) for p in pairs]
+
+
+# ---------------------------------------------------------------------------------------------- running
+class Progress:
+    """A dependency-free progress bar on stderr (one redrawn line on a terminal, ~20 lines otherwise)."""
+
+    def __init__(self, total: int, label: str, stream=sys.stderr):
+        self.total, self.label, self.stream, self.done = total, label, stream, 0
+        self.start = time.perf_counter()
+        self.tty = hasattr(stream, "isatty") and stream.isatty()
+
+    def update(self, n: int = 1) -> None:
+        self.done += n
+        if not self.tty and self.done % max(1, self.total // 20) and self.done != self.total:
+            return
+        elapsed = time.perf_counter() - self.start
+        rate = elapsed / max(self.done, 1)
+        bar = "#" * int(30 * self.done / max(self.total, 1))
+        eta = rate * (self.total - self.done)
+        line = f"{self.label} {self.done}/{self.total} [{bar:<30}] {rate:.2f} s/pair, eta {eta:.0f} s"
+        self.stream.write(("\r" + line) if self.tty else line + "\n")
+        if self.tty and self.done == self.total:
+            self.stream.write("\n")
+        self.stream.flush()
+
+
+def chunks(items, size: int):
+    for i in range(0, len(items), max(size, 1)):
+        yield i, items[i : i + max(size, 1)]
+
+
+def run_pose(pairs, matcher, seed: int = 42, batch: int = 1, estimator: str = "ransac", label="pose"):
+    """The official pose protocol (spec §8.1) over ``pairs``: 5 shuffled RANSAC runs per pair, failures 90°.
+
+    RANSAC sees the keypoints at the matching resolution with the intrinsics scaled to it (``kpts*_res``,
+    ``K0``, ``K1`` of :class:`~spider_jax.api.Matches`), as the official code does. The warp sampling key of
+    pair ``i`` is ``fold_in(key(seed), i)``, so results do not depend on ``batch``.
+
+    Returns:
+      ``(summary, rows)``: AUC@5/10/20 and mAP in percent, counts, timings; one CSV row per pair.
+    """
+    rng, key = np.random.default_rng(seed), jax.random.key(seed)
+    rows, errors, bar = [], [], Progress(len(pairs), label)
+    for start, chunk in chunks(pairs, batch):
+        t0 = time.perf_counter()
+        matches = matcher.match_pairs(chunk, [jax.random.fold_in(key, start + j) for j in range(len(chunk))])
+        match_s = (time.perf_counter() - t0) / len(chunk)
+        for pair, m in zip(chunk, matches):
+            t0 = time.perf_counter()
+            e = eval_pair_pose(m.kpts0_res, m.kpts1_res, m.K0, m.K1, pair.T_0to1, rng=rng, method=estimator)
+            errors.append(e.e_pose)
+            rows.append(_pose_row(pair, m, e, match_s, time.perf_counter() - t0))
+            bar.update()
+    return _pose_summary(np.concatenate(errors) if errors else np.zeros(0), rows), rows
+
+
+def _pose_row(pair, m: Matches, e, match_s: float, pose_s: float) -> dict:
+    return {
+        "pair": pair.name,
+        "n_matches": len(m),
+        "n_descriptor_matches": int((m.source == 0).sum()),
+        "e_t_mean": float(e.e_t.mean()),
+        "e_R_mean": float(e.e_R.mean()),
+        "e_pose_mean": float(e.e_pose.mean()),
+        "e_pose_max": float(e.e_pose.max()),
+        "n_failed": e.n_failed,
+        "n_opencv_errors": e.n_opencv_errors,
+        "match_s": round(match_s, 4),
+        "pose_s": round(pose_s, 4),
+    }
+
+
+def _pose_summary(errors: np.ndarray, rows: list) -> dict:
+    aucs = pose_auc(errors, POSE_THRESHOLDS) if len(errors) else [0.0] * 3
+    out = {f"auc{t}": 100 * a for t, a in zip(POSE_THRESHOLDS, aucs)}
+    out.update({k: 100 * v for k, v in benchmark_maps(errors).items()} if len(errors) else {})
+    out["n_pairs"], out["n_error_samples"] = len(rows), len(errors)
+    out["n_failed_estimates"] = sum(r["n_failed"] for r in rows)
+    out["n_opencv_errors"] = sum(r["n_opencv_errors"] for r in rows)
+    out["timing_s_per_pair"] = _timing(rows)
+    return out
+
+
+def _timing(rows: list) -> dict:
+    if not rows:
+        return {}
+    match = np.array([r["match_s"] for r in rows])
+    # The first batch pays for jit compilation; the median is the steady-state cost.
+    return {"match_mean": float(match.mean()), "match_median": float(np.median(match)), "first_pair": match[0]}
+
+
+def write_outputs(out_path, summary: dict, rows: list, config: dict) -> tuple[str, str]:
+    """``out_path`` (JSON: summary + config + OpenCV/JAX versions) and ``out_path`` with ``.csv`` (per pair)."""
+    result = {**summary, "config": config, "opencv_version": OPENCV_VERSION, "jax_version": jax.__version__}
+    result["jax_backend"] = jax.default_backend()
+    os.makedirs(os.path.dirname(os.path.abspath(out_path)), exist_ok=True)
+    with open(out_path, "w") as f:
+        json.dump(result, f, indent=1, default=float)
+    csv_path = os.path.splitext(out_path)[0] + ".csv"
+    with open(csv_path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["pair"])
+        writer.writeheader()
+        writer.writerows(rows)
+    return str(out_path), csv_path
