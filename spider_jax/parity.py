@@ -191,9 +191,25 @@ def run_mode(model, arrays: dict, mode: str, dtype=np.float32):
     model.set_bn_mode(mode)
     img1 = np.transpose(arrays["input/img1"], (0, 2, 3, 1)).astype(dtype)
     img2 = np.transpose(arrays["input/img2"], (0, 2, 3, 1)).astype(dtype)
-    fwd = nnx.jit(lambda m, a, b: m(a, b, collect=True))(model, img1, img2)
-    sym = jax.device_get(nnx.jit(lambda m, a, b: m.symmetric(a, b))(model, img1, img2))
-    return {**ours_by_fixture_name(jax.device_get(fwd), sym), **post_arrays(sym)}
+    sym = jax.device_get(nnx.jit(lambda m, a, b: m.symmetric(a, b, collect=True))(model, img1, img2))
+    return {**ours_by_fixture_name(first_order(sym), sym), **post_arrays(sym)}
+
+
+def first_order(sym: dict) -> dict:
+    """The order (1, 2) as ``model(img1, img2)`` returns it, read off the symmetric pass (one compile
+    instead of two; ``tests/test_model.py`` checks that both are equal). With same-size images both
+    orders ran as one batch ``[order 12; order 21]``, so order 12 is the first half."""
+    (o, *rest) = sym["orders"]
+    if rest:
+        return {**o, "encodings": sym["encodings"]}
+
+    def half(tree, axis=0):
+        return jax.tree.map(lambda v: np.split(np.asarray(v), 2, axis=axis)[0], tree)
+
+    dec = o["decoder"]
+    fwd = {k: half(o[k]) for k in ("corresps", "res_a", "res_b", "feat16", "warp_proj")}
+    fwd["decoder"] = {"embed": half(dec["embed"]), "out": half(dec["out"]), "blocks": half(dec["blocks"], 1)}
+    return {**fwd, "encodings": sym["encodings"]}
 
 
 def main(argv=None) -> int:
