@@ -1,0 +1,133 @@
+"""Training-step benchmark of the full ``warp_head`` configuration (released widths, frozen backbone).
+
+    PYTHONPATH=. python bench/train_bench.py [--size 256x320] [--batch 1] [--runs 2] [--stages]
+                                             [--dtype float32|bfloat16]
+
+Times the jitted, donated ``train_step`` of ``configs/warp_head.py`` (batch ``--batch`` pairs, symmetrised
+to ``2 x batch`` ordered pairs) on synthetic pairs of ``--size`` (HxW): model build, compile, the median
+of ``--runs`` steps and the peak RSS. ``--stages`` also times, each jitted on its own, the frozen backbone
+(encoder + both decoders, forward only), the VGG trunk (forward + backward) and the warp head + loss
+(forward + backward), to show what dominates. Prints one JSON object per line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import resource
+import statistics
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from spider_jax.data.pipeline import SourceConfig, fixed_batches, put_batch
+from spider_jax.models.spider import FINE_SCALES
+from spider_jax.train import step as S
+from spider_jax.train.config import load_config
+from spider_jax.train.losses import robust_losses
+from spider_jax.train.optim import make_optimizer
+from spider_jax.train.trainer import build_model
+
+
+def peak_rss_gb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+
+
+def emit(**row) -> None:
+    print(json.dumps(row), flush=True)
+
+
+def timed(fn, args, runs: int):
+    """``(compile_s, median_run_s)``; ``fn`` is jitted here and every run blocks on its outputs."""
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+    times = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        times.append(time.perf_counter() - t0)
+    return compile_s, statistics.median(times)
+
+
+def bench_step(cfg, batch, runs: int) -> dict:
+    t0 = time.perf_counter()
+    tx = make_optimizer(cfg.optim, cfg.steps)
+    graphdef, _, state = S.init_state(build_model(cfg), cfg, tx)
+    build_s = time.perf_counter() - t0
+    step_cfg = dict(head=cfg.head, compute_dtype=cfg.compute_dtype, optim=cfg.optim, steps=cfg.steps)
+    step = jax.jit(S.make_train_step(graphdef, tx, **step_cfg), donate_argnums=0)
+    t0 = time.perf_counter()
+    compiled = step.lower(state, batch).compile()
+    compile_s, times = time.perf_counter() - t0, []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        state, metrics = compiled(state, batch)
+        jax.block_until_ready(metrics)
+        times.append(time.perf_counter() - t0)
+    n_params = sum(x.size for x in jax.tree.leaves(state["params"]))
+    n_frozen = sum(x.size for x in jax.tree.leaves(state["frozen"]))
+    return dict(build_s=build_s, compile_s=compile_s, step_s=statistics.median(times), steps=times,
+                trainable_params=n_params, frozen_params=n_frozen, loss=float(metrics["loss"]))  # fmt: skip
+
+
+def bench_stages(cfg, batch, runs: int) -> dict:
+    """Backbone forward, VGG forward + backward, warp head + loss forward + backward, each on its own."""
+    model = build_model(cfg)
+    S.set_modes(model, cfg, "train")
+    dtype = jnp.dtype(cfg.compute_dtype)
+    img = jnp.concatenate([batch["img0"], batch["img1"]])
+    gd_bb, bb = nnx.split(model.backbone)
+    gd_vgg, vgg = nnx.split(model.cnn1)
+    gd_wh, wh = nnx.split(model.warp_head)
+    out = {}
+
+    def backbone(s, img):
+        return S.encode_pairs(nnx.merge(gd_bb, s), img, dtype)
+
+    out["backbone_fwd"] = timed(backbone, (bb, img), runs)
+    fa16, fb16 = jax.jit(backbone)(bb, img)
+
+    def vgg_loss(s, img):
+        return sum(jnp.mean(f) for f in nnx.merge(gd_vgg, *jax.tree.map(jnp.asarray, (s,)))(img))
+
+    out["vgg_fwd_bwd"] = timed(jax.grad(vgg_loss), (vgg, img), runs)
+    feats = jax.jit(lambda s, img: nnx.merge(gd_vgg, *jax.tree.map(jnp.asarray, (s,)))(img))(vgg, img)
+    geo = [S._orders(batch, f"{k}0", f"{k}1") for k in ("depth", "cam2world", "K")]
+
+    def head_loss(s, feats, fa16, fb16):
+        head = nnx.merge(gd_wh, *jax.tree.map(jnp.asarray, (s,)))
+        proj = {sc: head.project(sc, f) for sc, f in zip(FINE_SCALES, feats)}
+        pa, pb = {**proj, 16: head.project(16, fa16)}, {**S._swap(proj), 16: head.project(16, fb16)}
+        (da, db), (ta, tb), (ka, kb) = geo
+        return robust_losses(head.decode(pa, pb), da, db, ta, tb, ka, kb)[0]
+
+    out["warp_head_fwd_bwd"] = timed(jax.grad(head_loss), (wh, feats, fa16, fb16), runs)
+    return {k: {"compile_s": c, "run_s": r} for k, (c, r) in out.items()}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--size", default="256x320", help="HxW, multiples of 16")
+    p.add_argument("--batch", type=int, default=1)
+    p.add_argument("--runs", type=int, default=2)
+    p.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
+    p.add_argument("--stages", action="store_true")
+    args = p.parse_args(argv)
+    h, w = (int(v) for v in args.size.split("x"))
+    cfg = dataclasses.replace(load_config("warp_head"), compute_dtype=args.dtype)
+    source = SourceConfig("synthetic", length=args.batch, render_hw=(h, w))
+    batch = put_batch(fixed_batches(source, args.batch, (w, h), args.batch)[0])
+    common = dict(size=args.size, batch=args.batch, dtype=args.dtype, device=str(jax.devices()[0]))
+    emit(what="train_step", **common, **bench_step(cfg, batch, args.runs), peak_rss_gb=peak_rss_gb())
+    if args.stages:
+        emit(what="stages", **common, **bench_stages(cfg, batch, args.runs), peak_rss_gb=peak_rss_gb())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

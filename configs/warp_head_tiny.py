@@ -1,0 +1,43 @@
+"""Warp head, tiny: the micro widths (1.2 M parameters) on synthetic ray-cast scenes at 64 x 48, on a CPU.
+
+Command::
+
+    python train.py --config warp_head_tiny --workdir runs/warp_head_tiny [--steps N]
+
+Random backbone and VGG (no converted weights needed); the VGG trunk trains at the head's learning rate;
+200 training scenes, 16 held-out ones (seed 1000). ``tests/test_train.py`` runs it for 24 steps.
+
+Expected time: ~9 min on 2 shared CPU cores (one compile of ~1 min, then ~0.17 s per step of 2 pairs).
+Expected result (measured, 3000 steps; held-out pairs, BatchNorm 'official'): EPE 21.8 px -> 6.1 px at
+step 1000 (best) -> 7.1 px at 3000; PCK@1/3/5 px 0.001/0.009/0.034 -> 0.037/0.258/0.508 (step 1000) ->
+0.027/0.186/0.383. Training pairs reach EPE 4.1 px, PCK@3 0.49: 200 scenes are too few, it overfits
+after ~1000 steps. The loss falls from 7.3 to 3.4 (train) and 7.3 -> 5.8 (held out, step 1000).
+"""
+
+from spider_jax.data.pipeline import DataConfig, SourceConfig
+from spider_jax.train.config import TINY_MODEL, OptimConfig, TrainConfig
+
+
+def get_config() -> TrainConfig:
+    data = DataConfig(
+        sources=(SourceConfig("synthetic", length=200, render_hw=(72, 96), cache=True),),
+        batch_size=2,
+        resolutions=((64, 48),),
+        p_portrait=0.0,
+        jitter=(0.2, 0.2, 0.2, 0.05),
+        num_threads=1,
+        prefetch=2,
+    )
+    return TrainConfig(
+        head="warp",
+        model=TINY_MODEL,
+        data=data,
+        eval_source=SourceConfig("synthetic", length=16, seed=1000, render_hw=(72, 96), cache=True),
+        optim=OptimConfig(lr=1e-3, warmup_steps=100, fine_lr_mult=1.0),
+        steps=3000,
+        log_every=50,
+        ckpt_every=500,
+        eval_every=500,
+        eval_pairs=16,
+        eval_size=(64, 48),
+    )

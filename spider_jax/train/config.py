@@ -1,0 +1,141 @@
+"""Training configuration: frozen dataclasses, built by ``configs/<name>.py: get_config()``.
+
+Command-line overrides are ``key=value`` strings with dotted paths into the nested dataclasses (tuple
+elements by index): ``steps=200``, ``optim.lr=3e-4``, ``data.batch_size=4``, ``data.sources.0.root=/data``.
+Values are Python literals (``ast.literal_eval``), anything else is taken as a string.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import importlib.util
+import json
+import os
+from typing import Any
+
+from spider_jax.config import SpiderConfig
+from spider_jax.data.pipeline import DataConfig, SourceConfig
+
+HEADS = ("warp", "feature")
+
+TINY_MODEL = SpiderConfig(
+    enc_dim=64, enc_depth=2, enc_heads=4, dec_dim=48, dec_depth=2, dec_heads=4,
+    vgg_widths=(8, 16, 32, 64), gp_dim=32, tf_depth=2, cls_res=8,
+    proj_dims=(32, 32, 16, 8, 3), disp_dims=(16, 8, 4, 2, 2), hidden_blocks=1,
+    msfr_proj_dims=(32, 16, 16, 8, 8), msfr_hidden=16,
+)  # fmt: skip
+"""The widths of the ``micro`` parity fixture (``tests/data/micro.json``, 1.2 M parameters): CPU training."""
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimConfig:
+    """AdamW with linear warm-up then cosine decay to ``min_lr_ratio * lr`` (spec 6.2, the paper's recipe).
+
+    Betas and weight decay are dust3r/croco's (``(0.9, 0.95)``, 0.05, none on biases and norms);
+    ``fine_lr_mult`` scales the learning rate of a trained VGG trunk (RoMa: head lr / 20).
+    """
+
+    lr: float = 1e-4
+    warmup_steps: int = 1000
+    min_lr_ratio: float = 0.01
+    weight_decay: float = 0.05
+    b1: float = 0.9
+    b2: float = 0.95
+    clip_norm: float = 1.0
+    fine_lr_mult: float = 0.05
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """One training run. ``head``: ``'warp'`` (warp head on ``cnn1``) or ``'feature'`` (``head1``/``head2``
+    on ``cnn2``). ``init``: a converted checkpoint (``spider_jax.checkpoint.load``) for the frozen
+    backbone, ``init_vgg`` one for the VGG trunks ('' = random init). ``compute_dtype``: dtype of the
+    frozen backbone's forward pass (the heads always run in float32, as the official code forces).
+    ``eval_bn_mode``: BatchNorm mode of periodic evaluation (``'official'`` = released inference)."""
+
+    head: str
+    model: SpiderConfig
+    data: DataConfig
+    eval_source: SourceConfig
+    optim: OptimConfig = OptimConfig()
+    steps: int = 1000
+    train_fine_encoder: bool = True
+    init: str = ""
+    init_vgg: str = ""
+    compute_dtype: str = "float32"
+    seed: int = 0
+    log_every: int = 50
+    ckpt_every: int = 1000
+    keep_ckpts: int = 3
+    eval_every: int = 1000
+    eval_pairs: int = 16
+    eval_size: tuple[int, int] = (512, 384)
+    eval_batch: int = 4
+    eval_bn_mode: str = "official"
+
+    def __post_init__(self):
+        if self.head not in HEADS:
+            raise ValueError(f"head must be one of {HEADS}, got {self.head!r}")
+        if self.compute_dtype not in ("float32", "bfloat16"):
+            raise ValueError(f"compute_dtype must be 'float32' or 'bfloat16', got {self.compute_dtype!r}")
+        if self.head == "feature" and self.data.n_corres <= 0:
+            raise ValueError("the feature head needs data.n_corres > 0 correspondences per pair")
+
+
+def to_json(cfg: TrainConfig) -> str:
+    return json.dumps(dataclasses.asdict(cfg), indent=1, sort_keys=True)
+
+
+def _parse(text: str, current: Any):
+    try:
+        value = ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        value = text
+    if isinstance(current, bool) and not isinstance(value, bool):
+        raise ValueError(f"expected True or False, got {text!r}")
+    if isinstance(current, float) and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    if isinstance(current, tuple) and isinstance(value, list | tuple):
+        value = tuple(tuple(v) if isinstance(v, list) else v for v in value)
+    if current is not None and not isinstance(value, type(current)):
+        raise ValueError(f"expected a {type(current).__name__}, got {text!r}")
+    return value
+
+
+def _replace(obj, path: list[str], text: str):
+    head, rest = path[0], path[1:]
+    if isinstance(obj, tuple):
+        i = int(head)
+        return obj[:i] + (_replace(obj[i], rest, text) if rest else _parse(text, obj[i]),) + obj[i + 1 :]
+    if not dataclasses.is_dataclass(obj) or head not in {f.name for f in dataclasses.fields(obj)}:
+        raise KeyError(head)
+    current = getattr(obj, head)
+    return dataclasses.replace(obj, **{head: _replace(current, rest, text) if rest else _parse(text, current)})
+
+
+def apply_overrides(cfg: TrainConfig, overrides: list[str]) -> TrainConfig:
+    """``cfg`` with every ``key=value`` of ``overrides`` applied (module docstring)."""
+    for item in overrides:
+        key, sep, text = item.partition("=")
+        if not sep:
+            raise ValueError(f"override {item!r} is not key=value")
+        try:
+            cfg = _replace(cfg, key.split("."), text)
+        except (KeyError, IndexError, ValueError) as err:
+            raise ValueError(f"cannot apply override {item!r}: {err}") from None
+    return cfg
+
+
+def load_config(name: str) -> TrainConfig:
+    """``get_config()`` of ``configs/<name>.py`` (next to this repository's ``train.py``) or of a ``.py`` path."""
+    if name.endswith(".py"):
+        path = name
+    else:
+        path = os.path.join(os.path.dirname(__file__), "..", "..", "configs", f"{name}.py")
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"no config {name!r} (looked for {os.path.normpath(path)})")
+    spec = importlib.util.spec_from_file_location(f"spider_configs.{os.path.basename(path)[:-3]}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.get_config()

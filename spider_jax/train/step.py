@@ -1,0 +1,217 @@
+"""Training forward passes, losses and the pure train / eval steps.
+
+The train state is a dict pytree of jax arrays, so a step can be jitted with in/out shardings:
+
+================  ======================================================================================
+``step``          int32 ``[]``, updates applied so far
+``params``        ``nnx.State`` of the trainable ``Param``\\ s only: the trained head (``warp_head``, or
+                  ``head1`` + ``head2``) and, when ``train_fine_encoder``, its VGG trunk (``cnn1``/``cnn2``)
+``opt_state``     optax state over ``params``
+``batch_stats``   ``nnx.State`` of every ``BatchStat`` (only the trained modules' change)
+``frozen``        ``nnx.State`` of everything else, the backbone first: never differentiated, not in the
+                  optimizer, not checkpointed (it is rebuilt from the initialisation on resume)
+================  ======================================================================================
+
+``train_step(state, batch) -> (state, metrics)`` with ``batch`` the device form of the schema in
+:mod:`spider_jax.data.schema`. Batches are **symmetrised** here (spec 6.1): the ``B`` pairs are run as
+``2B`` ordered pairs ``[(0, 1); (1, 0)]``, and every image is encoded once (ViT encoder, VGG trunk and
+the warp head's per-image projections) for both orders. A step whose loss, gradient or update is not
+finite leaves the state unchanged and reports ``finite = False``; the trainer then stops.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import nnx
+
+from spider_jax.models.layers import set_bn_mode
+from spider_jax.models.spider import FINE_SCALES
+from spider_jax.train.config import TrainConfig
+from spider_jax.train.losses import conf_matching_loss, get_gt_warp, robust_losses
+from spider_jax.train.metrics import matching_accuracy, warp_metrics
+from spider_jax.train.optim import schedule
+
+HEAD_MODULES = {"warp": ("warp_head",), "feature": ("head1", "head2")}
+FINE_ENCODER = {"warp": "cnn1", "feature": "cnn2"}
+CHECKPOINTED = ("step", "params", "opt_state", "batch_stats")
+
+
+# ----------------------------------------------------------------------------------------------------------
+# State
+# ----------------------------------------------------------------------------------------------------------
+
+
+def trainable_modules(cfg: TrainConfig) -> tuple[str, ...]:
+    fine = (FINE_ENCODER[cfg.head],) if cfg.train_fine_encoder else ()
+    return HEAD_MODULES[cfg.head] + fine
+
+
+def _split(model, cfg: TrainConfig):
+    """``(graphdef, params, batch_stats, frozen)``; the graphdef carries the BatchNorm modes."""
+    trainable = nnx.All(nnx.Param, nnx.Any(*(nnx.PathContains(m) for m in trainable_modules(cfg))))
+    return nnx.split(model, trainable, nnx.BatchStat, ...)
+
+
+def set_modes(model, cfg: TrainConfig, mode: str) -> None:
+    """BatchNorm ``mode`` for the trained modules, ``'eval'`` (running statistics) for the rest."""
+    set_bn_mode(model, "eval")
+    for name in trainable_modules(cfg):
+        set_bn_mode(getattr(model, name), mode)
+
+
+def init_state(model, cfg: TrainConfig, tx: optax.GradientTransformation):
+    """``(train_graphdef, eval_graphdef, state)`` of a fresh run; ``model``'s arrays become the state."""
+    set_modes(model, cfg, cfg.eval_bn_mode)
+    eval_graphdef = _split(model, cfg)[0]
+    set_modes(model, cfg, "train")
+    graphdef, params, batch_stats, frozen = _split(model, cfg)
+    state = {
+        "step": jnp.zeros((), jnp.int32),
+        "params": params,
+        "opt_state": tx.init(params),
+        "batch_stats": batch_stats,
+        "frozen": frozen,
+    }
+    return graphdef, eval_graphdef, state
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Forward passes and losses
+# ----------------------------------------------------------------------------------------------------------
+
+
+def _swap(tree):
+    """``[x_0; x_1] -> [x_1; x_0]`` along the batch axis of every leaf (the other order of each pair)."""
+    return jax.tree.map(lambda v: jnp.concatenate(jnp.split(v, 2)[::-1]), tree)
+
+
+def _orders(batch, key0: str, key1: str):
+    """``(a, b)`` batch fields of the ``2B`` ordered pairs: ``a = [x0; x1]``, ``b = [x1; x0]``."""
+    a = jnp.concatenate([batch[key0], batch[key1]])
+    return a, _swap(a)
+
+
+def _cast(module, dtype):
+    if dtype == jnp.float32:
+        return module
+    graphdef, state = nnx.split(module)
+    return nnx.merge(graphdef, jax.tree.map(lambda x: x.astype(dtype) if x.dtype == jnp.float32 else x, state))
+
+
+def encode_pairs(backbone, img, dtype):
+    """Frozen backbone for both orders: ``img [2B, H, W, 3] = [img0; img1]`` →
+    ``(feat16_a, feat16_b)`` ``[2B, H/16, W/16, enc_dim + dec_dim]`` float32 (A = ``img``, B = its swap)."""
+    p = backbone.cfg.patch_size
+    backbone = _cast(backbone, dtype)
+    enc = backbone.encode(img.astype(dtype))["out"]
+    grid = (img.shape[1] // p, img.shape[2] // p)
+    enc_b = _swap(enc)
+    dec_a, dec_b = backbone.decode(enc, enc_b, grid, grid)["out"]
+    n = img.shape[0]
+    fa = jnp.concatenate([enc, dec_a], -1).reshape(n, *grid, -1)
+    fb = jnp.concatenate([enc_b, dec_b], -1).reshape(n, *grid, -1)
+    return jax.lax.stop_gradient(fa.astype(jnp.float32)), jax.lax.stop_gradient(fb.astype(jnp.float32))
+
+
+def warp_forward(model, img0, img1, dtype=jnp.float32):
+    """Warp head for both orders of each pair: ``corresps`` of the ``2B`` ordered pairs (spec 3.9)."""
+    img = jnp.concatenate([img0, img1])
+    fa16, fb16 = encode_pairs(model.backbone, img, dtype)
+    proj = {s: model.warp_head.project(s, f) for s, f in zip(FINE_SCALES, model.cnn1(img))}
+    pa = {**proj, 16: model.warp_head.project(16, fa16)}
+    pb = {**_swap(proj), 16: model.warp_head.project(16, fb16)}
+    return model.warp_head.decode(pa, pb)
+
+
+def warp_loss(model, batch, dtype=jnp.float32):
+    """``RobustLosses`` of the symmetrised batch → ``(loss, metrics)`` (per-scale terms, EPE, PCK)."""
+    corresps = warp_forward(model, batch["img0"], batch["img1"], dtype)
+    geometry = [_orders(batch, f"{k}0", f"{k}1") for k in ("depth", "cam2world", "K")]
+    (da, db), (ta, tb), (ka, kb) = geometry
+    loss, details = robust_losses(corresps, da, db, ta, tb, ka, kb)
+    h, w = batch["img0"].shape[1:3]
+    x2, prob = get_gt_warp(da, db, ta, tb, ka, kb, h, w)
+    return loss, {**details, **warp_metrics(corresps[1]["flow"], x2, prob)}
+
+
+def feature_forward(model, img0, img1, dtype=jnp.float32):
+    """Descriptor heads for both orders: ``(res_a, res_b)`` = ``head1`` on A, ``head2`` on B, each
+    ``{'desc' [2B, H, W, D], 'desc_conf' [2B, H, W], ...}``."""
+    img = jnp.concatenate([img0, img1])
+    fa16, fb16 = encode_pairs(model.backbone, img, dtype)
+    feats = model.cnn2(img)
+    res_a = model.head1({**dict(zip(FINE_SCALES, feats)), 16: fa16})
+    res_b = model.head2({**dict(zip(FINE_SCALES, _swap(feats))), 16: fb16})
+    return res_a, res_b
+
+
+def feature_loss(model, batch, dtype=jnp.float32):
+    """Confidence-weighted InfoNCE of the symmetrised batch → ``(loss, metrics)`` (spec 5.3)."""
+    res_a, res_b = feature_forward(model, batch["img0"], batch["img1"], dtype)
+    ca, cb = _orders(batch, "corres0", "corres1")
+    valid = jnp.concatenate([batch["valid"], batch["valid"]])
+    da, db, conf_a, conf_b = res_a["desc"], res_b["desc"], res_a["desc_conf"], res_b["desc_conf"]
+    loss = conf_matching_loss(da, db, ca, cb, valid, conf_a, conf_b)
+    metrics = {
+        "match_loss": loss,
+        "match_acc": matching_accuracy(da, db, ca, cb, valid),
+        "desc_conf": 0.5 * (jnp.mean(conf_a) + jnp.mean(conf_b)),
+    }
+    return loss, metrics
+
+
+LOSSES = {"warp": warp_loss, "feature": feature_loss}
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Steps
+# ----------------------------------------------------------------------------------------------------------
+
+
+def make_train_step(graphdef, tx: optax.GradientTransformation, *, head: str, compute_dtype: str, optim, steps: int):
+    """The pure ``train_step(state, batch) -> (state, metrics)`` (module docstring); jit it with donation.
+
+    ``head``, ``compute_dtype``, ``optim`` (for the logged learning rate) and ``steps`` are the
+    :class:`TrainConfig` fields the step depends on; ``tx`` is ``make_optimizer(optim, steps)``.
+    """
+    loss_fn, dtype, lr = LOSSES[head], jnp.dtype(compute_dtype), schedule(optim, steps)
+
+    def objective(params, batch_stats, frozen, batch):
+        # Variables must be created at this trace level to be mutable here (BatchNorm's running stats).
+        model = nnx.merge(graphdef, *jax.tree.map(jnp.asarray, (params, batch_stats, frozen)))
+        loss, metrics = loss_fn(model, batch, dtype)
+        return loss, (metrics, nnx.state(model, nnx.BatchStat))
+
+    def train_step(state, batch):
+        grad_fn = jax.value_and_grad(objective, has_aux=True)
+        (loss, (metrics, batch_stats)), grads = grad_fn(state["params"], state["batch_stats"], state["frozen"], batch)
+        updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
+        grad_norm, update_norm = optax.tree.norm(grads), optax.tree.norm(updates)
+        finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm) & jnp.isfinite(update_norm)
+        proposed = {
+            "step": state["step"] + 1,
+            "params": optax.apply_updates(state["params"], updates),
+            "opt_state": opt_state,
+            "batch_stats": batch_stats,
+        }
+        # A non-finite step keeps the old state, so no bad update can reach a checkpoint.
+        new = jax.tree.map(lambda n, o: jnp.where(finite, n, o), proposed, {k: state[k] for k in proposed})
+        metrics = {**metrics, "loss": loss, "grad_norm": grad_norm, "update_norm": update_norm}
+        metrics.update(lr=lr(state["step"]), finite=finite)
+        return {**new, "frozen": state["frozen"]}, metrics
+
+    return train_step
+
+
+def make_eval_step(eval_graphdef, *, head: str, compute_dtype: str):
+    """``eval_step(state, batch) -> metrics`` with the evaluation BatchNorm mode (nothing is updated)."""
+    loss_fn, dtype = LOSSES[head], jnp.dtype(compute_dtype)
+
+    def eval_step(state, batch):
+        model = nnx.merge(eval_graphdef, state["params"], state["batch_stats"], state["frozen"])
+        loss, metrics = loss_fn(model, batch, dtype)
+        return {**metrics, "loss": loss}
+
+    return eval_step

@@ -1,0 +1,266 @@
+"""The SPIDER trainer: ``train(cfg, workdir)`` (``train.py`` is its command line).
+
+Sections, in the order a run goes through them: workdir record, input pipeline, model and
+initialisation, update step, checkpoint load (automatic resume), train loop with periodic evaluation
+and checkpoints. Everything a run needs is written to the workdir: ``config.json``, ``versions.json``,
+``metrics.jsonl`` (one JSON object per logged step: ``step``, ``split`` = train/eval, ``loss``, ...) and
+``checkpoints/<step>/`` (orbax: the train state without the frozen backbone, plus the data-iterator
+state). A resumed run continues exactly where the last checkpoint left it, data included; the log
+rows written after that checkpoint are dropped.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import logging
+import os
+import platform
+import subprocess
+from typing import NamedTuple
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+from flax import nnx
+
+from spider_jax.data.pipeline import describe, fixed_batches, make_dataset, put_batch
+from spider_jax.models.spider import SPIDER
+from spider_jax.train.config import TrainConfig, to_json
+from spider_jax.train.metrics import MetricsLog, Progress, mean_metrics
+from spider_jax.train.optim import make_optimizer
+from spider_jax.train.step import CHECKPOINTED, init_state, make_eval_step, make_train_step
+
+log = logging.getLogger(__name__)
+
+
+class NonFiniteError(RuntimeError):
+    """A step produced a non-finite loss, gradient or update; the run stopped before saving it."""
+
+
+class TrainResult(NamedTuple):
+    state: dict  # the final train state (device arrays)
+    rows: list  # the metrics rows this invocation wrote
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Workdir record
+# ----------------------------------------------------------------------------------------------------------
+
+
+def versions() -> dict:
+    """Software and hardware a run used (``versions.json``)."""
+    import flax
+    import grain
+    import optax
+
+    repo = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+    def git(*args):
+        try:
+            return subprocess.run(["git", *args], cwd=repo, capture_output=True, text=True, timeout=10).stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            return None
+
+    return {
+        "python": platform.python_version(),
+        **{m.__name__: m.__version__ for m in (jax, flax, optax, grain, np)},
+        "jaxlib": jax.lib.__version__,
+        "orbax-checkpoint": ocp.__version__ if hasattr(ocp, "__version__") else None,
+        "devices": [str(d) for d in jax.devices()],
+        "process_count": jax.process_count(),
+        "git_commit": git("rev-parse", "HEAD"),
+        "git_dirty": bool(git("status", "--porcelain")),
+    }
+
+
+def record_run(cfg: TrainConfig, workdir: str) -> None:
+    os.makedirs(workdir, exist_ok=True)
+    path = os.path.join(workdir, "config.json")
+    if os.path.exists(path) and open(path).read() != to_json(cfg):
+        log.warning("%s differs from this run's config; it is overwritten (the old one is config.prev.json)", path)
+        os.replace(path, os.path.join(workdir, "config.prev.json"))
+    with open(path, "w") as f:
+        f.write(to_json(cfg))
+    with open(os.path.join(workdir, "versions.json"), "w") as f:
+        json.dump(versions(), f, indent=1)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Model and initialisation
+# ----------------------------------------------------------------------------------------------------------
+
+
+def _copy_submodules(model: SPIDER, path: str, names: tuple[str, ...]) -> None:
+    """Overwrite ``model.<name>`` for each name with the same submodule of a converted checkpoint."""
+    try:
+        from spider_jax import checkpoint
+    except ImportError as err:
+        raise RuntimeError(f"cannot initialise {names} from {path}: spider_jax.checkpoint is unavailable") from err
+    source = checkpoint.load(path)
+    for name in names:
+        want, have = nnx.state(getattr(model, name)), nnx.state(getattr(source, name))
+        shapes = [jax.tree.map(np.shape, s) for s in (want, have)]
+        if jax.tree.structure(shapes[0]) != jax.tree.structure(shapes[1]) or shapes[0] != shapes[1]:
+            raise ValueError(f"{path}: its {name!r} does not have the shapes of this config's {name!r}")
+        nnx.update(getattr(model, name), have)
+
+
+def build_model(cfg: TrainConfig) -> SPIDER:
+    """SPIDER(cfg.model) from ``cfg.seed``, then the backbone from ``cfg.init`` and the VGG trunks from
+    ``cfg.init_vgg`` when given (the heads keep their fresh initialisation)."""
+    model = SPIDER(cfg.model, rngs=nnx.Rngs(cfg.seed))
+    if cfg.init:
+        _copy_submodules(model, cfg.init, ("backbone",))
+    if cfg.init_vgg:
+        _copy_submodules(model, cfg.init_vgg, ("cnn1", "cnn2"))
+    return model
+
+
+def jitted_steps(graphdef, eval_graphdef, cfg: TrainConfig):
+    """``(train_step, eval_step)`` under ``jax.jit`` (train step donated), shared by every run in this
+    process with the same model and step settings (tests, sweeps, resumes compile once)."""
+    return _jitted_steps(graphdef, eval_graphdef, cfg.head, cfg.compute_dtype, cfg.optim, cfg.steps)
+
+
+@functools.lru_cache(maxsize=4)
+def _jitted_steps(graphdef, eval_graphdef, head, compute_dtype, optim, steps):
+    step_cfg = dict(head=head, compute_dtype=compute_dtype, optim=optim, steps=steps)
+    tx = make_optimizer(optim, steps)
+    train_step = jax.jit(make_train_step(graphdef, tx, **step_cfg), donate_argnums=0)
+    return train_step, jax.jit(make_eval_step(eval_graphdef, head=head, compute_dtype=compute_dtype))
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Checkpoints
+# ----------------------------------------------------------------------------------------------------------
+
+
+def checkpoint_manager(workdir: str, keep: int) -> ocp.CheckpointManager:
+    """Atomic, keep-``keep`` checkpoints under ``workdir/checkpoints`` (synchronous: the next step donates
+    the state's buffers)."""
+    options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True, enable_async_checkpointing=False)
+    return ocp.CheckpointManager(
+        os.path.join(os.path.abspath(workdir), "checkpoints"), options=options, item_names=("state", "data")
+    )
+
+
+def save(mgr: ocp.CheckpointManager, state: dict, data_state: dict) -> None:
+    tree = {k: state[k] for k in CHECKPOINTED}
+    args = ocp.args.Composite(state=ocp.args.StandardSave(tree), data=ocp.args.JsonSave(data_state))
+    mgr.save(int(state["step"]), args=args, force=True)
+
+
+def restore_latest(mgr: ocp.CheckpointManager, state: dict, pipeline: str):
+    """``(state, iterator_state)`` of the latest checkpoint, or ``(state, None)`` when there is none."""
+    step = mgr.latest_step()
+    if step is None:
+        return state, None
+    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, {k: state[k] for k in CHECKPOINTED})
+    args = ocp.args.Composite(state=ocp.args.StandardRestore(abstract), data=ocp.args.JsonRestore())
+    restored = mgr.restore(step, args=args)
+    # Back into the live state's exact pytree types (nnx.State, optax tuples): the jitted step then hits its cache.
+    template = jax.tree.structure(abstract)
+    leaves = jax.tree.leaves(restored.state)
+    if [np.shape(x) for x in leaves] != [x.shape for x in jax.tree.leaves(abstract)]:
+        raise ValueError(f"checkpoint {step} does not match this config's train state")
+    if restored.data["pipeline"] != pipeline:
+        raise ValueError(
+            f"checkpoint {step} was written by a different input pipeline; resuming would change the data.\n"
+            f"  saved:   {restored.data['pipeline']}\n  current: {pipeline}"
+        )
+    log.info("resumed from checkpoint %d", step)
+    return {**jax.tree.unflatten(template, leaves), "frozen": state["frozen"]}, restored.data["iterator"]
+
+
+def _truncate_log(workdir: str, step: int) -> None:
+    """Drop metric rows after ``step`` (written by a run that stopped before its next checkpoint)."""
+    path = os.path.join(workdir, "metrics.jsonl")
+    if os.path.exists(path):
+        rows = [r for r in open(path) if json.loads(r)["step"] <= step]
+        with open(path, "w") as f:
+            f.writelines(rows)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Train loop
+# ----------------------------------------------------------------------------------------------------------
+
+
+def _check_finite(pending: list, last_saved: int | None) -> None:
+    for step, m in pending:
+        if not m["finite"]:
+            raise NonFiniteError(
+                f"non-finite loss or gradient at step {step} (loss={m['loss']}, grad_norm={m['grad_norm']}, "
+                f"update_norm={m['update_norm']}): the update was not applied and not saved; the last "
+                f"checkpoint is step {last_saved}. Lower optim.lr or check the data, then resume."
+            )
+
+
+def evaluate(eval_step, state, batches) -> dict:
+    """Mean of the eval metrics over the fixed held-out batches."""
+    return mean_metrics([jax.device_get(eval_step(state, put_batch(b))) for b in batches])
+
+
+def train(cfg: TrainConfig, workdir: str, *, stop_at: int | None = None) -> TrainResult:
+    """Train (or resume) ``cfg`` in ``workdir`` up to ``cfg.steps``.
+
+    ``stop_at``: return after that step without a final checkpoint, as a killed or time-sliced job does.
+    Raises :class:`NonFiniteError` when a step is not finite.
+    """
+    # ---- Workdir record
+    record_run(cfg, workdir)
+    metrics_log = MetricsLog(workdir)
+
+    # ---- Input pipeline
+    data_iter = iter(make_dataset(cfg.data))
+    pipeline = describe(cfg.data)
+    eval_sets = []
+    if cfg.eval_pairs:
+        eval_sets = fixed_batches(cfg.eval_source, cfg.eval_pairs, cfg.eval_size, cfg.eval_batch, cfg.data.n_corres)
+
+    # ---- Model and initialisation
+    tx = make_optimizer(cfg.optim, cfg.steps)
+    graphdef, eval_graphdef, state = init_state(build_model(cfg), cfg, tx)
+
+    # ---- Update step
+    train_step, eval_step = jitted_steps(graphdef, eval_graphdef, cfg)
+
+    # ---- Load checkpoint
+    mgr = checkpoint_manager(workdir, cfg.keep_ckpts)
+    state, iterator_state = restore_latest(mgr, state, pipeline)
+    # Commit every leaf to the device, as a restored checkpoint is: fresh and resumed runs then share
+    # one compiled step (jit keys on committedness). Multi-device placement replaces this line.
+    state = jax.device_put(state, jax.devices()[0])
+    start = int(state["step"])
+    if iterator_state is not None:
+        data_iter.set_state(iterator_state)
+    _truncate_log(workdir, start)
+    progress = Progress(os.path.basename(os.path.normpath(workdir)), cfg.steps, start)
+    if eval_sets and start == 0:
+        progress.line(0, metrics_log.write(0, "eval", evaluate(eval_step, state, eval_sets)), "eval")
+
+    # ---- Train loop
+    pending, window, last_saved = [], [], mgr.latest_step()
+    end = cfg.steps if stop_at is None else min(stop_at, cfg.steps)
+    for step in range(start + 1, end + 1):
+        state, metrics = train_step(state, put_batch(next(data_iter)))
+        pending.append((step, metrics))
+        do_eval = eval_sets and (step % cfg.eval_every == 0 or step == cfg.steps)
+        do_save = step % cfg.ckpt_every == 0 or step == cfg.steps
+        if step % cfg.log_every == 0 or step == 1 or step == end or do_eval or do_save:
+            pending = jax.device_get(pending)
+            _check_finite(pending, last_saved)
+            window += [m for _, m in pending]
+            pending = []
+            if step % cfg.log_every == 0 or step == 1 or step == end:
+                progress.line(step, metrics_log.write(step, "train", mean_metrics(window)))
+                window = []
+        if do_eval:
+            progress.line(step, metrics_log.write(step, "eval", evaluate(eval_step, state, eval_sets)), "eval")
+        if do_save:
+            save(mgr, state, {"iterator": data_iter.get_state(), "pipeline": pipeline})
+            last_saved = step
+    mgr.wait_until_finished()
+    mgr.close()
+    return TrainResult(state, metrics_log.rows)

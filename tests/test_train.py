@@ -1,0 +1,139 @@
+"""The trainer on the tiny configs: the loss falls, a killed run resumes identically, the backbone stays
+frozen and out of the optimizer, a non-finite step stops the run before it is saved, the workdir records
+the run. One warp-head run (compiled once, shared through ``jitted_steps``) serves most tests."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import jax
+import numpy as np
+import pytest
+from flax import nnx
+
+from spider_jax.train import trainer
+from spider_jax.train.config import apply_overrides, load_config
+from spider_jax.train.step import CHECKPOINTED
+
+STEPS, CKPT, KILL = 24, 12, 15
+OVERRIDES = [
+    *(f"steps={STEPS}", "log_every=1", f"ckpt_every={CKPT}", "eval_pairs=0"),
+    *("data.sources.0.length=2", "data.jitter=(0, 0, 0, 0)", "optim.lr=3e-3", "optim.warmup_steps=3"),
+]  # two scenes, no jitter: the loss must fall within a few dozen steps
+
+
+def _cfg(extra=()):
+    return apply_overrides(load_config("warp_head_tiny"), OVERRIDES + list(extra))
+
+
+def _train_rows(rows):
+    return {r["step"]: r for r in rows if r["split"] == "train"}
+
+
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory):
+    workdir = str(tmp_path_factory.mktemp("full"))
+    return workdir, trainer.train(_cfg(), workdir)
+
+
+def test_loss_falls(full_run):
+    _, result = full_run
+    rows = _train_rows(result.rows)
+    losses = [rows[s]["loss"] for s in range(1, STEPS + 1)]
+    assert all(np.isfinite(losses))
+    first, last = np.mean(losses[:5]), np.mean(losses[-5:])
+    assert last < 0.85 * first, losses
+    assert {"epe_px", "pck1", "pck3", "pck5", "delta_regression_loss_1", "gm_cls_loss_16"} <= set(rows[1])
+
+
+def test_killed_run_resumes_identically(full_run, tmp_path):
+    _, full = full_run
+    workdir = str(tmp_path)
+    killed = trainer.train(_cfg(), workdir, stop_at=KILL)  # dies 3 steps after its checkpoint at CKPT
+    assert max(_train_rows(killed.rows)) == KILL
+    resumed = trainer.train(_cfg(), workdir)
+    ref, got = _train_rows(full.rows), _train_rows(resumed.rows)
+    assert sorted(got) == list(range(CKPT + 1, STEPS + 1))
+    for step in got:
+        assert got[step]["loss"] == pytest.approx(ref[step]["loss"], rel=1e-6, abs=1e-7), step
+    for a, b in zip(jax.tree.leaves(full.state["params"]), jax.tree.leaves(resumed.state["params"])):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
+    with open(os.path.join(workdir, "metrics.jsonl")) as f:
+        logged = [json.loads(line)["step"] for line in f]
+    assert logged == list(range(1, STEPS + 1))  # the killed run's rows after the checkpoint were dropped
+
+
+def _paths(tree):
+    return [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_leaves_with_path(tree)]
+
+
+def test_backbone_frozen_and_not_optimized(full_run):
+    _, result = full_run
+    state = result.state
+    assert not [p for p in _paths(state["params"]) + _paths(state["opt_state"]) if "backbone" in p]
+    assert any("warp_head" in p for p in _paths(state["params"]))
+    assert any("cnn1" in p for p in _paths(state["params"]))  # the fine encoder trains in this config
+    fresh = nnx.state(trainer.build_model(_cfg()).backbone)
+    trained = state["frozen"]["backbone"]
+    for a, b in zip(jax.tree.leaves(fresh), jax.tree.leaves(trained), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_workdir_records_the_run(full_run):
+    workdir, result = full_run
+    with open(os.path.join(workdir, "config.json")) as f:
+        assert json.load(f)["steps"] == STEPS
+    with open(os.path.join(workdir, "versions.json")) as f:
+        assert json.load(f)["jax"] == jax.__version__
+    with open(os.path.join(workdir, "metrics.jsonl")) as f:
+        rows = [json.loads(line) for line in f]
+    assert all("step" in r and "loss" in r for r in rows)
+    assert sorted(os.listdir(os.path.join(workdir, "checkpoints"))) == [str(CKPT), str(STEPS)]
+    assert set(CHECKPOINTED) == set(result.state) - {"frozen"}
+
+
+def test_cli_resumes_a_finished_run(full_run):
+    import train as cli
+
+    workdir, _ = full_run
+    argv = ["--config", "warp_head_tiny", "--workdir", workdir, "--steps", str(STEPS), *OVERRIDES[1:]]
+    assert cli.main(argv) == 0  # the latest checkpoint is the last step: nothing left to do
+
+
+def test_non_finite_step_stops_before_saving(tmp_path, monkeypatch):
+    calls = []
+
+    def poisoned(batch):  # the third batch carries a NaN pixel
+        calls.append(1)
+        if len(calls) == 3:
+            batch = {**batch, "img0": batch["img0"].copy()}
+            batch["img0"][0, 0, 0, 0] = np.nan
+        return jax.device_put(batch)
+
+    monkeypatch.setattr(trainer, "put_batch", poisoned)
+    cfg = _cfg(["ckpt_every=2"])
+    with pytest.raises(trainer.NonFiniteError, match="step 3 .*last checkpoint is step 2"):
+        trainer.train(cfg, str(tmp_path))
+    assert os.listdir(tmp_path / "checkpoints") == ["2"]
+
+
+def test_overrides():
+    cfg = _cfg(["optim.lr=3e-4", "data.batch_size=4", "data.sources.0.root=/x", "train_fine_encoder=False"])
+    assert (cfg.optim.lr, cfg.data.batch_size, cfg.data.sources[0].root) == (3e-4, 4, "/x")
+    assert not cfg.train_fine_encoder
+    for bad in ("nope=1", "steps=abc", "train_fine_encoder=1", "data.sources.5.root=/x", "steps"):
+        with pytest.raises(ValueError):
+            _cfg([bad])
+
+
+def test_feature_head_trains_and_evaluates(tmp_path):
+    cfg = apply_overrides(
+        load_config("feature_head_tiny"),
+        ["steps=3", "log_every=1", "eval_pairs=2", "eval_batch=2", "data.sources.0.length=4"],
+    )
+    result = trainer.train(cfg, str(tmp_path))
+    train_rows = [r for r in result.rows if r["split"] == "train"]
+    eval_rows = [r for r in result.rows if r["split"] == "eval"]
+    assert [r["step"] for r in train_rows] == [1, 2, 3] and [r["step"] for r in eval_rows] == [0, 3]
+    assert all(np.isfinite(r["loss"]) and 0 <= r["match_acc"] <= 1 for r in train_rows + eval_rows)

@@ -1,0 +1,40 @@
+"""Train SPIDER's warp head or descriptor heads on a frozen backbone.
+
+    python train.py --config NAME --workdir DIR [--steps N] [key=value ...]
+
+NAME is a file of ``configs/`` (``warp_head``, ``feature_head``, ``warp_head_tiny``, ``feature_head_tiny``)
+or a path to a ``.py`` with ``get_config()``. A run resumes by itself from the latest checkpoint in DIR.
+Overrides use dotted paths into the config: ``optim.lr=3e-4 data.batch_size=4 data.sources.0.root=/data``.
+Everything lives in :mod:`spider_jax.train` (``trainer.train``); this file only parses the command line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from spider_jax.train.config import apply_overrides, load_config
+from spider_jax.train.trainer import NonFiniteError, train
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--config", required=True, help="config name in configs/ or a path to a .py file")
+    parser.add_argument("--workdir", required=True, help="run directory (checkpoints, metrics.jsonl, config)")
+    parser.add_argument("--steps", type=int, help="total number of steps (overrides the config's)")
+    parser.add_argument("overrides", nargs="*", help="config overrides, key=value")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    overrides = args.overrides + ([f"steps={args.steps}"] if args.steps is not None else [])
+    cfg = apply_overrides(load_config(args.config), overrides)
+    try:
+        train(cfg, args.workdir)
+    except NonFiniteError as err:
+        print(f"training stopped: {err}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
