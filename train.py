@@ -14,6 +14,7 @@ import argparse
 import logging
 import sys
 
+from spider_jax import distributed
 from spider_jax.train.config import apply_overrides, load_config
 from spider_jax.train.trainer import NonFiniteError, train
 
@@ -23,13 +24,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--config", required=True, help="config name in configs/ or a path to a .py file")
     parser.add_argument("--workdir", required=True, help="run directory (checkpoints, metrics.jsonl, config)")
     parser.add_argument("--steps", type=int, help="total number of steps (overrides the config's)")
+    parser.add_argument("--mesh", help="shard over all devices: data x fsdp, e.g. 4x2, 8, auto (docs/SCALING.md)")
+    parser.add_argument("--shard-backbone", action="store_true", help="FSDP-shard the frozen backbone too")
+    parser.add_argument("--coordinator", help="multi-host: host:port of process 0 (or JAX_COORDINATOR_ADDRESS)")
+    parser.add_argument("--num-processes", type=int, help="multi-host: number of processes (or JAX_NUM_PROCESSES)")
+    parser.add_argument("--process-id", type=int, help="multi-host: this process's index (or JAX_PROCESS_ID)")
     parser.add_argument("overrides", nargs="*", help="config overrides, key=value")
     args = parser.parse_args(argv)
+    distributed.maybe_initialize(args.coordinator, args.num_processes, args.process_id)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     overrides = args.overrides + ([f"steps={args.steps}"] if args.steps is not None else [])
     cfg = apply_overrides(load_config(args.config), overrides)
     try:
-        train(cfg, args.workdir)
+        train(cfg, args.workdir, mesh=args.mesh, shard_backbone=args.shard_backbone)
     except NonFiniteError as err:
         print(f"training stopped: {err}", file=sys.stderr)
         return 1

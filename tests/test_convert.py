@@ -91,7 +91,6 @@ def test_converted_micro_equals_the_fixture_rule(micro, converted):
     assert meta["converter"]["report"]["mapped"] == 634
 
 
-@pytest.mark.slow
 def test_parity_passes_with_converted_weights(converted, capsys):
     out, _ = converted
     assert parity.main([str(DATA / "micro.npz"), "--weights", str(out), "--mode", "eval"]) == 0

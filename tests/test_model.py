@@ -29,7 +29,6 @@ def test_parity_micro_both_modes(capsys):
     assert "0 failed" in capsys.readouterr().out
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("name", ["tiny", "tiny_portrait", "tiny_mixed"])
 def test_parity_tiny_fixtures(name, capsys):
     path = shared_fixture(f"{name}.npz")

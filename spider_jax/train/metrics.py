@@ -66,7 +66,9 @@ def mean_metrics(history: list[dict]) -> dict:
 
 
 class MetricsLog:
-    """Appends one JSON object per line to ``workdir/metrics.jsonl``; keeps what it wrote in ``rows``."""
+    """Appends one JSON object per line to ``workdir/metrics.jsonl``; keeps what it wrote in ``rows``.
+
+    Only process 0 of a multi-host run writes the file (every process keeps ``rows``)."""
 
     def __init__(self, workdir: str):
         self.path = os.path.join(workdir, "metrics.jsonl")
@@ -74,8 +76,9 @@ class MetricsLog:
 
     def write(self, step: int, split: str, metrics: dict) -> dict:
         row = {"step": int(step), "split": split, **{k: _jsonable(v) for k, v in metrics.items()}}
-        with open(self.path, "a") as f:
-            f.write(json.dumps(row) + "\n")
+        if jax.process_index() == 0:
+            with open(self.path, "a") as f:
+                f.write(json.dumps(row) + "\n")
         self.rows.append(row)
         return row
 

@@ -26,6 +26,7 @@ from flax import nnx
 
 from spider_jax.data.pipeline import describe, fixed_batches, make_dataset, put_batch
 from spider_jax.models.spider import SPIDER
+from spider_jax.train import sharding as sh
 from spider_jax.train.config import TrainConfig, to_json
 from spider_jax.train.metrics import MetricsLog, Progress, mean_metrics
 from spider_jax.train.optim import make_optimizer
@@ -76,6 +77,8 @@ def versions() -> dict:
 
 def record_run(cfg: TrainConfig, workdir: str) -> None:
     os.makedirs(workdir, exist_ok=True)
+    if jax.process_index() != 0:  # files that must exist once: process 0 writes them
+        return
     path = os.path.join(workdir, "config.json")
     if os.path.exists(path) and open(path).read() != to_json(cfg):
         log.warning("%s differs from this run's config; it is overwritten (the old one is config.prev.json)", path)
@@ -176,7 +179,7 @@ def restore_latest(mgr: ocp.CheckpointManager, state: dict, pipeline: str):
 def _truncate_log(workdir: str, step: int) -> None:
     """Drop metric rows after ``step`` (written by a run that stopped before its next checkpoint)."""
     path = os.path.join(workdir, "metrics.jsonl")
-    if os.path.exists(path):
+    if os.path.exists(path) and jax.process_index() == 0:
         rows = [r for r in open(path) if json.loads(r)["step"] <= step]
         with open(path, "w") as f:
             f.writelines(rows)
@@ -197,15 +200,20 @@ def _check_finite(pending: list, last_saved: int | None) -> None:
             )
 
 
-def evaluate(eval_step, state, batches) -> dict:
+def evaluate(eval_step, state, batches, to_device=put_batch) -> dict:
     """Mean of the eval metrics over the fixed held-out batches."""
-    return mean_metrics([jax.device_get(eval_step(state, put_batch(b))) for b in batches])
+    return mean_metrics([jax.device_get(eval_step(state, to_device(b))) for b in batches])
 
 
-def train(cfg: TrainConfig, workdir: str, *, stop_at: int | None = None) -> TrainResult:
+def train(
+    cfg: TrainConfig, workdir: str, *, stop_at: int | None = None, mesh: str | None = None, shard_backbone: bool = False
+) -> TrainResult:
     """Train (or resume) ``cfg`` in ``workdir`` up to ``cfg.steps``.
 
     ``stop_at``: return after that step without a final checkpoint, as a killed or time-sliced job does.
+    ``mesh``: a ``spider_jax.train.sharding.MeshSpec`` string (``"4x2"`` = data x fsdp, ``"auto"``) to
+    shard the state and every global batch over all devices of all processes (``docs/SCALING.md``);
+    ``None`` runs on the first device. ``shard_backbone`` shards the frozen backbone too.
     Raises :class:`NonFiniteError` when a step is not finite.
     """
     # ---- Workdir record
@@ -223,28 +231,42 @@ def train(cfg: TrainConfig, workdir: str, *, stop_at: int | None = None) -> Trai
     tx = make_optimizer(cfg.optim, cfg.steps)
     graphdef, eval_graphdef, state = init_state(build_model(cfg), cfg, tx)
 
-    # ---- Update step
-    train_step, eval_step = jitted_steps(graphdef, eval_graphdef, cfg)
+    # ---- Set up mesh and update step
+    if mesh is None:
+        train_step, eval_step = jitted_steps(graphdef, eval_graphdef, cfg)
+        to_device = put_batch
+    else:
+        grid = sh.make_mesh(mesh)
+        shardings = sh.state_shardings(jax.eval_shape(lambda: state), grid, shard_frozen=shard_backbone)
+        state = sh.shard_state(state, shardings)  # restore below reads these shardings from the live state
+        step_cfg = dict(head=cfg.head, compute_dtype=cfg.compute_dtype, optim=cfg.optim, steps=cfg.steps)
+        train_step = sh.jit_step(make_train_step(graphdef, tx, **step_cfg), shardings, sh.batch_sharding(grid))
+        eval_fn = make_eval_step(eval_graphdef, head=cfg.head, compute_dtype=cfg.compute_dtype)
+        eval_step = jax.jit(eval_fn, in_shardings=(shardings, sh.batch_sharding(grid)))
+
+        def to_device(batch):
+            return sh.global_batch(batch, grid)
 
     # ---- Load checkpoint
     mgr = checkpoint_manager(workdir, cfg.keep_ckpts)
     state, iterator_state = restore_latest(mgr, state, pipeline)
-    # Commit every leaf to the device, as a restored checkpoint is: fresh and resumed runs then share
-    # one compiled step (jit keys on committedness). Multi-device placement replaces this line.
-    state = jax.device_put(state, jax.devices()[0])
+    if mesh is None:
+        # Commit every leaf to the device, as a restored checkpoint is: fresh and resumed runs then share
+        # one compiled step (jit keys on committedness).
+        state = jax.device_put(state, jax.devices()[0])
     start = int(state["step"])
     if iterator_state is not None:
         data_iter.set_state(iterator_state)
     _truncate_log(workdir, start)
     progress = Progress(os.path.basename(os.path.normpath(workdir)), cfg.steps, start)
     if eval_sets and start == 0:
-        progress.line(0, metrics_log.write(0, "eval", evaluate(eval_step, state, eval_sets)), "eval")
+        progress.line(0, metrics_log.write(0, "eval", evaluate(eval_step, state, eval_sets, to_device)), "eval")
 
     # ---- Train loop
     pending, window, last_saved = [], [], mgr.latest_step()
     end = cfg.steps if stop_at is None else min(stop_at, cfg.steps)
     for step in range(start + 1, end + 1):
-        state, metrics = train_step(state, put_batch(next(data_iter)))
+        state, metrics = train_step(state, to_device(next(data_iter)))
         pending.append((step, metrics))
         do_eval = eval_sets and (step % cfg.eval_every == 0 or step == cfg.steps)
         do_save = step % cfg.ckpt_every == 0 or step == cfg.steps
@@ -257,7 +279,8 @@ def train(cfg: TrainConfig, workdir: str, *, stop_at: int | None = None) -> Trai
                 progress.line(step, metrics_log.write(step, "train", mean_metrics(window)))
                 window = []
         if do_eval:
-            progress.line(step, metrics_log.write(step, "eval", evaluate(eval_step, state, eval_sets)), "eval")
+            row = metrics_log.write(step, "eval", evaluate(eval_step, state, eval_sets, to_device))
+            progress.line(step, row, "eval")
         if do_save:
             save(mgr, state, {"iterator": data_iter.get_state(), "pipeline": pipeline})
             last_saved = step

@@ -1,0 +1,32 @@
+"""`train.py --mesh`: the same tiny run on a 4x2 mesh of fake CPU devices and on one device."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _run(workdir: Path, *mesh_args: str) -> list[float]:
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=8", "PYTHONPATH": str(REPO)}
+    cmd = [sys.executable, str(REPO / "train.py"), "--config", "warp_head_tiny", "--workdir", str(workdir),
+           "--steps", "2", *mesh_args, "data.batch_size=8", "eval_pairs=0", "log_every=1"]  # fmt: skip
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = [json.loads(r) for r in (workdir / "metrics.jsonl").read_text().splitlines()]
+    return [r["loss"] for r in rows if r["split"] == "train"]
+
+
+@pytest.mark.slow
+def test_mesh_4x2_matches_one_device(tmp_path):
+    one = _run(tmp_path / "one")
+    sharded = _run(tmp_path / "mesh", "--mesh", "4x2", "--shard-backbone")
+    assert len(one) == len(sharded) == 2
+    np.testing.assert_allclose(sharded, one, rtol=1e-4)
