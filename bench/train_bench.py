@@ -5,7 +5,7 @@
 
 Times the jitted, donated ``train_step`` of ``configs/warp_head.py`` (batch ``--batch`` pairs, symmetrised
 to ``2 x batch`` ordered pairs) on synthetic pairs of ``--size`` (HxW): model build, compile, the median
-of ``--runs`` steps and the peak RSS. ``--stages`` also times, each jitted on its own, the frozen backbone
+of ``--runs`` steps and the peak RSS. ``--stages`` first times, each jitted on its own, the frozen backbone
 (encoder + both decoders, forward only), the VGG trunk (forward + backward) and the warp head + loss
 (forward + backward), to show what dominates. Prints one JSON object per line.
 """
@@ -75,8 +75,9 @@ def bench_step(cfg, batch, runs: int) -> dict:
                 trainable_params=n_params, frozen_params=n_frozen, loss=float(metrics["loss"]))  # fmt: skip
 
 
-def bench_stages(cfg, batch, runs: int) -> dict:
-    """Backbone forward, VGG forward + backward, warp head + loss forward + backward, each on its own."""
+def bench_stages(cfg, batch, runs: int, common: dict) -> None:
+    """Backbone forward, VGG forward + backward, warp head + loss forward + backward, each on its own
+    (one JSON row per stage as soon as it is measured)."""
     model = build_model(cfg)
     S.set_modes(model, cfg, "train")
     dtype = jnp.dtype(cfg.compute_dtype)
@@ -84,18 +85,20 @@ def bench_stages(cfg, batch, runs: int) -> dict:
     gd_bb, bb = nnx.split(model.backbone)
     gd_vgg, vgg = nnx.split(model.cnn1)
     gd_wh, wh = nnx.split(model.warp_head)
-    out = {}
+
+    def report(stage, result):
+        emit(what="stage", stage=stage, **common, compile_s=result[0], run_s=result[1], peak_rss_gb=peak_rss_gb())
 
     def backbone(s, img):
         return S.encode_pairs(nnx.merge(gd_bb, s), img, dtype)
 
-    out["backbone_fwd"] = timed(backbone, (bb, img), runs)
+    report("backbone_fwd", timed(backbone, (bb, img), runs))
     fa16, fb16 = jax.jit(backbone)(bb, img)
 
     def vgg_loss(s, img):
         return sum(jnp.mean(f) for f in nnx.merge(gd_vgg, *jax.tree.map(jnp.asarray, (s,)))(img))
 
-    out["vgg_fwd_bwd"] = timed(jax.grad(vgg_loss), (vgg, img), runs)
+    report("vgg_fwd_bwd", timed(jax.grad(vgg_loss), (vgg, img), runs))
     feats = jax.jit(lambda s, img: nnx.merge(gd_vgg, *jax.tree.map(jnp.asarray, (s,)))(img))(vgg, img)
     geo = [S._orders(batch, f"{k}0", f"{k}1") for k in ("depth", "cam2world", "K")]
 
@@ -106,8 +109,7 @@ def bench_stages(cfg, batch, runs: int) -> dict:
         (da, db), (ta, tb), (ka, kb) = geo
         return robust_losses(head.decode(pa, pb), da, db, ta, tb, ka, kb)[0]
 
-    out["warp_head_fwd_bwd"] = timed(jax.grad(head_loss), (wh, feats, fa16, fb16), runs)
-    return {k: {"compile_s": c, "run_s": r} for k, (c, r) in out.items()}
+    report("warp_head_fwd_bwd", timed(jax.grad(head_loss), (wh, feats, fa16, fb16), runs))
 
 
 def main(argv=None) -> int:
@@ -123,9 +125,9 @@ def main(argv=None) -> int:
     source = SourceConfig("synthetic", length=args.batch, render_hw=(h, w))
     batch = put_batch(fixed_batches(source, args.batch, (w, h), args.batch)[0])
     common = dict(size=args.size, batch=args.batch, dtype=args.dtype, device=str(jax.devices()[0]))
-    emit(what="train_step", **common, **bench_step(cfg, batch, args.runs), peak_rss_gb=peak_rss_gb())
     if args.stages:
-        emit(what="stages", **common, **bench_stages(cfg, batch, args.runs), peak_rss_gb=peak_rss_gb())
+        bench_stages(cfg, batch, args.runs, common)
+    emit(what="train_step", **common, **bench_step(cfg, batch, args.runs), peak_rss_gb=peak_rss_gb())
     return 0
 
 
