@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from spider_jax.bench import timed as bench_timed
 from spider_jax.data.pipeline import SourceConfig, fixed_batches, put_batch
 from spider_jax.models.spider import FINE_SCALES
 from spider_jax.train import step as S
@@ -43,14 +44,7 @@ def emit(**row) -> None:
 
 def timed(fn, args, runs: int):
     """``(compile_s, median_run_s)``; ``fn`` is jitted here and every run blocks on its outputs."""
-    t0 = time.perf_counter()
-    compiled = jax.jit(fn).lower(*args).compile()
-    compile_s = time.perf_counter() - t0
-    times = []
-    for _ in range(runs):
-        t0 = time.perf_counter()
-        jax.block_until_ready(compiled(*args))
-        times.append(time.perf_counter() - t0)
+    compile_s, times = bench_timed(jax.jit(fn), *args, runs=runs)
     return compile_s, statistics.median(times)
 
 
