@@ -11,6 +11,7 @@ multiples of 16. Outputs are NHWC; flows are normalized ``(x, y)`` coordinates i
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 from flax import nnx
 
@@ -45,15 +46,12 @@ def check_images(img0, img1, patch: int = 16) -> None:
 
 def _swap(x):
     """``[x_a; x_b] -> [x_b; x_a]`` along the batch axis (pytree-wise)."""
-    from jax import tree
-
-    return tree.map(lambda v: jnp.concatenate(jnp.split(v, 2)[::-1]), x)
+    return jax.tree.map(lambda v: jnp.concatenate(jnp.split(v, 2)[::-1]), x)
 
 
 def _half(x, i: int):
-    from jax import tree
-
-    return tree.map(lambda v: jnp.split(v, 2)[i], x)
+    """Half ``i`` of ``[x_a; x_b]`` along the batch axis (pytree-wise)."""
+    return jax.tree.map(lambda v: jnp.split(v, 2)[i], x)
 
 
 class SPIDER(nnx.Module):
@@ -146,7 +144,7 @@ class SPIDER(nnx.Module):
         check_images(img0, img1, self.cfg.patch_size)
         e0, e1, both = self._encode_pair(img0, img1, collect)
         if both is not None:  # same size: both orders as one batch [order 01; order 10]
-            swapped = {**_swap({k: v for k, v in both.items() if k not in ("grid", "enc_blocks")})}
+            swapped = _swap({k: v for k, v in both.items() if k not in ("grid", "enc_blocks")})
             swapped["grid"] = both["grid"]
             o = self._order(both, swapped, collect=collect)
             c12, c21 = _half(o["corresps"], 0), _half(o["corresps"], 1)
