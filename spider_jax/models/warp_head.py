@@ -19,6 +19,7 @@ from spider_jax.config import SCALES, SpiderConfig
 from spider_jax.geometry.coords import linspace_centres, normalized_grid
 from spider_jax.models.layers import BatchNorm, attention, conv, gelu, make_stack, scan_stack
 from spider_jax.ops.correlation import local_correlation
+from spider_jax.ops.linalg import spd_solve
 from spider_jax.ops.sampling import grid_sample, resize_bilinear
 
 REFINE_INIT = 4.0  # flow += s * delta / (4 * W): one output unit is s / 8 full-resolution pixels
@@ -61,8 +62,7 @@ class GP(nnx.Module):
         y = fb.reshape(b, hb * wb, c).astype(dt)
         k_yy = cos_kernel(y, y) + GP_NOISE * jnp.eye(hb * wb, dtype=dt)
         # K_yy + sigma*I is symmetric positive definite: a Cholesky solve replaces the explicit inverse.
-        chol = jnp.linalg.cholesky(k_yy)
-        alpha = jax.scipy.linalg.cho_solve((chol, True), jnp.broadcast_to(basis, (b, *basis.shape[1:])).astype(dt))
+        alpha = spd_solve(k_yy, jnp.broadcast_to(basis, (b, *basis.shape[1:])).astype(dt))
         return (cos_kernel(x, y) @ alpha).reshape(b, ha, wa, -1)
 
 
