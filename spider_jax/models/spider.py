@@ -167,6 +167,32 @@ class SPIDER(nnx.Module):
             "orders": orders,
         }
 
+    def descriptors(self, img0, img1) -> tuple[dict, dict]:
+        """Descriptor heads only, one order (the official ``onlyfm_forward``, run on the high-resolution
+        crop pairs): ``(head1(img0 | 01), head2(img1 | 01))``, each ``{'desc', 'desc_conf', ...}``.
+
+        No warp head and no ``cnn1``. Official-mode BatchNorm statistics are per pair, as in
+        :meth:`encode` (the released code pools them over its whole batch of crops instead)."""
+        check_images(img0, img1, self.cfg.patch_size)
+        p = self.cfg.patch_size
+
+        def encode(img, groups):
+            return {"enc": self.backbone.encode(img)["out"], "vgg": self.cnn2(img, groups)}
+
+        if img0.shape == img1.shape:
+            both = encode(jnp.concatenate([img0, img1]), 2)
+            e0, e1 = _half(both, 0), _half(both, 1)
+        else:
+            e0, e1 = encode(img0, 1), encode(img1, 1)
+        g0, g1 = (img0.shape[1] // p, img0.shape[2] // p), (img1.shape[1] // p, img1.shape[2] // p)
+        d0, d1 = self.backbone.decode(e0["enc"], e1["enc"], g0, g1)["out"]
+        b = img0.shape[0]
+        f0 = jnp.concatenate([e0["enc"], d0], -1).reshape(b, *g0, -1)
+        f1 = jnp.concatenate([e1["enc"], d1], -1).reshape(b, *g1, -1)
+        res0 = self.head1({**dict(zip(FINE_SCALES, e0["vgg"])), 16: f0})
+        res1 = self.head2({**dict(zip(FINE_SCALES, e1["vgg"])), 16: f1})
+        return res0, res1
+
     def refine_highres(self, img0, img1, low12: dict, low21: dict) -> tuple[dict, dict]:
         """High-resolution warp refinement (spec §3.8): ``cnn1`` on the large images, refiners 8→1
         seeded by a low-resolution pass's scale-1 ``{'flow', 'certainty'}`` in each direction."""
