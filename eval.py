@@ -7,6 +7,12 @@
 Writes ``--out`` (JSON: auc5/auc10/auc20 in percent — auc3/5/10 px and MMA for hpatches —, counts, the
 config, OpenCV/JAX versions, timing per pair) and the per-pair CSV beside it. Exit status 2 on a
 missing/malformed dataset file or a refused option, with the reason on stderr.
+
+Scale-out (docs/SCALING.md): the pairs of a batch are split over this process's devices (weights
+replicated; ``--batch`` defaults to the local device count), and under ``jax.distributed``
+(``--coordinator/--num-processes/--process-id``, the JAX_* variables, SLURM/MPI, ``--distributed auto``)
+every process evaluates its own share of the pairs; process 0 gathers the rows and writes the outputs.
+Results are identical for any number of devices, processes and batch size.
 """
 
 from __future__ import annotations
@@ -14,10 +20,13 @@ from __future__ import annotations
 import argparse
 import sys
 
+from spider_jax import distributed
 from spider_jax.eval import BENCHMARKS, make_matcher, run_benchmark
 from spider_jax.eval.common import DatasetError, write_outputs
 
+MULTIHOST = ("coordinator", "num_processes", "process_id", "distributed")
 SPIDER_ONLY = ("weights", "random_weights", "config", "res", "bn_mode", "ensemble", "coarse_size", "fine_size")
+SPIDER_ONLY += ("no_crops",)
 
 
 def parse_args(argv=None):
@@ -33,17 +42,33 @@ def parse_args(argv=None):
     ap.add_argument("--ensemble", default="concat", choices=("concat", "balanced"))
     ap.add_argument("--coarse-size", type=int, default=512)
     ap.add_argument("--fine-size", type=int, default=1600)
+    ap.add_argument("--no-crops", action="store_true", help="--res high: scaled 512 descriptor matches, no crops")
     ap.add_argument("--estimator", default="ransac", choices=("ransac", "usac_magsac"))
     ap.add_argument("--max-pairs", type=int, help="evaluate only the first N pairs (default: all)")
     ap.add_argument("--seed", type=int, default=42)
-    ap.add_argument("--batch", type=int, default=1, help="pairs per forward pass (same-size pairs batch)")
+    ap.add_argument("--batch", type=int, help="pairs per forward pass per process (default: local devices)")
+    ap.add_argument("--devices", type=int, help="split each batch over the first N local devices (default: all)")
     ap.add_argument("--out", help="results JSON (default: results/{bench}_{matcher}.json)")
+    distributed.add_arguments(ap)
     return ap.parse_args(argv)
 
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    distributed.initialize_from_args(args)
+    import jax  # after jax.distributed is up
+
+    from spider_jax.api import data_mesh
+
+    local = jax.local_devices()
+    n_dev = len(local) if args.devices is None else args.devices
+    if not 1 <= n_dev <= len(local):
+        print(f"error: --devices {n_dev}: this process has {len(local)} devices", file=sys.stderr)
+        return 2
+    batch = args.batch or n_dev
     spider_kw = dict(bn_mode=args.bn_mode, coarse_size=args.coarse_size, fine_size=args.fine_size)
+    spider_kw["crops"] = not args.no_crops
+    spider_kw["mesh"] = data_mesh(local[:n_dev]) if n_dev > 1 else None
     try:
         matcher = make_matcher(
             args.matcher, args.weights, args.random_weights, args.config, args.res, ensemble=args.ensemble, **spider_kw
@@ -52,11 +77,12 @@ def main(argv=None) -> int:
     except (DatasetError, ValueError, OSError, ImportError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    summary, rows = run_benchmark(
-        args.bench, pairs, matcher, seed=args.seed, batch=args.batch, estimator=args.estimator
-    )
-    skip = ("out",) if args.matcher == "spider" else ("out", *SPIDER_ONLY)
+    summary, rows = run_benchmark(args.bench, pairs, matcher, seed=args.seed, batch=batch, estimator=args.estimator)
+    if not distributed.is_main_process():
+        return 0
+    skip = ("out", *MULTIHOST) if args.matcher == "spider" else ("out", *MULTIHOST, *SPIDER_ONLY)
     config = {k: v for k, v in vars(args).items() if k not in skip} | matcher.describe()
+    config |= {"batch": batch, "devices_per_process": n_dev, "processes": jax.process_count()}
     out = args.out or f"results/{args.bench}_{args.matcher}.json"
     json_path, csv_path = write_outputs(out, summary, rows, config)
     metrics = " ".join(f"{k}={v:.2f}" for k, v in summary.items() if k.startswith(("auc", "mma")))

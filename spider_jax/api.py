@@ -12,11 +12,14 @@ warp is ``[h, w, 4]`` ordered ``[x0, y0, x1, y1]`` (image 0 first in both direct
 
 Resolutions (spec §1.2, §7.5-7.6): every image is resized as the official code does (long side to 512,
 each side floored to a multiple of 16, Pillow bicubic, anisotropic, K scaled per axis). ``res='high'``
-also resizes to 1600, runs the full 512 pass, then refines the warp at 1600 (``refine_highres``). The
-descriptor crop pairs of the official high-resolution path (spec §7.6.3, MASt3R's coarse-to-fine crops)
-are **not implemented**: the 512 descriptor matches (seed stride 8) scaled to 1600 are used instead, which
-is the official code's own fallback when it finds no crops. High-resolution numbers will therefore differ
-somewhat from the paper's.
+also resizes to 1600, runs the full 512 pass, then refines the warp at 1600 (``refine_highres``); the
+descriptor matches come from **crop pairs** (spec §7.6.3, MASt3R's coarse-to-fine): the 512 descriptor
+matches (seed stride 8) scaled to 1600 choose native-resolution window pairs
+(:mod:`spider_jax.matching.crops`), the descriptor heads run on each pair in one order
+(:meth:`~spider_jax.models.spider.SPIDER.descriptors`), one reciprocal-NN pass per pair (stride 8, seeds in
+image 1's window, ``conf = min`` of the two confidences), and the matches of all windows are concatenated.
+With no window pair (fewer than 10 coarse matches in every window) the scaled coarse matches are used,
+as the official code does; ``crops=False`` always uses them.
 
 BatchNorm mode: ``'official'`` by default (per-pair statistics, see
 :class:`spider_jax.models.layers.BatchNorm`). The released evaluation never calls ``model.eval()``, so the
@@ -36,18 +39,32 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
+from jax.sharding import NamedSharding, PartitionSpec
 
 from spider_jax.config import SpiderConfig
 from spider_jax.convert.load import model_from_pure_dict
 from spider_jax.geometry import coords
+from spider_jax.matching.crops import cut, select_crop_pairs
 from spider_jax.matching.dense import match_single, sample_threshold_balanced
 from spider_jax.matching.ensemble import ENSEMBLES, EnsembleMatches
-from spider_jax.matching.reciprocal import extract_correspondences
+from spider_jax.matching.reciprocal import extract_correspondences, fast_reciprocal_nns
 from spider_jax.models.spider import SPIDER
 from spider_jax.preprocess import load_image, resize_image_with_intrinsics
 
 COARSE_SIZE, FINE_SIZE = 512, 1600
 RESOLUTIONS = ("low", "high")
+DATA_AXIS = "data"
+
+
+def data_mesh(devices: Sequence[jax.Device] | None = None) -> jax.sharding.Mesh:
+    """A 1-D ``'data'`` mesh over ``devices`` (default: this process's devices) for batched inference.
+
+    Inference is data parallel only: SPIDER's weights (1.3 GB in float32) fit every accelerator, so they
+    are replicated and no collective runs inside a forward pass. Across hosts every process takes its own
+    share of the pairs (``spider_jax.eval.common.evaluate``) with a mesh over its local devices.
+    """
+    devices = list(devices if devices is not None else jax.local_devices())
+    return jax.sharding.Mesh(np.array(devices), (DATA_AXIS,), axis_types=(jax.sharding.AxisType.Auto,))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,6 +82,9 @@ class MatchResult:
     K0, K1: ``[3, 3]`` intrinsics scaled to the warp resolution (what the official protocol passes to
       RANSAC), or ``None`` when none were given.
     res: ``'low'`` (warp at 512) or ``'high'`` (warp at 1600).
+    fine_desc_matches: ``res='high'`` with crops: ``(xy0 [M, 2], xy1 [M, 2], conf [M])`` float32 descriptor
+      matches from the crop pairs, pixel indices of the 1600 images (``None``: no crops, or low res).
+    n_crop_pairs: how many window pairs produced them.
     """
 
     warp12: jax.Array
@@ -80,6 +100,8 @@ class MatchResult:
     K0: np.ndarray | None
     K1: np.ndarray | None
     res: str
+    fine_desc_matches: tuple | None = None
+    n_crop_pairs: int = 0
 
     @property
     def warp_shape0(self) -> tuple[int, int]:
@@ -151,9 +173,16 @@ def _high_pass(model: SPIDER, img0, img1, low: dict) -> dict:
     return out
 
 
+def _crop_pass(model: SPIDER, crops0, crops1):
+    """Descriptor heads on crop pairs, one order: ``(desc0, conf0, desc1, conf1)``."""
+    r0, r1 = model.descriptors(crops0, crops1)
+    return r0["desc"], r0["desc_conf"], r1["desc"], r1["desc_conf"]
+
+
 # Module-level, so every matcher of the same architecture and BatchNorm mode shares the compiled passes.
 _low_pass_jit = nnx.jit(_low_pass)
 _high_pass_jit = nnx.jit(_high_pass)
+_crop_pass_jit = nnx.jit(_crop_pass)
 
 
 class SpiderMatcher:
@@ -164,12 +193,34 @@ class SpiderMatcher:
       model: a :class:`~spider_jax.models.spider.SPIDER`.
       bn_mode: ``'official'`` (default, see the module docstring) or ``'eval'``.
       coarse_size, fine_size: long-side targets of the low-resolution pass and of ``res='high'``.
+      mesh: optional 1-D :class:`jax.sharding.Mesh` with axis ``'data'`` (:func:`data_mesh`): the weights
+        are replicated on its devices and every batch of :meth:`match_batch` is split over them (padded
+        to a multiple of the device count by repeating its last pair; per-pair BatchNorm statistics keep
+        the padding from touching real pairs). ``None``: the default device.
+      crops: ``res='high'`` descriptor matches from crop pairs (module docstring); ``False``: the scaled
+        512 matches. crop_batch: crop pairs per forward pass (padded to a power of two, at most this).
     """
 
-    def __init__(self, model: SPIDER, *, bn_mode: str = "official", coarse_size=COARSE_SIZE, fine_size=FINE_SIZE):
+    def __init__(
+        self,
+        model: SPIDER,
+        *,
+        bn_mode: str = "official",
+        coarse_size=COARSE_SIZE,
+        fine_size=FINE_SIZE,
+        mesh: jax.sharding.Mesh | None = None,
+        crops: bool = True,
+        crop_batch: int = 16,
+    ):
         model.set_bn_mode(bn_mode)
-        self.model, self.bn_mode = model, bn_mode
+        self.model, self.bn_mode, self.mesh = model, bn_mode, mesh
         self.coarse_size, self.fine_size = coarse_size, fine_size
+        self.crops, self.crop_batch = crops, crop_batch
+        if mesh is not None:
+            if mesh.axis_names != (DATA_AXIS,):
+                raise ValueError(f"the matcher's mesh must have the single axis {DATA_AXIS!r}, got {mesh.axis_names}")
+            replicated = NamedSharding(mesh, PartitionSpec())
+            nnx.update(model, jax.device_put(nnx.state(model), replicated))
 
     @classmethod
     def from_pretrained(cls, path, **kwargs) -> SpiderMatcher:
@@ -223,7 +274,10 @@ class SpiderMatcher:
         for idx in groups.values():
             for i, out in zip(idx, self._run([prepared[i]["arrays"] for i in idx], res)):
                 p = prepared[i]
-                results[i] = MatchResult(**out, shape0=p["shape0"], shape1=p["shape1"], K0=p["K0"], K1=p["K1"], res=res)
+                r = MatchResult(**out, shape0=p["shape0"], shape1=p["shape1"], K0=p["K0"], K1=p["K1"], res=res)
+                if res == "high" and self.crops:
+                    r = self._with_crop_matches(r, *p["arrays"][2:])
+                results[i] = r
         return results
 
     def _prepare(self, image0, image1, K0, K1, res: str) -> dict:
@@ -238,12 +292,53 @@ class SpiderMatcher:
 
     def _run(self, batch: list, res: str) -> list[dict]:
         """Run the jitted passes on same-shape pairs; returns per-pair dicts of MatchResult's arrays."""
-        stacked = [jnp.asarray(np.stack(a)) for a in zip(*batch)]
+        stacked = self._to_device([np.stack(a) for a in zip(*batch)])
         out = _low_pass_jit(self.model, stacked[0], stacked[1])
         dense = _high_pass_jit(self.model, stacked[2], stacked[3], out) if res == "high" else out
         keys = ("warp12", "certainty12", "warp21", "certainty21")
         fields = {k: dense[k] for k in keys} | {k: out[k] for k in ("desc0", "desc1", "desc_conf0", "desc_conf1")}
         return [{k: v[i] for k, v in fields.items()} for i in range(len(batch))]
+
+    def _to_device(self, arrays: list[np.ndarray], size: int | None = None) -> list[jax.Array]:
+        """Batches on the default device, or padded to ``size`` (default: the batch) rounded up to the mesh
+        size and split over the mesh. Padding repeats the last element (per-pair statistics: harmless)."""
+        n = len(arrays[0])
+        size = max(size or n, n)
+        if self.mesh is not None:
+            size += -size % self.mesh.size
+        padded = [np.concatenate([a, np.repeat(a[-1:], size - n, 0)]) if size > n else a for a in arrays]
+        if self.mesh is None:
+            return [jnp.asarray(a) for a in padded]
+        split = NamedSharding(self.mesh, PartitionSpec(DATA_AXIS))
+        return [jax.device_put(a, split) for a in padded]
+
+    def _with_crop_matches(self, result: MatchResult, big0: np.ndarray, big1: np.ndarray) -> MatchResult:
+        """``result`` with the crop-pair descriptor matches of spec §7.6.3 (module docstring)."""
+        xy0, xy1, _ = self.descriptor_matches(result, subsample=8)
+        (hf0, wf0), (hf1, wf1) = big0.shape[:2], big1.shape[:2]
+        s0 = np.array([wf0 / result.desc_shape0[1], hf0 / result.desc_shape0[0]])
+        s1 = np.array([wf1 / result.desc_shape1[1], hf1 / result.desc_shape1[0]])
+        shapes, p = (big0.shape[:2], big1.shape[:2]), self.model.cfg.patch_size
+        cells0, cells1 = select_crop_pairs(*shapes, xy0 * s0, xy1 * s1, self.coarse_size, patch=p)
+        if not len(cells0):
+            return result
+        n, outs = len(cells0), []
+        for start in range(0, n, self.crop_batch):
+            chunk = slice(start, min(start + self.crop_batch, n))
+            crops = [np.stack([cut(big, c) for c in cells[chunk]]) for big, cells in ((big0, cells0), (big1, cells1))]
+            m = len(crops[0])
+            out = _crop_pass_jit(self.model, *self._to_device(crops, min(self.crop_batch, 1 << (m - 1).bit_length())))
+            outs.append([np.asarray(v[:m]) for v in out])
+        d0, q0, d1, q1 = (np.concatenate([o[k] for o in outs]) for k in range(4))
+        m0, m1, conf = [], [], []
+        for k in range(n):
+            # Seeds in image 1's window, as the official ``fast_reciprocal_NNs(desc2, desc1, 8)``.
+            x1, x0 = fast_reciprocal_nns(d1[k], d0[k], subsample=8)
+            conf.append(np.minimum(q1[k][x1[:, 1], x1[:, 0]], q0[k][x0[:, 1], x0[:, 0]]))
+            m0.append(x0 + cells0[k][:2])
+            m1.append(x1 + cells1[k][:2])
+        matches = tuple(np.concatenate(v).astype(np.float32) for v in (m0, m1, conf))
+        return dataclasses.replace(result, fine_desc_matches=matches, n_crop_pairs=n)
 
     # -- sparse matches ---------------------------------------------------------------------------
     @staticmethod
@@ -293,13 +388,16 @@ class SpiderMatcher:
           subsample: descriptor seed stride (:meth:`descriptor_matches`).
         """
         (hw0, ww0), (hw1, ww1) = result.warp_shape0, result.warp_shape1
-        xy0, xy1, fm_conf = self.descriptor_matches(result, subsample)
-        # High resolution: 512 descriptor indices scaled to the 1600 images, as the official code does.
-        s0 = np.array([ww0 / result.desc_shape0[1], hw0 / result.desc_shape0[0]], np.float32)
-        s1 = np.array([ww1 / result.desc_shape1[1], hw1 / result.desc_shape1[0]], np.float32)
+        if result.fine_desc_matches is not None and subsample is None:  # high resolution, crop pairs
+            desc = result.fine_desc_matches
+        else:  # 512 descriptor indices, scaled to the 1600 images at high resolution (official fallback)
+            xy0, xy1, fm_conf = self.descriptor_matches(result, subsample)
+            s0 = np.array([ww0 / result.desc_shape0[1], hw0 / result.desc_shape0[0]], np.float32)
+            s1 = np.array([ww1 / result.desc_shape1[1], hw1 / result.desc_shape1[0]], np.float32)
+            desc = (xy0 * s0, xy1 * s1, fm_conf)
         samples, warp_conf = self.sample(result, key, num)
         warp_kpts = self.to_pixel_coordinates(samples, hw0, ww0, hw1, ww1)
-        m: EnsembleMatches = ENSEMBLES[ensemble]((xy0 * s0, xy1 * s1, fm_conf), (*warp_kpts, warp_conf), **kw)
+        m: EnsembleMatches = ENSEMBLES[ensemble](desc, (*warp_kpts, warp_conf), **kw)
         back0 = np.array([result.shape0[1] / ww0, result.shape0[0] / hw0], np.float32)
         back1 = np.array([result.shape1[1] / ww1, result.shape1[0] / hw1], np.float32)
         return Matches(m.kpts0 * back0, m.kpts1 * back1, m.kpts0, m.kpts1, m.conf, m.source, result.K0, result.K1)

@@ -88,6 +88,19 @@ def maybe_initialize(
     return True
 
 
+def add_arguments(parser) -> None:
+    """The multi-host flags shared by ``train.py`` and ``eval.py`` (read by :func:`initialize_from_args`)."""
+    parser.add_argument("--coordinator", help="multi-host: host:port of process 0 (or JAX_COORDINATOR_ADDRESS)")
+    parser.add_argument("--num-processes", type=int, help="multi-host: number of processes (or JAX_NUM_PROCESSES)")
+    parser.add_argument("--process-id", type=int, help="multi-host: this process's index (or JAX_PROCESS_ID)")
+    parser.add_argument("--distributed", choices=("auto",), help="auto: let JAX detect the cluster (TPU slices)")
+
+
+def initialize_from_args(args) -> bool:
+    """:func:`maybe_initialize` from the flags of :func:`add_arguments`."""
+    return maybe_initialize(args.coordinator, args.num_processes, args.process_id, auto=args.distributed == "auto")
+
+
 def is_main_process() -> bool:
     return jax.process_index() == 0
 

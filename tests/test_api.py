@@ -132,8 +132,41 @@ def test_high_resolution(matcher, high, pair):
     assert high.warp_shape0 == (96, 128) and high.desc_shape0 == (48, 64) and high.res == "high"
     np.testing.assert_allclose(high.K0, pair["K1"])  # 96x128 at fine size 128: scale 1
     m = matcher.match_keypoints(high, jax.random.key(1), num=200)
+    assert high.n_crop_pairs > 0  # crop pairs of 48x64 windows of the 96x128 images
+    fine0, fine1, fine_conf = high.fine_desc_matches
+    np.testing.assert_allclose(m.kpts0_res[: len(fine0)], fine0)  # the crop matches come first
+    assert (fine0 >= 0).all() and (fine0 < [128, 96]).all() and (fine1 < [128, 96]).all()
+    assert (fine_conf > 0).all()
     xy0 = matcher.descriptor_matches(high)[0]  # seed stride 8 at high resolution
-    np.testing.assert_allclose(m.kpts0_res[: len(xy0)], xy0 * 2)  # 512-pass indices scaled to the fine image
+    scaled = matcher.match_keypoints(high, jax.random.key(1), num=200, subsample=8)  # the official fallback
+    np.testing.assert_allclose(scaled.kpts0_res[: len(xy0)], xy0 * 2)  # 512-pass indices scaled to the fine image
+
+
+def test_crop_pairs_recomputed_by_hand(matcher, high, pair):
+    """The first crop pair's matches = descriptor heads on the two windows + one reciprocal-NN pass (seeds
+    in image 1's window) + the windows' offsets; conf = min of the two confidences."""
+    from spider_jax.matching.crops import cut, select_crop_pairs
+    from spider_jax.matching.reciprocal import fast_reciprocal_nns
+
+    big0, big1 = matcher._prepare(pair["image1"], pair["image2"], None, None, "high")["arrays"][2:]
+    xy0, xy1, _ = matcher.descriptor_matches(high, subsample=8)
+    c0, c1 = select_crop_pairs((96, 128), (96, 128), xy0 * 2, xy1 * 2, maxdim=64)
+    assert len(c0) == high.n_crop_pairs and (c0[:, 2] - c0[:, 0] == 64).all() and (c0[:, 3] - c0[:, 1] == 48).all()
+    r0, r1 = matcher.model.descriptors(cut(big0, c0[0])[None], cut(big1, c1[0])[None])
+    x1, x0 = fast_reciprocal_nns(np.asarray(r1["desc"][0]), np.asarray(r0["desc"][0]), subsample=8)
+    n = len(x0)
+    fine0, fine1, conf = high.fine_desc_matches
+    np.testing.assert_array_equal(fine0[:n], x0 + c0[0][:2])
+    np.testing.assert_array_equal(fine1[:n], x1 + c1[0][:2])
+    q0, q1 = np.asarray(r0["desc_conf"][0]), np.asarray(r1["desc_conf"][0])
+    q = np.minimum(q1[x1[:, 1], x1[:, 0]], q0[x0[:, 1], x0[:, 0]])
+    np.testing.assert_allclose(conf[:n], q, rtol=1e-5)
+
+
+def test_no_crops_option_uses_scaled_matches(micro_meta, pair):
+    m = SpiderMatcher.from_fixture_rule(micro_meta, coarse_size=64, fine_size=128, crops=False)
+    r = m.match(pair["image1"], pair["image2"], res="high")
+    assert r.fine_desc_matches is None and r.n_crop_pairs == 0
 
 
 def test_ensemble_functions():

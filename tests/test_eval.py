@@ -224,6 +224,11 @@ def test_spider_refuses_random_weights(roots, capsys):
     )
 
 
+def test_refuses_more_devices_than_the_process_has(roots, capsys):
+    args = ["--bench", "scannet1500", "--data-root", str(roots / "sn"), "--matcher", "sift", "--devices", "64"]
+    _expect_error(capsys, args, "--devices 64", "devices")
+
+
 # ---------------------------------------------------------------------------------------------- real data
 def _find(*names) -> Path:
     """The folder holding all ``names`` among the known install locations, or skip."""

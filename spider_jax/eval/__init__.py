@@ -28,7 +28,8 @@ def make_matcher(name="spider", weights=None, random_weights=False, config=None,
     is set explicitly (smoke tests only; ``config`` then picks the architecture, default the released one).
 
     Args:
-      spider_kw: ``bn_mode``, ``coarse_size``, ``fine_size`` (:class:`SpiderMatcher`), ``num``, ``ensemble``.
+      spider_kw: ``bn_mode``, ``coarse_size``, ``fine_size``, ``mesh``, ``crops`` (:class:`SpiderMatcher`),
+        ``num``, ``ensemble``.
     Raises:
       ValueError: a refused or contradictory combination, with the reason.
     """

@@ -115,6 +115,8 @@ class SpiderPairMatcher:
             "bn_mode": m.bn_mode,
             "coarse_size": m.coarse_size,
             "fine_size": m.fine_size,
+            "crops": m.crops,
+            "devices": 1 if m.mesh is None else m.mesh.size,
             "model_config": json.loads(m.model.cfg.to_json()),
         }
 
@@ -192,34 +194,74 @@ def chunks(items, size: int):
         yield i, items[i : i + max(size, 1)]
 
 
+def evaluate(pairs, matcher, score, *, seed: int = 42, batch: int = 1, label: str = "eval") -> list[dict]:
+    """Match and score ``pairs``; returns one row per pair, in order, on every process.
+
+    Each of the ``jax.process_count()`` processes takes pairs ``process_index, process_index + P, ...``
+    (strided, so every process gets a similar mix of image sizes), matches them ``batch`` at a time on its
+    own devices and scores them; the rows are then all-gathered (:func:`all_gather_json`), so results do
+    not depend on the number of processes. Pair ``i`` draws its warp samples with
+    ``fold_in(key(seed), i)`` and ``score(i, pair, matches)`` gets ``i`` for its own randomness, so
+    results do not depend on ``batch`` either. Only process 0 draws the progress bar.
+    """
+    key, rank, count = jax.random.key(seed), jax.process_index(), jax.process_count()
+    mine = list(range(rank, len(pairs), count))
+    bar = Progress(len(mine), label if count == 1 else f"{label} [process 0 of {count}]")
+    rows: dict[int, dict] = {}
+    for _, idx in chunks(mine, batch):
+        t0 = time.perf_counter()
+        matches = matcher.match_pairs([pairs[i] for i in idx], [jax.random.fold_in(key, i) for i in idx])
+        match_s = (time.perf_counter() - t0) / len(idx)
+        for i, m in zip(idx, matches):
+            rows[i] = {"pair": pairs[i].name, **score(i, pairs[i], m), "match_s": round(match_s, 4)}
+            if rank == 0:
+                bar.update()
+    if count > 1:
+        rows = {int(i): r for part in all_gather_json({str(i): r for i, r in rows.items()}) for i, r in part.items()}
+    return [rows[i] for i in range(len(pairs))]
+
+
+def all_gather_json(obj) -> list:
+    """``obj`` (JSON-serialisable; floats may be inf/nan) of every process, in process order.
+
+    Two ``process_allgather`` collectives (the byte lengths, then the padded bytes): no shared file
+    system is needed, and it works wherever training's collectives do (gloo on CPU).
+    """
+    from jax.experimental import multihost_utils
+
+    data = np.frombuffer(json.dumps(obj, default=float).encode(), np.uint8)
+    sizes = np.asarray(multihost_utils.process_allgather(np.array([data.size], np.int32))).reshape(-1)
+    padded = np.zeros(int(sizes.max()), np.uint8)
+    padded[: data.size] = data
+    gathered = np.asarray(multihost_utils.process_allgather(padded)).reshape(len(sizes), -1)
+    return [json.loads(gathered[p, : sizes[p]].tobytes()) for p in range(len(sizes))]
+
+
 def run_pose(pairs, matcher, seed: int = 42, batch: int = 1, estimator: str = "ransac", label="pose"):
     """The official pose protocol (spec §8.1) over ``pairs``: 5 shuffled RANSAC runs per pair, failures 90°.
 
     RANSAC sees the keypoints at the matching resolution with the intrinsics scaled to it (``kpts*_res``,
-    ``K0``, ``K1`` of :class:`~spider_jax.api.Matches`), as the official code does. The warp sampling key of
-    pair ``i`` is ``fold_in(key(seed), i)``, so results do not depend on ``batch``.
+    ``K0``, ``K1`` of :class:`~spider_jax.api.Matches`), as the official code does. Pair ``i`` shuffles
+    with ``numpy.random.default_rng((seed, i))`` and samples the warp with ``fold_in(key(seed), i)``, so
+    results depend neither on ``batch`` nor on the number of processes (:func:`evaluate`).
 
     Returns:
       ``(summary, rows)``: AUC@5/10/20 and mAP in percent, counts, timings; one CSV row per pair.
     """
-    rng, key = np.random.default_rng(seed), jax.random.key(seed)
-    rows, errors, bar = [], [], Progress(len(pairs), label)
-    for start, chunk in chunks(pairs, batch):
+
+    def score(i, pair, m):
         t0 = time.perf_counter()
-        matches = matcher.match_pairs(chunk, [jax.random.fold_in(key, start + j) for j in range(len(chunk))])
-        match_s = (time.perf_counter() - t0) / len(chunk)
-        for pair, m in zip(chunk, matches):
-            t0 = time.perf_counter()
-            e = eval_pair_pose(m.kpts0_res, m.kpts1_res, m.K0, m.K1, pair.T_0to1, rng=rng, method=estimator)
-            errors.append(e.e_pose)
-            rows.append(_pose_row(pair, m, e, match_s, time.perf_counter() - t0))
-            bar.update()
+        rng = np.random.default_rng((seed, i))
+        e = eval_pair_pose(m.kpts0_res, m.kpts1_res, m.K0, m.K1, pair.T_0to1, rng=rng, method=estimator)
+        return _pose_row(m, e, time.perf_counter() - t0)
+
+    rows = evaluate(pairs, matcher, score, seed=seed, batch=batch, label=label)
+    errors = [np.asarray(r.pop("_e_pose"), np.float64) for r in rows]
     return _pose_summary(np.concatenate(errors) if errors else np.zeros(0), rows), rows
 
 
-def _pose_row(pair, m: Matches, e, match_s: float, pose_s: float) -> dict:
+def _pose_row(m: Matches, e, pose_s: float) -> dict:
     return {
-        "pair": pair.name,
         "n_matches": len(m),
         "n_descriptor_matches": int((m.source == 0).sum()),
         "e_t_mean": float(e.e_t.mean()),
@@ -228,8 +270,8 @@ def _pose_row(pair, m: Matches, e, match_s: float, pose_s: float) -> dict:
         "e_pose_max": float(e.e_pose.max()),
         "n_failed": e.n_failed,
         "n_opencv_errors": e.n_opencv_errors,
-        "match_s": round(match_s, 4),
         "pose_s": round(pose_s, 4),
+        "_e_pose": e.e_pose.tolist(),  # the per-repetition errors behind the AUC (not a CSV column)
     }
 
 

@@ -10,13 +10,11 @@ from __future__ import annotations
 
 import glob
 import os
-import time
 
-import jax
 import numpy as np
 from PIL import Image
 
-from spider_jax.eval.common import HomographyPair, Progress, chunks, dataset_error, matrix
+from spider_jax.eval.common import HomographyPair, dataset_error, evaluate, matrix
 from spider_jax.geometry.homography import corner_error, estimate_homography, mean_matching_accuracy
 from spider_jax.geometry.pose import pose_auc
 
@@ -84,17 +82,14 @@ def eval_pair(kpts0, kpts1, H_gt, size0, size1, method: str = "ransac") -> dict:
 
 
 def run_homography(pairs, matcher, seed: int = 42, batch: int = 1, estimator: str = "ransac", label="homography"):
-    """Match every pair and score it with :func:`eval_pair`. Returns ``(summary, rows)`` like ``run_pose``."""
-    key, rows, bar = jax.random.key(seed), [], Progress(len(pairs), label)
-    for start, chunk in chunks(pairs, batch):
-        t0 = time.perf_counter()
-        matches = matcher.match_pairs(chunk, [jax.random.fold_in(key, start + j) for j in range(len(chunk))])
-        match_s = (time.perf_counter() - t0) / len(chunk)
-        for pair, m in zip(chunk, matches):
-            sizes = [_size(p) for p in (pair.image0, pair.image1)]
-            row = eval_pair(m.kpts0, m.kpts1, pair.H_0to1, *sizes, method=estimator)
-            rows.append({"pair": pair.name, **row, "match_s": round(match_s, 4)})
-            bar.update()
+    """Match every pair and score it with :func:`eval_pair`. Returns ``(summary, rows)`` like ``run_pose``
+    (and, like it, runs on several processes through :func:`~spider_jax.eval.common.evaluate`)."""
+
+    def score(i, pair, m):
+        sizes = [_size(p) for p in (pair.image0, pair.image1)]
+        return eval_pair(m.kpts0, m.kpts1, pair.H_0to1, *sizes, method=estimator)
+
+    rows = evaluate(pairs, matcher, score, seed=seed, batch=batch, label=label)
     errors = np.array([r["corner_error"] for r in rows])
     summary = {f"auc{t}": 100 * a for t, a in zip(CORNER_THRESHOLDS, pose_auc(errors, CORNER_THRESHOLDS))}
     summary |= {f"mma{t}": 100 * float(np.mean([r[f"mma{t}"] for r in rows])) for t in MMA_THRESHOLDS}
