@@ -13,7 +13,7 @@ import pytest
 from flax import nnx
 
 from spider_jax.train import trainer
-from spider_jax.train.config import apply_overrides, load_config
+from spider_jax.train.config import apply_overrides, from_json, load_config, to_json
 from spider_jax.train.step import CHECKPOINTED
 
 STEPS, CKPT, KILL = 24, 12, 15
@@ -116,6 +116,13 @@ def test_non_finite_step_stops_before_saving(tmp_path, monkeypatch):
     with pytest.raises(trainer.NonFiniteError, match="step 3 .*last checkpoint is step 2"):
         trainer.train(cfg, str(tmp_path))
     assert os.listdir(tmp_path / "checkpoints") == ["2"]
+
+
+@pytest.mark.parametrize("name", ["warp_head", "feature_head", "warp_head_tiny", "feature_head_tiny"])
+def test_config_json_roundtrip(name):
+    """A workdir's config.json reads back into the same TrainConfig (bench/real_pair_eval.py uses it)."""
+    cfg = load_config(name)
+    assert from_json(to_json(cfg)) == cfg
 
 
 def test_overrides():

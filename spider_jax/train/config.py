@@ -87,6 +87,29 @@ def to_json(cfg: TrainConfig) -> str:
     return json.dumps(dataclasses.asdict(cfg), indent=1, sort_keys=True)
 
 
+def from_json(text: str) -> TrainConfig:
+    """Inverse of :func:`to_json` (a workdir's ``config.json``): JSON lists become tuples again."""
+
+    def tup(v):
+        return tuple(tup(x) for x in v) if isinstance(v, list) else v
+
+    def build(cls, values: dict):
+        return cls(**{k: tup(v) for k, v in values.items()})
+
+    d = json.loads(text)
+    data = {**d["data"], "sources": tuple(build(SourceConfig, s) for s in d["data"]["sources"])}
+    return build(
+        TrainConfig,
+        {
+            **d,
+            "model": SpiderConfig.from_json(json.dumps(d["model"])),
+            "data": build(DataConfig, data),
+            "eval_source": build(SourceConfig, d["eval_source"]),
+            "optim": build(OptimConfig, d["optim"]),
+        },
+    )
+
+
 def _parse(text: str, current: Any):
     try:
         value = ast.literal_eval(text)
