@@ -6,8 +6,11 @@ Command::
 
 256 correspondences per pair (half negatives); random backbone and VGG. ``tests/test_train.py`` runs it
 for 3 steps (train + held-out evaluation). Expected time: a compile of ~40-60 s, then ~0.3 s per step
-on 2 CPU cores. Expected result: not measured beyond that smoke test (the warp head's run was the
-bounded CPU run of this task).
+on 2 CPU cores. Expected result (measured: ``--steps 2000 data.sources.0.length=200 eval_every=250``,
+8 min on 2 shared cores, 0.22 s per step): held-out matching accuracy (the GT partner is the nearest of
+the 256 sampled descriptors of the other image; chance 1/256) 0.004 at initialisation -> 0.25 (250 steps)
+-> 0.36 (1000) -> 0.40 (1750-2000), held-out loss 16.7 -> -5.0 (the confidence term makes it negative),
+train accuracy 0.43.
 """
 
 from spider_jax.data.pipeline import DataConfig, SourceConfig

@@ -12,6 +12,12 @@ Expected result (measured, 3000 steps; held-out pairs, BatchNorm 'official'): EP
 step 1000 (best) -> 7.1 px at 3000; PCK@1/3/5 px 0.001/0.009/0.034 -> 0.037/0.258/0.508 (step 1000) ->
 0.027/0.186/0.383. Training pairs reach EPE 4.1 px, PCK@3 0.49: 200 scenes are too few, it overfits
 after ~1000 steps. The loss falls from 7.3 to 3.4 (train) and 7.3 -> 5.8 (held out, step 1000).
+
+Real pair (``bench/real_pair_eval.py --workdir DIR``: Middlebury motorcycle, GT from its disparity, at
+64 x 48): EPE 24.7 px at initialisation -> 6.2 / 4.2 / 7.3 px at steps 2000 / 2500 / 3000, PCK@5 0.05 ->
+0.38 / 0.60 / 0.25. The trained model moves far towards the truth but does **not** beat the identity warp
+(EPE 2.95 px, PCK@5 0.99: at 64 px wide the disparities are only a few pixels); at 128 x 96, a size it
+never saw, it fails (EPE ~33 px vs 5.9 for the identity). A synthetic-only toy, not a stereo matcher.
 """
 
 from spider_jax.data.pipeline import DataConfig, SourceConfig
