@@ -43,9 +43,10 @@ def emit(**row) -> None:
 
 
 def timed(fn, args, runs: int):
-    """``(compile_s, median_run_s)``; ``fn`` is jitted here and every run blocks on its outputs."""
-    compile_s, times = bench_timed(jax.jit(fn), *args, runs=runs)
-    return compile_s, statistics.median(times)
+    """``(compile_s, first_run_s, median_run_s)``; ``fn`` is jitted here, every run blocks on its outputs,
+    the first run is timed apart (it is slow on XLA:CPU; ``spider_jax.bench.timed``)."""
+    compile_s, first_s, times = bench_timed(jax.jit(fn), *args, runs=runs)
+    return compile_s, first_s, statistics.median(times)
 
 
 def bench_step(cfg, batch, runs: int) -> dict:
@@ -65,7 +66,9 @@ def bench_step(cfg, batch, runs: int) -> dict:
         times.append(time.perf_counter() - t0)
     n_params = sum(x.size for x in jax.tree.leaves(state["params"]))
     n_frozen = sum(x.size for x in jax.tree.leaves(state["frozen"]))
-    return dict(build_s=build_s, compile_s=compile_s, step_s=statistics.median(times), steps=times,
+    # The first step is slow on XLA:CPU (see spider_jax.bench.timed): the median leaves it out.
+    steady = times[1:] or times
+    return dict(build_s=build_s, compile_s=compile_s, step_s=statistics.median(steady), steps=times,
                 trainable_params=n_params, frozen_params=n_frozen, loss=float(metrics["loss"]))  # fmt: skip
 
 
@@ -81,7 +84,9 @@ def bench_stages(cfg, batch, runs: int, common: dict) -> None:
     gd_wh, wh = nnx.split(model.warp_head)
 
     def report(stage, result):
-        emit(what="stage", stage=stage, **common, compile_s=result[0], run_s=result[1], peak_rss_gb=peak_rss_gb())
+        compile_s, first_s, run_s = result
+        emit(what="stage", stage=stage, **common, compile_s=compile_s, first_run_s=first_s, run_s=run_s,
+             peak_rss_gb=peak_rss_gb())  # fmt: skip
 
     def backbone(s, img):
         return S.encode_pairs(nnx.merge(gd_bb, s), img, dtype)

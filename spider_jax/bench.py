@@ -35,16 +35,22 @@ def peak_rss_gb() -> float:
 
 
 def timed(fn, *args, runs: int):
-    """(compile_s, [run_s...]) of a jitted ``fn``; every run blocks on all outputs."""
+    """``(compile_s, first_run_s, [run_s...])`` of a jitted ``fn``; every run blocks on all outputs.
+
+    The first run is timed on its own and not counted among ``runs``: on XLA:CPU it is much slower than
+    the next ones (the decoders: 19.6 s, then 7.1 s), so a median over few runs that include it is wrong.
+    """
     t0 = time.perf_counter()
     compiled = fn.lower(*args).compile()
     compile_s = time.perf_counter() - t0
-    times = []
+    t0 = time.perf_counter()
+    jax.block_until_ready(compiled(*args))
+    first_s, times = time.perf_counter() - t0, []
     for _ in range(runs):
         t0 = time.perf_counter()
         jax.block_until_ready(compiled(*args))
         times.append(time.perf_counter() - t0)
-    return compile_s, times
+    return compile_s, first_s, times
 
 
 def _outputs(sym: dict) -> dict:
@@ -117,7 +123,7 @@ def main(argv=None) -> int:
     x0, x1 = (jnp.asarray(rng.uniform(-1, 1, (1, h, w, 3)), dtype) for _ in range(2))
     fns = stage_fns(graphdef)
     flops = OFFICIAL_FLOPS_384x512 * (h * w) / (384 * 512)
-    comp, times = timed(fns["total"], state, x0, x1, runs=args.runs)
+    comp, first, times = timed(fns["total"], state, x0, x1, runs=args.runs)
     med = statistics.median(times)
     report = {
         "bench": "symmetric_inference",
@@ -127,6 +133,7 @@ def main(argv=None) -> int:
         "dtype": args.dtype,
         "init_s": round(init_s, 2),
         "compile_s": round(comp, 2),
+        "first_run_s": round(first, 2),
         "run_s": [round(t, 3) for t in times],
         "median_s": round(med, 3),
         "gflops_per_s": round(flops / med / 1e9, 1),
@@ -137,12 +144,13 @@ def main(argv=None) -> int:
     if args.stages:
         both = jnp.concatenate([x0, x1])
         for name in ("encoder (both images)", "vgg x2 (both images)", "encode (all per-image work)"):
-            c, t = timed(fns[name], state, both, runs=args.runs)
-            print(json.dumps({"stage": name, "compile_s": round(c, 2), "median_s": round(statistics.median(t), 3)}))
+            c, f, t = timed(fns[name], state, both, runs=args.runs)
+            row = {"stage": name, "compile_s": round(c, 2), "first_run_s": round(f, 2)}
+            print(json.dumps({**row, "median_s": round(statistics.median(t), 3)}))
         enc = jax.jit(fns["encode (all per-image work)"])(state, both)
-        c, t = timed(fns["decoders (both orders)"], state, enc, runs=args.runs)
-        print(json.dumps({"stage": "decoders (both orders)", "compile_s": round(c, 2),
-                          "median_s": round(statistics.median(t), 3)}))  # fmt: skip
+        c, f, t = timed(fns["decoders (both orders)"], state, enc, runs=args.runs)
+        row = {"stage": "decoders (both orders)", "compile_s": round(c, 2), "first_run_s": round(f, 2)}
+        print(json.dumps({**row, "median_s": round(statistics.median(t), 3)}))
     return 0
 
 
