@@ -10,7 +10,6 @@ from __future__ import annotations
 import csv
 import json
 import os
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -21,6 +20,7 @@ import pytest
 from spider_jax.data import synthetic as S
 
 from .conftest import DATA
+from .processes import free_port, run_processes
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -28,12 +28,6 @@ ROOT = Path(__file__).resolve().parents[1]
 def _env(devices: int) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_")}
     return env | {"XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}", "PYTHONPATH": str(ROOT)}
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.mark.slow
@@ -71,26 +65,10 @@ def test_eval_two_processes_match_one_process(tmp_path):
                          capture_output=True, text=True, timeout=timeout)  # fmt: skip
     assert ref.returncode == 0, ref.stderr[-4000:]
 
-    port, out = _free_port(), tmp_path / "two.json"
-    logs = [tmp_path / f"process{i}.log" for i in (0, 1)]  # files, not pipes: a full pipe would stall gloo
-    procs = []
-    try:
-        for pid, log in enumerate(logs):
-            flags = ["--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(pid)]
-            cmd = [*_eval_args(root, out), *flags]
-            with open(log, "w") as f:
-                procs.append(subprocess.Popen(cmd, cwd=ROOT, env=_env(2), stdout=f, stderr=f))
-        for p in procs:
-            p.wait(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        pytest.fail(f"2-process eval did not finish in {timeout} s")
-    finally:
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-                p.wait()
-    for pid, (p, log) in enumerate(zip(procs, logs, strict=True)):
-        assert p.returncode == 0, f"process {pid} failed:\n{log.read_text()[-4000:]}"
+    port, out = free_port(), tmp_path / "two.json"
+    logs = [tmp_path / f"process{i}.log" for i in (0, 1)]
+    flags = [["--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i)] for i in (0, 1)]
+    run_processes([[*_eval_args(root, out), *f] for f in flags], logs, cwd=ROOT, env=_env(2), timeout=timeout)
     assert "->" in logs[0].read_text() and "->" not in logs[1].read_text()  # only process 0 reports and writes
 
     one, two = json.loads((tmp_path / "one.json").read_text()), json.loads(out.read_text())

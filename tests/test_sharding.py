@@ -9,7 +9,6 @@ Tolerances are float32: the sharded runs reduce in a different order than one de
 from __future__ import annotations
 
 import os
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -24,6 +23,8 @@ from jax.sharding import PartitionSpec as P
 
 from spider_jax import distributed
 from spider_jax.train import sharding as sh
+
+from .processes import free_port, run_processes
 
 ROOT = Path(__file__).resolve().parents[1]
 WORKER = ROOT / "tests" / "sharding_worker.py"
@@ -265,36 +266,15 @@ def test_checkpoint_4x2_restores_on_2x4_and_one_device(tmp_path):
         _assert_same_run(got, ref, f"restored on {spec}")
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.mark.slow
 def test_two_processes_match_one_process(tmp_path):
     """2 gloo processes x 4 CPU devices on a 4x2 mesh vs 1 process on 1 device; then the 2-process
     checkpoint restores in 1 process on 2x4 and on 1 device and the next step matches."""
-    port, timeout = _free_port(), 180  # ~40 s on an idle 2-core machine
+    port, timeout = free_port(), 180  # ~40 s on an idle 2-core machine
     cmd = [sys.executable, str(WORKER), "multiprocess", str(tmp_path)]
-    logs = [tmp_path / f"process{pid}.log" for pid in (0, 1)]  # files, not pipes: a full pipe would stall gloo
-    procs = []
-    try:
-        for pid, log in enumerate(logs):
-            with open(log, "w") as f:
-                procs.append(subprocess.Popen([*cmd, str(pid), str(port)], cwd=ROOT, env=_env(), stdout=f, stderr=f))
-        _worker("reference", tmp_path, timeout=timeout)
-        for p in procs:
-            p.wait(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        pytest.fail(f"2-process run did not finish in {timeout} s")
-    finally:
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-                p.wait()
-    for pid, (p, log) in enumerate(zip(procs, logs, strict=True)):
-        assert p.returncode == 0, f"process {pid} failed:\n{log.read_text()[-4000:]}"
+    logs = [tmp_path / f"process{pid}.log" for pid in (0, 1)]
+    run_processes([[*cmd, str(pid), str(port)] for pid in (0, 1)], logs, cwd=ROOT, env=_env(), timeout=timeout,
+                  while_running=lambda: _worker("reference", tmp_path, timeout=timeout))  # fmt: skip
     _assert_same_run(_load(tmp_path / "multiprocess.npz"), _load(tmp_path / "reference.npz"), "2 processes")
 
     _worker("restore_multiprocess", tmp_path, timeout=timeout)
