@@ -173,6 +173,17 @@ def _high_pass(model: SPIDER, img0, img1, low: dict) -> dict:
     return out
 
 
+def _desc_to_warp_scales(result: MatchResult):
+    """Per-axis ``(x, y)`` factors from descriptor pixels (512) to warp pixels, for image 0 and image 1."""
+    (hw0, ww0), (hw1, ww1), (hd0, wd0), (hd1, wd1) = (
+        result.warp_shape0,
+        result.warp_shape1,
+        result.desc_shape0,
+        result.desc_shape1,
+    )
+    return np.array([ww0 / wd0, hw0 / hd0], np.float32), np.array([ww1 / wd1, hw1 / hd1], np.float32)
+
+
 def _crop_pass(model: SPIDER, crops0, crops1):
     """Descriptor heads on crop pairs, one order: ``(desc0, conf0, desc1, conf1)``."""
     r0, r1 = model.descriptors(crops0, crops1)
@@ -315,9 +326,7 @@ class SpiderMatcher:
     def _with_crop_matches(self, result: MatchResult, big0: np.ndarray, big1: np.ndarray) -> MatchResult:
         """``result`` with the crop-pair descriptor matches of spec §7.6.3 (module docstring)."""
         xy0, xy1, _ = self.descriptor_matches(result, subsample=8)
-        (hf0, wf0), (hf1, wf1) = big0.shape[:2], big1.shape[:2]
-        s0 = np.array([wf0 / result.desc_shape0[1], hf0 / result.desc_shape0[0]])
-        s1 = np.array([wf1 / result.desc_shape1[1], hf1 / result.desc_shape1[0]])
+        s0, s1 = _desc_to_warp_scales(result)  # the warp lives on the fine images at high resolution
         shapes, p = (big0.shape[:2], big1.shape[:2]), self.model.cfg.patch_size
         cells0, cells1 = select_crop_pairs(*shapes, xy0 * s0, xy1 * s1, self.coarse_size, patch=p)
         if not len(cells0):
@@ -385,15 +394,15 @@ class SpiderMatcher:
           result: from :meth:`match`. key: ``jax.random`` key of the warp sampling.
           ensemble: ``'concat'`` (official: all descriptor matches then the warp samples) or ``'balanced'``
             (the paper's filtered, count-balanced variant); ``kw`` go to it (thresholds, ``fm_offset``).
-          subsample: descriptor seed stride (:meth:`descriptor_matches`).
+          subsample: descriptor seed stride (:meth:`descriptor_matches`); given explicitly, the 512 matches
+            (scaled at high resolution) are used even where ``result`` holds crop-pair matches.
         """
         (hw0, ww0), (hw1, ww1) = result.warp_shape0, result.warp_shape1
         if result.fine_desc_matches is not None and subsample is None:  # high resolution, crop pairs
             desc = result.fine_desc_matches
         else:  # 512 descriptor indices, scaled to the 1600 images at high resolution (official fallback)
             xy0, xy1, fm_conf = self.descriptor_matches(result, subsample)
-            s0 = np.array([ww0 / result.desc_shape0[1], hw0 / result.desc_shape0[0]], np.float32)
-            s1 = np.array([ww1 / result.desc_shape1[1], hw1 / result.desc_shape1[0]], np.float32)
+            s0, s1 = _desc_to_warp_scales(result)
             desc = (xy0 * s0, xy1 * s1, fm_conf)
         samples, warp_conf = self.sample(result, key, num)
         warp_kpts = self.to_pixel_coordinates(samples, hw0, ww0, hw1, ww1)
