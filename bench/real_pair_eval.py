@@ -23,6 +23,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import nnx
 from PIL import Image
 
 from spider_jax.geometry.coords import normalized_grid
@@ -30,7 +31,7 @@ from spider_jax.train import step as S
 from spider_jax.train.config import TrainConfig, from_json
 from spider_jax.train.metrics import warp_metrics
 from spider_jax.train.optim import make_optimizer
-from spider_jax.train.trainer import build_model, checkpoint_manager
+from spider_jax.train.trainer import build_model, checkpoint_manager, restore_state
 
 
 def find_motorcycle() -> Path:
@@ -90,8 +91,6 @@ def main(argv=None) -> int:
 
     @jax.jit
     def metrics(state):
-        from flax import nnx
-
         model = nnx.merge(eval_graphdef, state["params"], state["batch_stats"], state["frozen"])
         corresps = S.warp_forward(model, img0, img1, jnp.dtype(cfg.compute_dtype))
         return warp_metrics(corresps[1]["flow"][:1], gt, valid)
@@ -107,22 +106,10 @@ def main(argv=None) -> int:
         else:
             if step not in mgr.all_steps():
                 raise SystemExit(f"no checkpoint {step} in {args.workdir} (has {list(mgr.all_steps())})")
-            current = _restore_step(mgr, fresh, step)
+            current = restore_state(mgr, fresh, step)
         row = {k: float(v) for k, v in metrics(current).items()}
         print(json.dumps({"step": step, "size": f"{w}x{h}", **row}), flush=True)
     return 0
-
-
-def _restore_step(mgr, state, step: int):
-    """The train state of checkpoint ``step`` (``restore_latest`` reads the latest one)."""
-    import orbax.checkpoint as ocp
-
-    from spider_jax.train.step import CHECKPOINTED
-
-    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, {k: state[k] for k in CHECKPOINTED})
-    restored = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))
-    leaves = jax.tree.leaves(restored.state)
-    return {**jax.tree.unflatten(jax.tree.structure(abstract), leaves), "frozen": state["frozen"]}
 
 
 if __name__ == "__main__":

@@ -154,26 +154,35 @@ def save(mgr: ocp.CheckpointManager, state: dict, data_state: dict) -> None:
     mgr.save(int(state["step"]), args=args, force=True)
 
 
+def restore_state(mgr: ocp.CheckpointManager, state: dict, step: int, *, with_data: bool = False):
+    """The train state of checkpoint ``step`` in the live ``state``'s exact pytree types (``nnx.State``,
+    optax tuples: the jitted step then hits its cache), ``frozen`` taken from ``state``. With ``with_data``:
+    ``(state, data)``, the saved input-pipeline record too."""
+    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, {k: state[k] for k in CHECKPOINTED})
+    items = {"state": ocp.args.StandardRestore(abstract)}
+    if with_data:
+        items["data"] = ocp.args.JsonRestore()
+    restored = mgr.restore(step, args=ocp.args.Composite(**items))
+    leaves = jax.tree.leaves(restored.state)
+    if [np.shape(x) for x in leaves] != [x.shape for x in jax.tree.leaves(abstract)]:
+        raise ValueError(f"checkpoint {step} does not match this config's train state")
+    out = {**jax.tree.unflatten(jax.tree.structure(abstract), leaves), "frozen": state["frozen"]}
+    return (out, restored.data) if with_data else out
+
+
 def restore_latest(mgr: ocp.CheckpointManager, state: dict, pipeline: str):
     """``(state, iterator_state)`` of the latest checkpoint, or ``(state, None)`` when there is none."""
     step = mgr.latest_step()
     if step is None:
         return state, None
-    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, {k: state[k] for k in CHECKPOINTED})
-    args = ocp.args.Composite(state=ocp.args.StandardRestore(abstract), data=ocp.args.JsonRestore())
-    restored = mgr.restore(step, args=args)
-    # Back into the live state's exact pytree types (nnx.State, optax tuples): the jitted step then hits its cache.
-    template = jax.tree.structure(abstract)
-    leaves = jax.tree.leaves(restored.state)
-    if [np.shape(x) for x in leaves] != [x.shape for x in jax.tree.leaves(abstract)]:
-        raise ValueError(f"checkpoint {step} does not match this config's train state")
-    if restored.data["pipeline"] != pipeline:
+    state, data = restore_state(mgr, state, step, with_data=True)
+    if data["pipeline"] != pipeline:
         raise ValueError(
             f"checkpoint {step} was written by a different input pipeline; resuming would change the data.\n"
-            f"  saved:   {restored.data['pipeline']}\n  current: {pipeline}"
+            f"  saved:   {data['pipeline']}\n  current: {pipeline}"
         )
     log.info("resumed from checkpoint %d", step)
-    return {**jax.tree.unflatten(template, leaves), "frozen": state["frozen"]}, restored.data["iterator"]
+    return state, data["iterator"]
 
 
 def _truncate_log(workdir: str, step: int) -> None:
