@@ -91,6 +91,12 @@ class DecoderBlock(nnx.Module):
         return x + self.mlp(self.norm3(x))
 
 
+def features16(enc, dec, grid):
+    """The heads' scale-16 features: ``concat(encoder, decoder)`` tokens ``[B, N, enc + dec]`` as a map
+    ``[B, h, w, enc + dec]`` of the ``grid = (h, w)`` token grid."""
+    return jnp.concatenate([enc, dec], -1).reshape(enc.shape[0], *grid, -1)
+
+
 class Backbone(nnx.Module):
     """Frozen CroCo/MASt3R ViT: ``encode`` one image batch, ``decode`` a pair of token batches."""
 

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from spider_jax.config import SpiderConfig
-from spider_jax.models.backbone import Backbone
+from spider_jax.models.backbone import Backbone, features16
 from spider_jax.models.desc_head import DescriptorHead
 from spider_jax.models.layers import set_bn_mode
 from spider_jax.models.vgg import VGG19BN
@@ -109,9 +109,7 @@ class SPIDER(nnx.Module):
         """Decoders + heads for the order (A, B); ``ea``/``eb`` are :meth:`encode` outputs."""
         dec = self.backbone.decode(ea["enc"], eb["enc"], ea["grid"], eb["grid"], collect=collect)
         da, db = dec["out"]
-        b = da.shape[0]
-        fa16 = jnp.concatenate([ea["enc"], da], -1).reshape(b, *ea["grid"], -1)
-        fb16 = jnp.concatenate([eb["enc"], db], -1).reshape(b, *eb["grid"], -1)
+        fa16, fb16 = features16(ea["enc"], da, ea["grid"]), features16(eb["enc"], db, eb["grid"])
         pa = {**ea["warp_proj"], 16: self.warp_head.project(16, fa16)}
         pb = {**eb["warp_proj"], 16: self.warp_head.project(16, fb16)}
         corresps = self.warp_head.decode(pa, pb)
@@ -186,9 +184,7 @@ class SPIDER(nnx.Module):
             e0, e1 = encode(img0, 1), encode(img1, 1)
         g0, g1 = (img0.shape[1] // p, img0.shape[2] // p), (img1.shape[1] // p, img1.shape[2] // p)
         d0, d1 = self.backbone.decode(e0["enc"], e1["enc"], g0, g1)["out"]
-        b = img0.shape[0]
-        f0 = jnp.concatenate([e0["enc"], d0], -1).reshape(b, *g0, -1)
-        f1 = jnp.concatenate([e1["enc"], d1], -1).reshape(b, *g1, -1)
+        f0, f1 = features16(e0["enc"], d0, g0), features16(e1["enc"], d1, g1)
         res0 = self.head1({**dict(zip(FINE_SCALES, e0["vgg"])), 16: f0})
         res1 = self.head2({**dict(zip(FINE_SCALES, e1["vgg"])), 16: f1})
         return res0, res1

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import optax
 from flax import nnx
 
+from spider_jax.models.backbone import features16
 from spider_jax.models.layers import set_bn_mode
 from spider_jax.models.spider import FINE_SCALES
 from spider_jax.train.config import TrainConfig
@@ -109,9 +110,7 @@ def encode_pairs(backbone, img, dtype):
     grid = (img.shape[1] // p, img.shape[2] // p)
     enc_b = _swap(enc)
     dec_a, dec_b = backbone.decode(enc, enc_b, grid, grid)["out"]
-    n = img.shape[0]
-    fa = jnp.concatenate([enc, dec_a], -1).reshape(n, *grid, -1)
-    fb = jnp.concatenate([enc_b, dec_b], -1).reshape(n, *grid, -1)
+    fa, fb = features16(enc, dec_a, grid), features16(enc_b, dec_b, grid)
     return jax.lax.stop_gradient(fa.astype(jnp.float32)), jax.lax.stop_gradient(fb.astype(jnp.float32))
 
 
