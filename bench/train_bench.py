@@ -54,8 +54,7 @@ def bench_step(cfg, batch, runs: int) -> dict:
     tx = make_optimizer(cfg.optim, cfg.steps)
     graphdef, _, state = S.init_state(build_model(cfg), cfg, tx)
     build_s = time.perf_counter() - t0
-    step_cfg = dict(head=cfg.head, compute_dtype=cfg.compute_dtype, optim=cfg.optim, steps=cfg.steps)
-    step = jax.jit(S.make_train_step(graphdef, tx, **step_cfg), donate_argnums=0)
+    step = jax.jit(S.make_train_step(graphdef, tx, cfg), donate_argnums=0)
     t0 = time.perf_counter()
     compiled = step.lower(state, batch).compile()
     compile_s, times = time.perf_counter() - t0, []

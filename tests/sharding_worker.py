@@ -294,8 +294,7 @@ def build_real(batch_size: int = 8, size_wh=(64, 64), steps: int = 2):
     tx = make_optimizer(cfg.optim, cfg.steps)
     graphdef, _, state = init_state(SPIDER(TINY_MODEL, rngs=nnx.Rngs(0)), cfg, tx)
     batches = fixed_batches(source, batch_size * steps, size_wh, batch_size)
-    step_cfg = dict(head=cfg.head, compute_dtype=cfg.compute_dtype, optim=cfg.optim, steps=cfg.steps)
-    return make_train_step(graphdef, tx, **step_cfg), state, batches
+    return make_train_step(graphdef, tx, cfg), state, batches
 
 
 def run_real(mesh_spec: str, devices, train_step, state, batches, *, shard_frozen: bool = False):

@@ -169,13 +169,18 @@ LOSSES = {"warp": warp_loss, "feature": feature_loss}
 # ----------------------------------------------------------------------------------------------------------
 
 
-def make_train_step(graphdef, tx: optax.GradientTransformation, *, head: str, compute_dtype: str, optim, steps: int):
+def step_fields(cfg: TrainConfig) -> tuple:
+    """The :class:`TrainConfig` fields the steps depend on (two configs equal here share compiled steps)."""
+    return cfg.head, cfg.compute_dtype, cfg.optim, cfg.steps
+
+
+def make_train_step(graphdef, tx: optax.GradientTransformation, cfg: TrainConfig):
     """The pure ``train_step(state, batch) -> (state, metrics)`` (module docstring); jit it with donation.
 
-    ``head``, ``compute_dtype``, ``optim`` (for the logged learning rate) and ``steps`` are the
-    :class:`TrainConfig` fields the step depends on; ``tx`` is ``make_optimizer(optim, steps)``.
+    ``tx`` is ``make_optimizer(cfg.optim, cfg.steps)``; ``cfg`` also gives the head, the compute dtype and
+    the logged learning-rate schedule.
     """
-    loss_fn, dtype, lr = LOSSES[head], jnp.dtype(compute_dtype), schedule(optim, steps)
+    loss_fn, dtype, lr = LOSSES[cfg.head], jnp.dtype(cfg.compute_dtype), schedule(cfg.optim, cfg.steps)
 
     def objective(params, batch_stats, frozen, batch):
         # Variables must be created at this trace level to be mutable here (BatchNorm's running stats).
@@ -204,9 +209,9 @@ def make_train_step(graphdef, tx: optax.GradientTransformation, *, head: str, co
     return train_step
 
 
-def make_eval_step(eval_graphdef, *, head: str, compute_dtype: str):
+def make_eval_step(eval_graphdef, cfg: TrainConfig):
     """``eval_step(state, batch) -> metrics`` with the evaluation BatchNorm mode (nothing is updated)."""
-    loss_fn, dtype = LOSSES[head], jnp.dtype(compute_dtype)
+    loss_fn, dtype = LOSSES[cfg.head], jnp.dtype(cfg.compute_dtype)
 
     def eval_step(state, batch):
         model = nnx.merge(eval_graphdef, state["params"], state["batch_stats"], state["frozen"])

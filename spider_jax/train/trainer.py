@@ -11,7 +11,6 @@ rows written after that checkpoint are dropped.
 
 from __future__ import annotations
 
-import functools
 import json
 import logging
 import os
@@ -30,7 +29,7 @@ from spider_jax.train import sharding as sh
 from spider_jax.train.config import TrainConfig, to_json
 from spider_jax.train.metrics import MetricsLog, Progress, mean_metrics
 from spider_jax.train.optim import make_optimizer
-from spider_jax.train.step import CHECKPOINTED, init_state, make_eval_step, make_train_step
+from spider_jax.train.step import CHECKPOINTED, init_state, make_eval_step, make_train_step, step_fields
 
 log = logging.getLogger(__name__)
 
@@ -123,15 +122,17 @@ def build_model(cfg: TrainConfig) -> SPIDER:
 def jitted_steps(graphdef, eval_graphdef, cfg: TrainConfig):
     """``(train_step, eval_step)`` under ``jax.jit`` (train step donated), shared by every run in this
     process with the same model and step settings (tests, sweeps, resumes compile once)."""
-    return _jitted_steps(graphdef, eval_graphdef, cfg.head, cfg.compute_dtype, cfg.optim, cfg.steps)
+    key = (graphdef, eval_graphdef, *step_fields(cfg))
+    if key not in _STEPS:
+        if len(_STEPS) >= 4:
+            _STEPS.pop(next(iter(_STEPS)))
+        tx = make_optimizer(cfg.optim, cfg.steps)
+        train_step = jax.jit(make_train_step(graphdef, tx, cfg), donate_argnums=0)
+        _STEPS[key] = train_step, jax.jit(make_eval_step(eval_graphdef, cfg))
+    return _STEPS[key]
 
 
-@functools.lru_cache(maxsize=4)
-def _jitted_steps(graphdef, eval_graphdef, head, compute_dtype, optim, steps):
-    step_cfg = dict(head=head, compute_dtype=compute_dtype, optim=optim, steps=steps)
-    tx = make_optimizer(optim, steps)
-    train_step = jax.jit(make_train_step(graphdef, tx, **step_cfg), donate_argnums=0)
-    return train_step, jax.jit(make_eval_step(eval_graphdef, head=head, compute_dtype=compute_dtype))
+_STEPS: dict = {}
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -248,9 +249,8 @@ def train(
         grid = sh.make_mesh(mesh)
         shardings = sh.state_shardings(jax.eval_shape(lambda: state), grid, shard_frozen=shard_backbone)
         state = sh.shard_state(state, shardings)  # restore below reads these shardings from the live state
-        step_cfg = dict(head=cfg.head, compute_dtype=cfg.compute_dtype, optim=cfg.optim, steps=cfg.steps)
-        train_step = sh.jit_step(make_train_step(graphdef, tx, **step_cfg), shardings, sh.batch_sharding(grid))
-        eval_fn = make_eval_step(eval_graphdef, head=cfg.head, compute_dtype=cfg.compute_dtype)
+        train_step = sh.jit_step(make_train_step(graphdef, tx, cfg), shardings, sh.batch_sharding(grid))
+        eval_fn = make_eval_step(eval_graphdef, cfg)
         eval_step = jax.jit(eval_fn, in_shardings=(shardings, sh.batch_sharding(grid)))
 
         def to_device(batch):
