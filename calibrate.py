@@ -1,0 +1,119 @@
+"""From a folder of images to calibrated cameras: SPIDER (or SIFT) matches, then COLMAP through pycolmap.
+
+    python calibrate.py IMAGES_DIR --out OUT_DIR [--matcher spider --weights DIR | --matcher sift]
+        [--pairs exhaustive | sequential:K | retrieval:K] [--mapper incremental | global]
+        [--camera-model PINHOLE|SIMPLE_RADIAL|OPENCV] [--single-camera] [--res low|high] [--gt MODEL_DIR]
+
+Writes ``OUT_DIR/database.db``, ``OUT_DIR/sparse/0`` (COLMAP model, binary and text; open it with
+``pycolmap.Reconstruction`` or the COLMAP GUI: File > Import model) and ``OUT_DIR/summary.json``. Matches
+are cached per pair in ``OUT_DIR/matches``: an interrupted run resumes, a re-run re-maps without
+re-matching. Needs pycolmap (``pip install -e '.[sfm]'``). Stages: :mod:`spider_jax.sfm.pipeline`.
+SPIDER's batches are split over all local devices and, under ``jax.distributed``
+(``--coordinator/--num-processes/--process-id``, SLURM, MPI), over hosts sharing ``OUT_DIR``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+from spider_jax import distributed
+
+
+def parse_args(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("images", help="folder of images (searched recursively; names relative to it)")
+    ap.add_argument("--out", required=True, help="output folder")
+    ap.add_argument("--matcher", default="spider", choices=("spider", "sift"))
+    ap.add_argument("--weights", help="converted spider_jax checkpoint directory (--matcher spider)")
+    ap.add_argument("--random-weights", action="store_true", help="random SPIDER weights (smoke tests only)")
+    ap.add_argument("--config", help="SpiderConfig/fixture JSON or 'tiny' for --random-weights")
+    ap.add_argument("--pairs", default="exhaustive", help="exhaustive | sequential:K | retrieval:K")
+    ap.add_argument("--mapper", default="incremental", choices=("incremental", "global"))
+    ap.add_argument("--camera-model", default="SIMPLE_RADIAL", choices=("PINHOLE", "SIMPLE_RADIAL", "OPENCV"))
+    ap.add_argument("--single-camera", action="store_true", help="one camera shared by all images")
+    ap.add_argument("--camera-params", default="", help="known intrinsics, COLMAP's parameter list of the model")
+    ap.add_argument("--res", default="low", choices=("low", "high"), help="SPIDER: 512, or 512 + 1600 refinement")
+    ap.add_argument("--num-matches", type=int, default=5000, help="SPIDER warp samples per pair")
+    ap.add_argument("--coarse-size", type=int, default=512)
+    ap.add_argument("--cell", type=float, help="keypoint cell in pixels (default: SIFT exact, SPIDER max(W,H)/128)")
+    ap.add_argument("--min-conf", type=float, default=0.0, help="drop matches below this confidence")
+    ap.add_argument("--max-error", type=float, default=4.0, help="RANSAC threshold of the verification (px)")
+    ap.add_argument("--gt", help="COLMAP model (text or binary) with the true poses: adds scores")
+    ap.add_argument("--batch", type=int, help="pairs per forward pass per process (default: local devices)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--rematch", action="store_true", help="delete the match cache first")
+    ap.add_argument("--no-progress", action="store_true")
+    distributed.add_arguments(ap)
+    return ap.parse_args(argv)
+
+
+def build_matcher(args, n_devices: int):
+    from spider_jax.sfm.matching import CachedSiftMatcher
+
+    if args.matcher == "sift":
+        return CachedSiftMatcher(), {}
+    from spider_jax.api import data_mesh
+    from spider_jax.eval import make_matcher
+
+    config = args.config
+    if config == "tiny":
+        import tempfile
+
+        from spider_jax.train.config import TINY_MODEL
+
+        config = os.path.join(tempfile.mkdtemp(), "tiny.json")
+        with open(config, "w") as f:
+            f.write(TINY_MODEL.to_json())
+    import jax
+
+    mesh = data_mesh(jax.local_devices()[:n_devices]) if n_devices > 1 else None
+    matcher = make_matcher(
+        "spider", args.weights, args.random_weights, config, args.res, num=args.num_matches,
+        coarse_size=args.coarse_size, mesh=mesh,
+    )  # fmt: skip
+    extra = {"weights": os.path.abspath(args.weights) if args.weights else "random", "config_arg": args.config}
+    return matcher, extra
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    distributed.initialize_from_args(args)
+    import jax
+
+    from spider_jax.sfm import CalibrationError
+    from spider_jax.sfm.pipeline import calibrate
+
+    n_dev = jax.local_device_count()
+    try:
+        matcher, extra = build_matcher(args, n_dev)
+        summary = calibrate(
+            args.images, args.out, matcher, pairs=args.pairs, mapper=args.mapper, camera_model=args.camera_model,
+            single_camera=args.single_camera, camera_params=args.camera_params, gt_dir=args.gt, cell=args.cell,
+            min_conf=args.min_conf, batch=args.batch or n_dev, seed=args.seed, progress=not args.no_progress,
+            config=extra, max_error=args.max_error, rematch=args.rematch,
+        )  # fmt: skip
+    except (CalibrationError, ValueError, OSError, ImportError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if not distributed.is_main_process():
+        return 0
+    line = {k: summary[k] for k in ("registered", "n_images", "points3d", "mean_track_length")}
+    line["mean_reprojection_error"] = round(summary["mean_reprojection_error"], 3)
+    if "scores" in summary:
+        line |= {k: round(v, 1) for k, v in summary["scores"].items() if k.startswith(("rra", "rta", "auc"))}
+    print(json.dumps(line))
+    if summary["unregistered"]:
+        print(
+            f"warning: {len(summary['unregistered'])} of {summary['n_images']} images were not registered: "
+            + ", ".join(summary["unregistered"][:10]),
+            file=sys.stderr,
+        )
+    print(f"model: {os.path.join(args.out, summary['model'])}, summary: {os.path.join(args.out, 'summary.json')}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,92 @@
+"""Matching stage: pairs through a pair matcher, a batch at a time, into the on-disk cache.
+
+A pair matcher has ``match_pairs(pairs, keys) -> list[Matches]`` and ``describe()``, like the eval
+matchers (:mod:`spider_jax.eval.common`): SPIDER (:class:`~spider_jax.eval.common.SpiderPairMatcher`,
+whose ``match_batch`` runs same-size pairs as one forward, split over the data mesh of all local
+devices), SIFT (:class:`CachedSiftMatcher`) or the synthetic oracle. Pairs are sorted by image sizes
+before batching so that same-size pairs share a forward. Each batch's dense outputs are reduced to
+sparse matches and written to disk before the next batch runs, so memory stays flat in the number of
+images and pairs. Under ``jax.distributed`` each process matches every ``process_count``-th missing pair
+into the same cache (``OUT`` must be on a file system all hosts share), then all wait at a barrier.
+"""
+
+from __future__ import annotations
+
+import collections
+import time
+from typing import NamedTuple
+
+import numpy as np
+
+from spider_jax.eval.common import SiftPairMatcher
+from spider_jax.sfm import CalibrationError
+
+
+class PairJob(NamedTuple):
+    """What a pair matcher reads: ``image0``/``image1`` paths, optional ``K0``/``K1``, and a ``name``."""
+
+    name: str
+    image0: str
+    image1: str
+    K0: np.ndarray | None = None
+    K1: np.ndarray | None = None
+
+
+class CachedSiftMatcher(SiftPairMatcher):
+    """:class:`~spider_jax.eval.common.SiftPairMatcher` (OpenCV SIFT + ratio test) with each image's
+    features computed once and kept in a small LRU cache, instead of once per pair. Keypoints are
+    identical across pairs, so the keypoint index merges them exactly (``cell = 0``)."""
+
+    def __init__(self, ratio: float = 0.8, max_features: int = 8192, cache_size: int = 64):
+        super().__init__(ratio=ratio, max_features=max_features)
+        self._lru: collections.OrderedDict = collections.OrderedDict()
+        self.cache_size = cache_size
+
+    def _features(self, path):
+        if path in self._lru:
+            self._lru.move_to_end(path)
+            return self._lru[path]
+        feats = super()._features(path)
+        self._lru[path] = feats
+        if len(self._lru) > self.cache_size:
+            self._lru.popitem(last=False)
+        return feats
+
+
+def match_pairs_to_cache(images, pairs, matcher, cache, *, batch: int = 1, seed: int = 0, progress=None) -> dict:
+    """Match every pair ``(i, j)`` of ``pairs`` missing from ``cache``. Returns counts and timings."""
+    import jax
+
+    todo = [(k, i, j) for k, (i, j) in enumerate(pairs) if not cache.has(images[i].name, images[j].name)]
+    rank, count = jax.process_index(), jax.process_count()
+    todo.sort(key=lambda t: ((images[t[1]].height, images[t[1]].width), (images[t[2]].height, images[t[2]].width)))
+    mine = todo[rank::count]
+    bar = progress(len(mine), "match") if progress and mine else None
+    key = jax.random.key(seed)
+    t0 = time.perf_counter()
+    n_matches = 0
+    for start in range(0, len(mine), max(batch, 1)):
+        chunk = mine[start : start + max(batch, 1)]
+        jobs = [PairJob(f"{images[i].name} {images[j].name}", images[i].path, images[j].path) for _, i, j in chunk]
+        try:
+            results = matcher.match_pairs(jobs, [jax.random.fold_in(key, k) for k, _, _ in chunk])
+        except ValueError as e:  # an image that the matcher cannot read
+            raise CalibrationError(f"matching {jobs[0].name}: {e}") from e
+        for (_, i, j), m in zip(chunk, results):
+            cache.put(images[i].name, images[j].name, m.kpts0, m.kpts1, m.conf)
+            n_matches += len(m.conf)
+        if bar:
+            bar.update(len(chunk))
+    seconds = time.perf_counter() - t0
+    if count > 1:
+        from spider_jax import distributed
+
+        distributed.barrier()
+        missing = [(i, j) for i, j in pairs if not cache.has(images[i].name, images[j].name)]
+        if missing:
+            raise CalibrationError(
+                f"{len(missing)} pairs are missing from {cache.dir} after matching on {count} processes: "
+                "--out must be on a file system that every host shares"
+            )
+    return {"matched_now": len(mine), "cached_before": len(pairs) - len(todo), "seconds": seconds,
+            "raw_matches_now": n_matches}  # fmt: skip

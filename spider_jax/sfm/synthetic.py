@@ -1,0 +1,158 @@
+"""Synthetic multi-view scenes with exact ground truth, and an oracle dense matcher fed by the true warp.
+
+The scene is :func:`spider_jax.data.synthetic.make_scene` (a textured room with boxes and a poster); the
+cameras stand on an arc around a point between the boxes and look at it, so every view overlaps every
+other one. :func:`write_scene` writes the images and the true model in COLMAP's text format (what
+``calibrate.py --gt`` reads); :class:`OracleMatcher` gives, for any pair, dense matches computed from the
+depth maps and poses with :func:`spider_jax.train.losses.get_gt_warp` -- the interface of the SPIDER
+matcher (:class:`spider_jax.api.Matches`, pixels with centres at ``i + 0.5``), without a network.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import NamedTuple
+
+import numpy as np
+
+from spider_jax.api import Matches
+from spider_jax.data.synthetic import look_at, make_scene, render
+from spider_jax.train.losses import get_gt_warp
+
+
+class MultiViewScene(NamedTuple):
+    """``n`` views: ``images [n, H, W, 3]`` uint8, ``depths [n, H, W]`` float32 (0 = miss), ``K [3, 3]``
+    (OpenCV convention, shared), ``cam2world [n, 4, 4]`` and the image file ``names``."""
+
+    images: np.ndarray
+    depths: np.ndarray
+    K: np.ndarray
+    cam2world: np.ndarray
+    names: list
+
+
+def make_multiview_scene(n_views=8, H=96, W=128, seed=0, arc_deg=70.0, radius=4.5, supersample=3):
+    """``n_views`` cameras on a horizontal arc of ``arc_deg`` degrees around the room's centre."""
+    rng = np.random.default_rng([seed, 1013])
+    quads = make_scene(rng)
+    target = np.array([0.0, 0.3, 6.5])
+    f = 0.9 * W
+    K = np.array([[f, 0.0, W / 2 - 0.5], [0.0, f, H / 2 - 0.5], [0.0, 0.0, 1.0]])
+    poses, images, depths = [], [], []
+    for k, theta in enumerate(np.deg2rad(np.linspace(-arc_deg / 2, arc_deg / 2, n_views))):
+        eye = (
+            target
+            + radius * np.array([np.sin(theta), 0.0, -np.cos(theta)])
+            + np.array([0.0, -0.6 - 0.15 * (k % 3), 0.0])
+        )
+        T = look_at(eye, target + rng.uniform(-0.3, 0.3, 3), np.deg2rad(rng.uniform(-5, 5)))
+        image, depth = render(quads, K, T, H, W, supersample)
+        poses.append(T)
+        images.append(image)
+        depths.append(depth)
+    names = [f"view_{k:03d}.png" for k in range(n_views)]
+    return MultiViewScene(np.stack(images), np.stack(depths), K, np.stack(poses), names)
+
+
+def colmap_params(K) -> tuple[float, float, float, float]:
+    """``(fx, fy, cx, cy)`` of COLMAP's PINHOLE model from an OpenCV ``K`` (COLMAP: pixel centres at +0.5)."""
+    return float(K[0, 0]), float(K[1, 1]), float(K[0, 2] + 0.5), float(K[1, 2] + 0.5)
+
+
+def _quat_wxyz(R) -> np.ndarray:
+    """Unit quaternion ``(w, x, y, z)`` of a rotation matrix (Shepperd's method)."""
+    t = np.trace(R)
+    if t > 0:
+        s = np.sqrt(t + 1.0) * 2
+        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
+    else:
+        i = int(np.argmax(np.diag(R)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = np.sqrt(1.0 + R[i, i] - R[j, j] - R[k, k]) * 2
+        q = [0.0] * 4
+        q[0] = (R[k, j] - R[j, k]) / s
+        q[1 + i] = 0.25 * s
+        q[1 + j] = (R[j, i] + R[i, j]) / s
+        q[1 + k] = (R[k, i] + R[i, k]) / s
+    q = np.asarray(q)
+    return q / np.linalg.norm(q)
+
+
+def write_colmap_text_model(model_dir, names, cam2world, K, H, W) -> str:
+    """A COLMAP text model (one PINHOLE camera, world-to-camera poses, no points) in ``model_dir``."""
+    os.makedirs(model_dir, exist_ok=True)
+    fx, fy, cx, cy = colmap_params(K)
+    with open(os.path.join(model_dir, "cameras.txt"), "w") as f:
+        f.write(f"# Camera list\n1 PINHOLE {W} {H} {fx!r} {fy!r} {cx!r} {cy!r}\n")
+    with open(os.path.join(model_dir, "images.txt"), "w") as f:
+        f.write("# IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n# POINTS2D[] as (X, Y, POINT3D_ID)\n")
+        for k, (name, T) in enumerate(zip(names, cam2world)):
+            w2c = np.linalg.inv(T)
+            q, t = _quat_wxyz(w2c[:3, :3]), w2c[:3, 3]
+            f.write(f"{k + 1} {' '.join(repr(float(v)) for v in (*q, *t))} 1 {name}\n\n")
+    open(os.path.join(model_dir, "points3D.txt"), "w").close()
+    return str(model_dir)
+
+
+def write_scene(scene: MultiViewScene, image_dir, gt_dir=None) -> list[str]:
+    """Write the views as PNGs into ``image_dir`` (and the true model into ``gt_dir``); returns the paths."""
+    from PIL import Image
+
+    os.makedirs(image_dir, exist_ok=True)
+    paths = []
+    for name, image in zip(scene.names, scene.images):
+        path = os.path.join(image_dir, name)
+        Image.fromarray(image).save(path)
+        paths.append(path)
+    if gt_dir is not None:
+        H, W = scene.images.shape[1:3]
+        write_colmap_text_model(gt_dir, scene.names, scene.cam2world, scene.K, H, W)
+    return paths
+
+
+class OracleMatcher:
+    """Dense matches from the true warp, with the pair-matcher interface (``match_pairs(pairs, keys)``).
+
+    For a pair, every ``stride``-th pixel centre of image 0 with a valid, depth-consistent warp becomes a
+    match into image 1, exactly as a dense matcher's warp would; ``noise_px`` adds Gaussian noise to
+    image 1's side. ``conf`` is 1. Pairs are looked up by the file names of their images.
+    """
+
+    name = "oracle"
+
+    def __init__(self, scene: MultiViewScene, stride: int = 1, noise_px: float = 0.0, seed: int = 0):
+        self.scene, self.stride, self.noise_px = scene, stride, noise_px
+        self.index = {n: i for i, n in enumerate(scene.names)}
+        self.rng = np.random.default_rng(seed)
+
+    def describe(self) -> dict:
+        return {"matcher": "oracle", "stride": self.stride, "noise_px": self.noise_px}
+
+    def match_pairs(self, pairs, keys=None) -> list[Matches]:
+        s = self.scene
+        H, W = s.images.shape[1:3]
+        h, w = H // self.stride, W // self.stride
+        i0 = [self.index[os.path.basename(p.image0)] for p in pairs]
+        i1 = [self.index[os.path.basename(p.image1)] for p in pairs]
+        x2, prob = get_gt_warp(
+            s.depths[i0],
+            s.depths[i1],
+            s.cam2world[i0],
+            s.cam2world[i1],
+            *[np.repeat(s.K[None], len(pairs), 0)] * 2,
+            h,
+            w,
+        )
+        x2, prob = np.asarray(x2), np.asarray(prob) > 0
+        ys, xs = np.mgrid[:h, :w]
+        grid = np.stack([(xs + 0.5) * W / w, (ys + 0.5) * H / h], -1).astype(np.float32)
+        out = []
+        for b in range(len(pairs)):
+            valid = prob[b]
+            k0 = grid[valid]
+            k1 = ((x2[b][valid] + 1) / 2 * np.array([W, H])).astype(np.float32)
+            if self.noise_px:
+                k1 = k1 + self.rng.normal(0, self.noise_px, k1.shape).astype(np.float32)
+            conf, src = np.ones(len(k0), np.float32), np.ones(len(k0), np.int8)
+            out.append(Matches(k0, k1, k0, k1, conf, src, None, None))
+        return out
