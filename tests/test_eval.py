@@ -1,5 +1,6 @@
 """eval.py and spider_jax.eval end to end on synthetic mini benchmarks in the official file layouts
-(MegaDepth-1500, ScanNet-1500, HPatches-style), known-answer checks of the protocols, dataset errors, and
+(MegaDepth-1500 as a zip and as LoFTR's numpy-1.x pickled scene info, ScanNet-1500, HPatches-style),
+known-answer checks of the protocols, dataset errors, and
 real pairs from the Debian/PyPI packages of ../shared/docs/REAL_DATA.md (skipped when not installed).
 
 Real data: set ``SPIDER_TEST_DATA`` to a folder holding ``opencv-doc/`` (``dpkg -x`` of Debian's
@@ -28,6 +29,7 @@ from spider_jax.geometry.homography import warp_points
 from spider_jax.train.losses import get_gt_warp
 
 from .conftest import DATA
+from .test_eval_files import to_loftr_layout
 
 H, W, N = 96, 128, 3
 eval_cli = importlib.import_module("eval")
@@ -38,6 +40,8 @@ def roots(tmp_path_factory):
     base = tmp_path_factory.mktemp("bench")
     S.write_megadepth1500_layout(str(base / "md"), N, H=H, W=W, seed=0)
     S.write_scannet1500_layout(str(base / "sn"), N, H=H, W=W, seed=0)
+    shutil.copytree(base / "md", base / "md_loftr")
+    to_loftr_layout(base / "md_loftr")  # the form LoFTR distributes: pickled dicts, numpy.core names
     return base
 
 
@@ -52,13 +56,15 @@ def _csv(path: Path):
 
 
 # ---------------------------------------------------------------------------------------------- end to end
-@pytest.mark.parametrize("bench, root", [("megadepth1500", "md"), ("scannet1500", "sn")])
+@pytest.mark.parametrize("bench, root", [("megadepth1500", "md"), ("megadepth1500", "md_loftr"), ("scannet1500", "sn")])
 def test_sift_end_to_end(roots, tmp_path, bench, root):
     rc, res = _run_cli(["--bench", bench, "--data-root", str(roots / root), "--matcher", "sift"], tmp_path / "r.json")
     assert rc == 0
     assert res["n_pairs"] == N and res["n_error_samples"] == 5 * N
     assert res["auc20"] > 30  # SIFT on textured synthetic scenes (measured ~88 on MegaDepth-style pairs)
     assert res["opencv_version"] == cv2.__version__ and res["config"]["matcher"] == "sift"
+    assert res["estimator"]["name"] == "opencv" and res["estimator"]["threshold_px"] == 0.5
+    assert res["estimator"]["confidence"] == 0.99999
     rows = _csv(tmp_path / "r.json")
     assert len(rows) == N and int(rows[0]["n_matches"]) > 10
 

@@ -54,7 +54,7 @@ from typing import Any
 import ml_dtypes
 import numpy as np
 
-__all__ = ["LazyTensor", "PthError", "iter_tensors", "load_pth", "save_pth"]
+__all__ = ["NUMPY_GLOBALS", "LazyTensor", "PthError", "iter_tensors", "load_pth", "save_pth"]
 
 _ALIGN = 64  # torch.save starts every record on a 64-byte boundary
 _CHUNK = 64 << 20  # bytes per write call when streaming a blob
@@ -127,18 +127,25 @@ def _latin1_encode(text: str, encoding: str = "utf-8") -> bytes:
 _NP_RECONSTRUCT = np.empty(0).__reduce__()[0]
 _NP_SCALAR = np.float64(0).__reduce__()[0]
 
-_SAFE_GLOBALS: dict[tuple[str, str], Any] = {
-    ("collections", "OrderedDict"): OrderedDict,
-    ("argparse", "Namespace"): argparse.Namespace,
-    ("torch", "Size"): tuple,
-    ("torch", "Tensor"): _TENSOR_TYPE,
-    ("torch", "UntypedStorage"): _UNTYPED_STORAGE,
+# What a pickle of plain numpy values names: arrays (object arrays included), dtypes, scalars, under
+# numpy 1.x (numpy.core) and 2.x (numpy._core) module names; protocol-2 bytes; inert builtins. Also the
+# allow-list of the benchmark-file reader (spider_jax.eval.files).
+NUMPY_GLOBALS: dict[tuple[str, str], Any] = {
     ("_codecs", "encode"): _latin1_encode,
     ("numpy", "dtype"): np.dtype,
     ("numpy", "ndarray"): np.ndarray,
     **{(m, "scalar"): _NP_SCALAR for m in ("numpy.core.multiarray", "numpy._core.multiarray")},
     **{(m, "_reconstruct"): _NP_RECONSTRUCT for m in ("numpy.core.multiarray", "numpy._core.multiarray")},
     **{("builtins", n): getattr(builtins, n) for n in ("set", "frozenset", "slice", "complex")},
+}
+
+_SAFE_GLOBALS: dict[tuple[str, str], Any] = {
+    ("collections", "OrderedDict"): OrderedDict,
+    ("argparse", "Namespace"): argparse.Namespace,
+    ("torch", "Size"): tuple,
+    ("torch", "Tensor"): _TENSOR_TYPE,
+    ("torch", "UntypedStorage"): _UNTYPED_STORAGE,
+    **NUMPY_GLOBALS,
     **{("torch", name): marker for name, marker in _STORAGE_MARKERS.items()},
 }
 # BUILD (__setstate__ / __dict__ update) is legitimate only on fresh instances of these.

@@ -19,7 +19,10 @@ import jax
 import numpy as np
 
 from spider_jax.api import Matches, SpiderMatcher
-from spider_jax.geometry.pose import OPENCV_VERSION, benchmark_maps, eval_pair_pose, pose_auc
+from spider_jax.eval.estimators import Estimator, make_estimator
+from spider_jax.eval.estimators import eval_pair_pose as estimator_eval_pair_pose
+from spider_jax.eval.files import FileFormatError, UnsafePickleError, load_arrays
+from spider_jax.geometry.pose import OPENCV_VERSION, benchmark_maps, pose_auc
 from spider_jax.preprocess import load_image
 
 POSE_THRESHOLDS = (5, 10, 20)
@@ -62,16 +65,22 @@ def require_file(path, layout: str) -> str:
 
 
 def load_npz(path, keys, layout: str) -> dict:
-    """The arrays ``keys`` of an ``.npz`` (pickles allowed: the official files hold object arrays)."""
+    """The values ``keys`` (all if ``None``) of an ``.npz``: a zip archive or a pickled dict (LoFTR's
+    MegaDepth-1500 scene info), read with an allow-listed unpickler (:mod:`spider_jax.eval.files`): a
+    file that would run code is refused, naming the file and the global."""
     require_file(path, layout)
     try:
-        with np.load(path, allow_pickle=True) as f:
-            missing = [k for k in keys if k not in f.files]
-            if missing:
-                raise dataset_error(path, f"missing keys {missing} (has {sorted(f.files)})", layout)
-            return {k: f[k] for k in keys}
-    except (OSError, ValueError, EOFError) as e:
+        data = load_arrays(path)
+    except UnsafePickleError as e:
+        raise DatasetError(str(e)) from e
+    except (OSError, FileFormatError) as e:
         raise dataset_error(path, f"cannot read as .npz ({e})", layout) from e
+    if keys is None:
+        return dict(data)
+    missing = [k for k in keys if k not in data]
+    if missing:
+        raise dataset_error(path, f"missing keys {missing} (has {sorted(data)})", layout)
+    return {k: data[k] for k in keys}
 
 
 def check_images(pairs, layout: str) -> None:
@@ -237,8 +246,11 @@ def all_gather_json(obj) -> list:
     return [json.loads(gathered[p, : sizes[p]].tobytes()) for p in range(len(sizes))]
 
 
-def run_pose(pairs, matcher, seed: int = 42, batch: int = 1, estimator: str = "ransac", label="pose"):
+def run_pose(pairs, matcher, seed: int = 42, batch: int = 1, estimator="opencv", label="pose"):
     """The official pose protocol (spec §8.1) over ``pairs``: 5 shuffled RANSAC runs per pair, failures 90°.
+
+    ``estimator`` is a name or an :class:`~spider_jax.eval.estimators.Estimator` (default: the paper's
+    OpenCV RANSAC); the summary records it under ``"estimator"``.
 
     RANSAC sees the keypoints at the matching resolution with the intrinsics scaled to it (``kpts*_res``,
     ``K0``, ``K1`` of :class:`~spider_jax.api.Matches`), as the official code does. Pair ``i`` shuffles
@@ -249,15 +261,24 @@ def run_pose(pairs, matcher, seed: int = 42, batch: int = 1, estimator: str = "r
       ``(summary, rows)``: AUC@5/10/20 and mAP in percent, counts, timings; one CSV row per pair.
     """
 
+    rows, errors, est = pose_rows(pairs, matcher, seed, batch, estimator, label)
+    summary = _pose_summary(np.concatenate(errors) if errors else np.zeros(0), rows)
+    return summary | {"estimator": est.describe()}, rows
+
+
+def pose_rows(pairs, matcher, seed: int = 42, batch: int = 1, estimator="opencv", label="pose"):
+    """``(rows, per-pair error arrays, Estimator)`` of :func:`run_pose`, before summarizing."""
+    est = estimator if isinstance(estimator, Estimator) else make_estimator(estimator)
+
     def score(i, pair, m):
         t0 = time.perf_counter()
         rng = np.random.default_rng((seed, i))
-        e = eval_pair_pose(m.kpts0_res, m.kpts1_res, m.K0, m.K1, pair.T_0to1, rng=rng, method=estimator)
+        e = estimator_eval_pair_pose(m.kpts0_res, m.kpts1_res, m.K0, m.K1, pair.T_0to1, est, rng=rng)
         return _pose_row(m, e, time.perf_counter() - t0)
 
     rows = evaluate(pairs, matcher, score, seed=seed, batch=batch, label=label)
     errors = [np.asarray(r.pop("_e_pose"), np.float64) for r in rows]
-    return _pose_summary(np.concatenate(errors) if errors else np.zeros(0), rows), rows
+    return rows, errors, est
 
 
 def _pose_row(m: Matches, e, pose_s: float) -> dict:

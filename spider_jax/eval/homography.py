@@ -81,13 +81,21 @@ def eval_pair(kpts0, kpts1, H_gt, size0, size1, method: str = "ransac") -> dict:
     return row | {f"mma{t}": v for t, v in mma.items()}
 
 
-def run_homography(pairs, matcher, seed: int = 42, batch: int = 1, estimator: str = "ransac", label="homography"):
+def run_homography(pairs, matcher, seed: int = 42, batch: int = 1, estimator="opencv", label="homography"):
     """Match every pair and score it with :func:`eval_pair`. Returns ``(summary, rows)`` like ``run_pose``
-    (and, like it, runs on several processes through :func:`~spider_jax.eval.common.evaluate`)."""
+    (and, like it, runs on several processes through :func:`~spider_jax.eval.common.evaluate`).
+
+    ``estimator``: ``opencv`` (= ``ransac``) or ``usac_magsac`` (``cv2.findHomography``); the pose-only
+    estimators (``poselib``, ``pycolmap``) are refused with ``ValueError``.
+    """
+    name = getattr(estimator, "name", estimator)
+    method = {"opencv": "ransac", "ransac": "ransac", "usac_magsac": "usac_magsac"}.get(name)
+    if method is None:
+        raise ValueError(f"--estimator {name}: the homography benchmark uses OpenCV (opencv or usac_magsac)")
 
     def score(i, pair, m):
         sizes = [_size(p) for p in (pair.image0, pair.image1)]
-        return eval_pair(m.kpts0, m.kpts1, pair.H_0to1, *sizes, method=estimator)
+        return eval_pair(m.kpts0, m.kpts1, pair.H_0to1, *sizes, method=method)
 
     rows = evaluate(pairs, matcher, score, seed=seed, batch=batch, label=label)
     errors = np.array([r["corner_error"] for r in rows])
@@ -95,4 +103,6 @@ def run_homography(pairs, matcher, seed: int = 42, batch: int = 1, estimator: st
     summary |= {f"mma{t}": 100 * float(np.mean([r[f"mma{t}"] for r in rows])) for t in MMA_THRESHOLDS}
     summary |= {"n_pairs": len(rows), "n_failed_estimates": int(np.isinf(errors).sum())}
     summary["timing_s_per_pair"] = {"match_mean": float(np.mean([r["match_s"] for r in rows]))}
+    summary["estimator"] = {"name": name, "library": "opencv", "threshold_px": "3 * min(w1, h1) / 480"}
+    summary["estimator"] |= {"confidence": 0.99999, "max_iterations": 2000}
     return summary, rows
