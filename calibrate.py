@@ -50,45 +50,21 @@ def parse_args(argv=None):
     return ap.parse_args(argv)
 
 
-def build_matcher(args, n_devices: int):
-    from spider_jax.sfm.matching import CachedSiftMatcher
-
-    if args.matcher == "sift":
-        return CachedSiftMatcher(), {}
-    from spider_jax.api import data_mesh
-    from spider_jax.eval import make_matcher
-
-    config = args.config
-    if config == "tiny":
-        import tempfile
-
-        from spider_jax.train.config import TINY_MODEL
-
-        config = os.path.join(tempfile.mkdtemp(), "tiny.json")
-        with open(config, "w") as f:
-            f.write(TINY_MODEL.to_json())
-    import jax
-
-    mesh = data_mesh(jax.local_devices()[:n_devices]) if n_devices > 1 else None
-    matcher = make_matcher(
-        "spider", args.weights, args.random_weights, config, args.res, num=args.num_matches,
-        coarse_size=args.coarse_size, mesh=mesh,
-    )  # fmt: skip
-    extra = {"weights": os.path.abspath(args.weights) if args.weights else "random", "config_arg": args.config}
-    return matcher, extra
-
-
 def main(argv=None) -> int:
     args = parse_args(argv)
     distributed.initialize_from_args(args)
     import jax
 
     from spider_jax.sfm import CalibrationError
+    from spider_jax.sfm.matching import make_calibration_matcher
     from spider_jax.sfm.pipeline import calibrate
 
     n_dev = jax.local_device_count()
     try:
-        matcher, extra = build_matcher(args, n_dev)
+        matcher, extra = make_calibration_matcher(
+            args.matcher, args.weights, args.random_weights, args.config, res=args.res, num=args.num_matches,
+            coarse_size=args.coarse_size, n_devices=n_dev,
+        )  # fmt: skip
         summary = calibrate(
             args.images, args.out, matcher, pairs=args.pairs, mapper=args.mapper, camera_model=args.camera_model,
             single_camera=args.single_camera, camera_params=args.camera_params, gt_dir=args.gt, cell=args.cell,

@@ -284,3 +284,43 @@ def test_scene_that_does_not_register_leaves_no_model(tmp_path):
     assert cli.main([str(tmp_path / "empty"), "--out", str(out), "--matcher", "sift"]) == 2
     with pytest.raises(CalibrationError, match="no images"):
         calibrate(tmp_path / "empty", out, CachedSiftMatcher(), progress=False)
+
+
+# ---------------------------------------------------------------------------------------------- SPIDER
+@needs_pycolmap
+def test_spider_matcher_path_tiny_random_weights(scene, tmp_path):
+    """The SPIDER path end to end with the tiny random-weight model on 3 views: retrieval descriptors
+    from the encoder, one batched forward for the 3 same-size pairs, the cache, and, since random
+    weights match nothing consistently, a clear error and no model."""
+    from spider_jax.sfm.matching import make_calibration_matcher
+    from spider_jax.sfm.pairs import SpiderGlobalDescriptor
+    from spider_jax.sfm.pipeline import calibrate
+
+    s, root = scene
+    three = tmp_path / "three"
+    three.mkdir()
+    for name in s.names[:3]:
+        os.symlink(root / "images" / name, three / name)
+    matcher, extra = make_calibration_matcher("spider", random_weights=True, config="tiny", num=300, coarse_size=64)
+    d = np.stack([SpiderGlobalDescriptor(matcher.matcher)(img) for img in s.images[:3]])
+    np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0, rtol=1e-5)
+    calls = []
+
+    class Counting:
+        name, describe = matcher.name, matcher.describe
+
+        def match_pairs(self, pairs, keys):
+            calls.append(len(pairs))
+            return matcher.match_pairs(pairs, keys)
+
+    out = tmp_path / "out"
+    with pytest.raises(CalibrationError, match="verification|mapper"):
+        calibrate(three, out, Counting(), pairs="retrieval:2", batch=4, config=extra, progress=False)
+    assert calls == [3]  # the 3 pairs of 3 images in one batch
+    cached = [f for f in os.listdir(out / "matches") if f.endswith(".npz")]
+    assert len(cached) == 3
+    with np.load(out / "matches" / cached[0]) as f:
+        k0, k1, conf = f["kpts0"], f["kpts1"], f["conf"]
+    assert len(conf) > 300 and np.isfinite(conf).all()
+    assert (k0 >= 0).all() and (k0[:, 0] <= 128).all() and (k0[:, 1] <= 96).all() and (k1 >= 0).all()
+    assert not (out / "summary.json").exists() and not (out / "sparse" / "0").exists()

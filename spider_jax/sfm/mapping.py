@@ -44,8 +44,8 @@ def run_mapper(db_path, image_dir, work_dir, *, mapper="incremental", n_images: 
     models = [m for m in models.values() if m.num_reg_images() > 0]
     if not models:
         raise CalibrationError(
-            f"the {mapper} mapper built no model from {n_images} images: too few verified matches between them "
-            "(see n_verified_pairs); try --pairs exhaustive, --matcher spider, or more overlapping images"
+            f"the {mapper} mapper built no model from {n_images} images: too few verified matches between them; "
+            "try --pairs exhaustive, --matcher spider, or more overlapping images"
         )
     best = max(models, key=lambda m: (m.num_reg_images(), m.num_points3D()))
     if best.num_reg_images() < 2:

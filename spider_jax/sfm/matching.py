@@ -53,6 +53,35 @@ class CachedSiftMatcher(SiftPairMatcher):
         return feats
 
 
+def make_calibration_matcher(name="spider", weights=None, random_weights=False, config=None, *, res="low",
+                             num=5000, coarse_size=512, n_devices=1):  # fmt: skip
+    """The matcher of ``calibrate.py`` and its cache-key entries: SIFT, or SPIDER with its batches split
+    over the first ``n_devices`` local devices (:func:`spider_jax.api.data_mesh`). ``config='tiny'`` is
+    the tiny CPU architecture (:data:`spider_jax.train.config.TINY_MODEL`) for ``random_weights`` runs."""
+    if name == "sift":
+        return CachedSiftMatcher(), {}
+    import json
+    import os
+    import tempfile
+
+    import jax
+
+    from spider_jax.api import data_mesh
+    from spider_jax.eval import make_matcher
+
+    config_path = config
+    if config == "tiny":
+        from spider_jax.train.config import TINY_MODEL
+
+        config_path = os.path.join(tempfile.mkdtemp(prefix="spider_tiny_"), "tiny.json")
+        with open(config_path, "w") as f:
+            f.write(TINY_MODEL.to_json())
+    mesh = data_mesh(jax.local_devices()[:n_devices]) if n_devices > 1 else None
+    matcher = make_matcher(name, weights, random_weights, config_path, res, num=num, coarse_size=coarse_size, mesh=mesh)
+    extra = {"weights": os.path.abspath(weights) if weights else "random", "config_arg": json.dumps(config)}
+    return matcher, extra
+
+
 def match_pairs_to_cache(images, pairs, matcher, cache, *, batch: int = 1, seed: int = 0, progress=None) -> dict:
     """Match every pair ``(i, j)`` of ``pairs`` missing from ``cache``. Returns counts and timings."""
     import jax

@@ -167,7 +167,12 @@ def calibrate(image_dir, out_dir, matcher, *, pairs="exhaustive", mapper="increm
     # -- mapping
     t = time.perf_counter()
     work = os.path.join(out_dir, ".mapping")
-    rec, n_models = run_mapper(db_path, image_dir, work, mapper=mapper, n_images=n, seed=seed)
+    try:
+        rec, n_models = run_mapper(db_path, image_dir, work, mapper=mapper, n_images=n, seed=seed)
+    except CalibrationError as e:
+        shutil.rmtree(work, ignore_errors=True)
+        counts = f"{ver['verified_pairs']} of {len(written)} matched pairs verified, {ver['inlier_matches']} inliers"
+        raise CalibrationError(f"{e} [{counts}; the database is kept in {db_path}]") from e
     shutil.rmtree(work, ignore_errors=True)
     seconds["mapping"] = time.perf_counter() - t
 
