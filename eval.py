@@ -3,10 +3,18 @@
     python eval.py --bench megadepth1500 --data-root data/megadepth_test_1500 --weights weights/spider
     python eval.py --bench scannet1500 --data-root data/scannet --weights weights/spider --res high
     python eval.py --bench hpatches --data-root data/hpatches-sequences-release --matcher sift
+    python eval.py --bench zeb --data-root data/zeb --matcher sift --datasets gl3d,kitti --max-pairs-per-dataset 50
+    python eval.py --bench megadepth1500 --data-root data/megadepth_test_1500 --matcher sift --estimator poselib
 
-Writes ``--out`` (JSON: auc5/auc10/auc20 in percent — auc3/5/10 px and MMA for hpatches —, counts, the
-config, OpenCV/JAX versions, timing per pair) and the per-pair CSV beside it. Exit status 2 on a
-missing/malformed dataset file or a refused option, with the reason on stderr.
+Writes ``--out`` (JSON: auc5/auc10/auc20 in percent — auc3/5/10 px and MMA for hpatches; for zeb the
+mean over the datasets present and ``per_dataset`` —, counts, the estimator with its threshold and
+confidence, the config, OpenCV/JAX versions, timing per pair) and the per-pair CSV beside it.
+``python -m spider_jax.eval.report RESULTS...`` lays results files out as the paper's Table 1. Exit
+status 2 on a missing/malformed dataset file (or one that would run code), or a refused option, with
+the reason on stderr.
+
+Aerial-MegaDepth evaluates all 3,355 pairs by default; the official script stops at the first 300
+(``--max-pairs 300`` reproduces it).
 
 Scale-out (docs/SCALING.md): the pairs of a batch are split over this process's devices (weights
 replicated; ``--batch`` defaults to the local device count), and under ``jax.distributed``
@@ -23,6 +31,8 @@ import sys
 from spider_jax import distributed
 from spider_jax.eval import BENCHMARKS, make_matcher, run_benchmark
 from spider_jax.eval.common import DatasetError, write_outputs
+from spider_jax.eval.estimators import CHOICES as ESTIMATORS
+from spider_jax.eval.estimators import make_estimator
 
 MULTIHOST = ("coordinator", "num_processes", "process_id", "distributed")
 SPIDER_ONLY = ("weights", "random_weights", "config", "res", "bn_mode", "ensemble", "coarse_size", "fine_size")
@@ -43,8 +53,18 @@ def parse_args(argv=None):
     ap.add_argument("--coarse-size", type=int, default=512)
     ap.add_argument("--fine-size", type=int, default=1600)
     ap.add_argument("--no-crops", action="store_true", help="--res high: scaled 512 descriptor matches, no crops")
-    ap.add_argument("--estimator", default="ransac", choices=("ransac", "usac_magsac"))
+    ap.add_argument(
+        "--estimator",
+        default="opencv",
+        choices=ESTIMATORS,
+        help="robust estimator: opencv (the paper's RANSAC protocol; 'ransac' is its old name), usac_magsac, "
+        "poselib, pycolmap (the last two: pip install -e '.[estimators]')",
+    )
+    ap.add_argument("--ransac-thresh", type=float, help="inlier threshold in px (default per estimator)")
+    ap.add_argument("--ransac-conf", type=float, help="estimator confidence (default 0.99999)")
     ap.add_argument("--max-pairs", type=int, help="evaluate only the first N pairs (default: all)")
+    ap.add_argument("--datasets", help="zeb: comma-separated dataset folders (default: all present)")
+    ap.add_argument("--max-pairs-per-dataset", type=int, help="zeb: the first N pairs of each dataset")
     ap.add_argument("--seed", type=int, default=42)
     ap.add_argument("--batch", type=int, help="pairs per forward pass per process (default: local devices)")
     ap.add_argument("--devices", type=int, help="split each batch over the first N local devices (default: all)")
@@ -70,23 +90,46 @@ def main(argv=None) -> int:
     spider_kw["crops"] = not args.no_crops
     spider_kw["mesh"] = data_mesh(local[:n_dev]) if n_dev > 1 else None
     try:
+        if args.bench != "zeb" and (args.datasets or args.max_pairs_per_dataset):
+            raise ValueError("--datasets / --max-pairs-per-dataset only apply to --bench zeb")
+        if args.bench == "hpatches":
+            if args.estimator not in ("opencv", "ransac", "usac_magsac"):
+                raise ValueError(f"--estimator {args.estimator}: hpatches uses OpenCV (opencv or usac_magsac)")
+            estimator = args.estimator
+        else:
+            estimator = make_estimator(args.estimator, args.ransac_thresh, args.ransac_conf)
         matcher = make_matcher(
             args.matcher, args.weights, args.random_weights, args.config, args.res, ensemble=args.ensemble, **spider_kw
         )
-        pairs = BENCHMARKS[args.bench].load_pairs(args.data_root, args.max_pairs)
+        extra = {}
+        if args.bench == "zeb":
+            datasets = [d.strip() for d in args.datasets.split(",") if d.strip()] if args.datasets else None
+            extra = dict(datasets=datasets, max_pairs_per_dataset=args.max_pairs_per_dataset)
+        pairs = BENCHMARKS[args.bench].load_pairs(args.data_root, args.max_pairs, **extra)
     except (DatasetError, ValueError, OSError, ImportError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    summary, rows = run_benchmark(args.bench, pairs, matcher, seed=args.seed, batch=batch, estimator=args.estimator)
+    note = None
+    if args.bench == "aerialmega" and args.max_pairs is None:
+        note = f"all {len(pairs)} pairs; the official script scores only the first 300 (--max-pairs 300)"
+        if distributed.is_main_process():
+            print(f"aerialmega: evaluating {note}", file=sys.stderr)
+    summary, rows = run_benchmark(args.bench, pairs, matcher, seed=args.seed, batch=batch, estimator=estimator)
     if not distributed.is_main_process():
         return 0
     skip = ("out", *MULTIHOST) if args.matcher == "spider" else ("out", *MULTIHOST, *SPIDER_ONLY)
     config = {k: v for k, v in vars(args).items() if k not in skip} | matcher.describe()
     config |= {"batch": batch, "devices_per_process": n_dev, "processes": jax.process_count()}
+    if note:
+        config["pairs_note"] = note
     out = args.out or f"results/{args.bench}_{args.matcher}.json"
     json_path, csv_path = write_outputs(out, summary, rows, config)
     metrics = " ".join(f"{k}={v:.2f}" for k, v in summary.items() if k.startswith(("auc", "mma")))
-    print(f"{args.bench} [{args.matcher}] {summary['n_pairs']} pairs: {metrics} -> {json_path}, {csv_path}")
+    for name, d in summary.get("per_dataset", {}).items():
+        aucs = " ".join(f"auc{t}={d[f'auc{t}']:.2f}" for t in (5, 10, 20))
+        print(f"  {name:>16} {d['n_pairs']:5d} pairs: {aucs}")
+    est = summary["estimator"]["name"]
+    print(f"{args.bench} [{args.matcher}, {est}] {summary['n_pairs']} pairs: {metrics} -> {json_path}, {csv_path}")
     return 0
 
 

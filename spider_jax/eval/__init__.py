@@ -1,6 +1,8 @@
-"""Two-view benchmarks (spec §8): one module per benchmark (``megadepth``, ``scannet``, ``aerial``,
+"""Two-view benchmarks (spec §8): one module per benchmark (``megadepth``, ``scannet``, ``aerial``, ``zeb``,
 ``homography``) with its file ``LAYOUT`` and ``load_pairs``; shared matchers, pose loop and outputs in
-``common``. The command line is ``eval.py`` at the repository root."""
+``common``; safe readers of the distributed file formats in ``files``; robust estimators in
+``estimators``; the paper's results table in ``report``. The command line is ``eval.py`` at the
+repository root."""
 
 from __future__ import annotations
 
@@ -9,10 +11,16 @@ from pathlib import Path
 
 from spider_jax.api import SpiderMatcher
 from spider_jax.config import SpiderConfig, config_from_shapes
-from spider_jax.eval import aerial, homography, megadepth, scannet
+from spider_jax.eval import aerial, homography, megadepth, scannet, zeb
 from spider_jax.eval.common import SiftPairMatcher, SpiderPairMatcher, run_pose
 
-BENCHMARKS = {"megadepth1500": megadepth, "scannet1500": scannet, "aerialmega": aerial, "hpatches": homography}
+BENCHMARKS = {
+    "megadepth1500": megadepth,
+    "scannet1500": scannet,
+    "aerialmega": aerial,
+    "zeb": zeb,
+    "hpatches": homography,
+}
 
 
 def load_config(path) -> SpiderConfig:
@@ -55,6 +63,7 @@ def make_matcher(name="spider", weights=None, random_weights=False, config=None,
 
 
 def run_benchmark(bench: str, pairs, matcher, **kw):
-    """``(summary, rows)`` of ``pairs`` (from ``BENCHMARKS[bench].load_pairs``): pose or homography protocol."""
-    run = homography.run_homography if bench == "hpatches" else run_pose
+    """``(summary, rows)`` of ``pairs`` (from ``BENCHMARKS[bench].load_pairs``): pose (per dataset and
+    their mean for ZEB) or homography protocol. ``estimator``: a name or an ``Estimator``."""
+    run = {"hpatches": homography.run_homography, "zeb": zeb.run_zeb}.get(bench, run_pose)
     return run(pairs, matcher, label=bench, **kw)

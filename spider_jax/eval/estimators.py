@@ -162,16 +162,22 @@ def eval_pair_pose(kpts0, kpts1, K0, K1, T_0to1, estimator: Estimator, n_repeats
         method = "ransac" if estimator.name == "opencv" else estimator.name
         kw = dict(norm_thresh=estimator.threshold, conf=estimator.confidence, method=method)
         return P.eval_pair_pose(kpts0, kpts1, K0, K1, T_0to1, n_repeats=n_repeats, rng=rng, **kw)
+    return repeated_pose_errors(kpts0, kpts1, K0, K1, T_0to1, estimator, n_repeats, rng)
+
+
+def repeated_pose_errors(kpts0, kpts1, K0, K1, T_0to1, estimate, n_repeats=5, rng=None) -> P.PairPoseErrors:
+    """The protocol's loop around any ``estimate(kpts0, kpts1, K0, K1) -> PoseEstimate``."""
     rng = np.random.default_rng(rng)
     kpts0, kpts1 = np.asarray(kpts0), np.asarray(kpts1)
     e_t, e_R = np.full(n_repeats, P.FAILURE_ERROR_DEG), np.full(n_repeats, P.FAILURE_ERROR_DEG)
-    n_failed = 0
+    n_failed = n_errors = 0
     for i in range(n_repeats):
         perm = rng.permutation(len(kpts0))
         kpts0, kpts1 = kpts0[perm], kpts1[perm]
-        est = estimator(kpts0, kpts1, K0, K1)
+        est = estimate(kpts0, kpts1, K0, K1)
+        n_errors += est.n_opencv_errors
         if not est.ok:
             n_failed += 1
             continue
         e_t[i], e_R[i] = P.compute_pose_error(T_0to1, est.R, est.t)
-    return P.PairPoseErrors(e_t, e_R, np.maximum(e_t, e_R), n_failed, 0)
+    return P.PairPoseErrors(e_t, e_R, np.maximum(e_t, e_R), n_failed, n_errors)
