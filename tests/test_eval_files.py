@@ -215,3 +215,18 @@ def test_real_loftr_files():
     sn = load_arrays(base / "scannet_test_1500" / "test.npz")
     assert sn["name"].shape == (1500, 4) and sn["rel_pose"].shape == (1500, 12)
     assert len(load_arrays(base / "scannet_test_1500" / "intrinsics.npz")) == 100
+
+
+def test_training_index_is_read_safely(tmp_path):
+    """dust3r's preprocessed MegaDepth index (spider_jax.data.sources.MegaDepthPairs) goes through the same
+    reader: a zip with structured pairs loads, a poisoned one is refused before its payload runs."""
+    from spider_jax.data.sources import MegaDepthPairs
+
+    rec = np.array([(0, 0, 1, 0.5)], dtype=[("scene_id", "i4"), ("im1_id", "i4"), ("im2_id", "i4"), ("score", "f4")])
+    np.savez(tmp_path / "all_metadata.npz", scenes=np.array(["0001 0"]), images=np.array(["a", "b"]), pairs=rec)
+    assert len(MegaDepthPairs(str(tmp_path))) == 1
+    marker = tmp_path / "pwned"
+    np.savez(tmp_path / "bad.npz", scenes=np.array([Payload(marker)], dtype=object), images=np.array(["a"]), pairs=rec)
+    with pytest.raises(UnsafePickleError, match="posix"):
+        MegaDepthPairs(str(tmp_path), index="bad.npz")
+    assert not marker.exists()

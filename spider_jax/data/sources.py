@@ -189,8 +189,10 @@ class MegaDepthPairs:
         path = os.path.join(root, index)
         if not os.path.isfile(path):
             raise FileNotFoundError(f"pair index {path} not found (expected dust3r's preprocessed layout)")
-        with np.load(path, allow_pickle=True) as data:
-            self.scenes, self.images, pairs = data["scenes"], data["images"], data["pairs"]
+        from spider_jax.eval.files import load_arrays  # allow-listed: an index file cannot run code
+
+        data = load_arrays(path)  # dust3r's zip .npz (Aerial-MegaDepth's may hold object arrays)
+        self.scenes, self.images, pairs = data["scenes"], data["images"], data["pairs"]
         if pairs.dtype.names:
             pairs = np.stack([pairs[n].astype(np.float64) for n in pairs.dtype.names[:4]], -1)
         pairs = np.asarray(pairs, np.float64).reshape(-1, 4)
