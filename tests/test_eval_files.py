@@ -10,6 +10,7 @@ from __future__ import annotations
 import importlib
 import os
 import pickle
+import pickletools
 import shutil
 import zipfile
 from pathlib import Path
@@ -66,6 +67,21 @@ class Payload:
         return os.system, (f"touch {self.marker}",)
 
 
+def _globals(data: bytes) -> set[tuple[str, str]]:
+    """The (module, name) pairs a protocol-4 pickle resolves (STACK_GLOBAL after two strings, memo-aware)."""
+    found, strings, memo = set(), [], {}
+    for op, arg, _ in pickletools.genops(data):
+        if op.name in ("SHORT_BINUNICODE", "BINUNICODE"):
+            strings.append(arg)
+        elif op.name == "MEMOIZE":
+            memo[len(memo)] = strings[-1] if strings else None
+        elif op.name in ("BINGET", "LONG_BINGET"):
+            strings.append(memo.get(arg))
+        elif op.name == "STACK_GLOBAL":
+            found.add((strings[-2], strings[-1]))
+    return found
+
+
 @pytest.fixture(scope="module")
 def md(tmp_path_factory):
     root = tmp_path_factory.mktemp("md") / "zip"
@@ -82,6 +98,13 @@ def test_pickled_dict_with_numpy1_names(tmp_path, protocol):
     data = Path(path).read_bytes()
     assert b"numpy.core.multiarray" in data and b"numpy._core" not in data
     assert data[:2] == bytes([0x80, protocol])
+    if protocol == 4:  # the globals (and protocol) of LoFTR's real 0015_0.1_0.3.npz, read off that file
+        assert _globals(data) == {
+            ("numpy", "dtype"),
+            ("numpy", "ndarray"),
+            ("numpy.core.multiarray", "_reconstruct"),
+            ("numpy.core.multiarray", "scalar"),
+        }
     assert (
         save_pickled_dict(tmp_path / "again.npz", info, protocol=protocol)
         and data == (tmp_path / "again.npz").read_bytes()
@@ -208,6 +231,10 @@ def test_real_loftr_files():
     for scene in S.MEGADEPTH1500_SCENES:
         path = base / "megadepth_test_1500_scene_info" / f"{scene}.npz"
         assert b"numpy.core.multiarray" in path.read_bytes()[:256]
+        info_bytes = path.read_bytes()
+        written = save_pickled_dict(Path(os.environ.get("TMPDIR", "/tmp")) / f"spider_{scene}.npz", load_arrays(path))
+        assert _globals(info_bytes) == _globals(Path(written).read_bytes())  # our writer names what LoFTR's do
+        os.remove(written)
         info = load_arrays(path)
         assert len(info["pair_infos"]) == 300 and info["intrinsics"].dtype == object
         pairs = megadepth._scene_pairs(base, scene)  # noqa: SLF001 (images are not part of the assets)
