@@ -226,15 +226,14 @@ def _assets() -> Path:
     return base
 
 
-def test_real_loftr_files():
+def test_real_loftr_files(tmp_path):
     base = _assets()
     for scene in S.MEGADEPTH1500_SCENES:
         path = base / "megadepth_test_1500_scene_info" / f"{scene}.npz"
         assert b"numpy.core.multiarray" in path.read_bytes()[:256]
         info_bytes = path.read_bytes()
-        written = save_pickled_dict(Path(os.environ.get("TMPDIR", "/tmp")) / f"spider_{scene}.npz", load_arrays(path))
+        written = save_pickled_dict(tmp_path / f"{scene}.npz", load_arrays(path))
         assert _globals(info_bytes) == _globals(Path(written).read_bytes())  # our writer names what LoFTR's do
-        os.remove(written)
         info = load_arrays(path)
         assert len(info["pair_infos"]) == 300 and info["intrinsics"].dtype == object
         pairs = megadepth._scene_pairs(base, scene)  # noqa: SLF001 (images are not part of the assets)
