@@ -92,6 +92,9 @@ def main(argv=None) -> int:
     try:
         if args.bench != "zeb" and (args.datasets or args.max_pairs_per_dataset):
             raise ValueError("--datasets / --max-pairs-per-dataset only apply to --bench zeb")
+        for flag in ("max_pairs", "max_pairs_per_dataset"):
+            if getattr(args, flag) is not None and getattr(args, flag) < 1:
+                raise ValueError(f"--{flag.replace('_', '-')} must be at least 1")
         if args.bench == "hpatches":
             if args.estimator not in ("opencv", "ransac", "usac_magsac"):
                 raise ValueError(f"--estimator {args.estimator}: hpatches uses OpenCV (opencv or usac_magsac)")

@@ -94,6 +94,8 @@ def dataset_pairs(root, ds: ZebDataset, max_pairs: int | None = None) -> list[Po
     lines = sorted([scene, *tokens] for scene, tokens in (_parse(p, ds) for p in glob.glob(f"{folder}/*.txt")))
     pairs, seen = [], set()
     for scene, name0, name1, *rest in lines:
+        if max_pairs is not None and len(pairs) >= max_pairs:
+            break
         if (scene, name0, name1) in seen:
             continue
         seen.add((scene, name0, name1))
@@ -107,8 +109,6 @@ def dataset_pairs(root, ds: ZebDataset, max_pairs: int | None = None) -> list[Po
             raise dataset_error(folder, f"pair {scene} {name0} {name1}: non-finite K or T_0to1", LAYOUT)
         image0, image1 = (_image(folder, ds, scene, n) for n in (name0, name1))
         pairs.append(PosePair(f"{ds.folder}/{scene}#{name0}#{name1}", image0, image1, K0, K1, T[:3]))
-        if max_pairs is not None and len(pairs) >= max_pairs:
-            break
     return pairs
 
 
