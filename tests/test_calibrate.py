@@ -231,6 +231,45 @@ def test_sift_calibration_via_cli(tmp_path):
     assert (lengths >= 3).any()
 
 
+@needs_pycolmap
+def test_intrinsics_from_exif_prior_or_given(tmp_path):
+    from PIL import Image
+    from PIL.ExifTags import IFD
+
+    from spider_jax.sfm.database import create_database
+    from spider_jax.sfm.images import list_images
+
+    rng = np.random.default_rng(0)
+    exif = Image.Exif()
+    exif.get_ifd(IFD.Exif)[0xA405] = 30  # focal length in 35 mm film: COLMAP scales by the image diagonal
+    Image.fromarray(rng.integers(0, 255, (96, 128, 3), dtype=np.uint8)).save(tmp_path / "a.jpg", exif=exif)
+    Image.fromarray(rng.integers(0, 255, (96, 128, 3), dtype=np.uint8)).save(tmp_path / "b.jpg")
+    images = list_images(tmp_path)
+
+    def cameras(**kw):
+        db_path = tmp_path / "db.db"
+        ids = create_database(db_path, tmp_path, images, **kw)
+        db = pycolmap.Database.open(str(db_path))
+        try:
+            return {im.name: db.read_camera(im.camera_id) for im in db.read_all_images() if im.image_id in ids.values()}
+        finally:
+            db.close()
+
+    cams = cameras(camera_model="SIMPLE_RADIAL")
+    assert cams["a.jpg"].has_prior_focal_length and cams["a.jpg"].params[0] == pytest.approx(
+        30 * 160 / np.hypot(36, 24), rel=1e-3
+    )
+    assert not cams["b.jpg"].has_prior_focal_length and cams["b.jpg"].params[0] == pytest.approx(1.2 * 128)
+    cams = cameras(camera_model="PINHOLE", single_camera=True, camera_params="100,101,64,48")
+    assert cams["a.jpg"].camera_id == cams["b.jpg"].camera_id
+    np.testing.assert_allclose(cams["b.jpg"].params, [100, 101, 64, 48])
+    K = np.array([[90.0, 0, 63.5], [0, 91, 47.5], [0, 0, 1]])
+    cams = cameras(camera_model="OPENCV", intrinsics={"a.jpg": K})
+    np.testing.assert_allclose(cams["a.jpg"].params, [90, 91, 64, 48, 0, 0, 0, 0])
+    with pytest.raises(CalibrationError, match="camera-model"):
+        cameras(camera_model="FISHEYE")
+
+
 # ---------------------------------------------------------------------------------------------- bad input
 def _write_png(path, image):
     from PIL import Image
@@ -278,8 +317,9 @@ def test_scene_that_does_not_register_leaves_no_model(tmp_path):
     from spider_jax.sfm.matching import CachedSiftMatcher
     from spider_jax.sfm.pipeline import calibrate
 
-    with pytest.raises(CalibrationError, match="no pair .* passed geometric verification|built no model"):
+    with pytest.raises(CalibrationError, match="no pair .* passed geometric verification|built no model") as e:
         calibrate(tmp_path / "noise", out, CachedSiftMatcher(), progress=False)
+    assert {"images", "matching", "keypoints", "database"} <= set(e.value.seconds)
     (tmp_path / "empty").mkdir()
     assert cli.main([str(tmp_path / "empty"), "--out", str(out), "--matcher", "sift"]) == 2
     with pytest.raises(CalibrationError, match="no images"):

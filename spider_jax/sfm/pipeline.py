@@ -65,11 +65,22 @@ def calibrate(image_dir, out_dir, matcher, *, pairs="exhaustive", mapper="increm
     Raises:
       CalibrationError: bad input or a failed stage (the message says which and why).
     """
+    seconds: dict = {}
+    try:
+        return _calibrate(seconds, image_dir, out_dir, matcher, pairs, mapper, camera_model, single_camera,
+                          camera_params, intrinsics, gt_dir, cell, min_conf, batch, seed, progress, config, max_error,
+                          rematch)  # fmt: skip
+    except CalibrationError as e:
+        e.seconds = {k: round(v, 3) for k, v in seconds.items()}  # the stages that ran (the benchmark reads them)
+        raise
+
+
+def _calibrate(seconds, image_dir, out_dir, matcher, pairs, mapper, camera_model, single_camera, camera_params,
+               intrinsics, gt_dir, cell, min_conf, batch, seed, progress, config, max_error, rematch):  # fmt: skip
     import jax
 
     main = jax.process_index() == 0
     prog = _progress(progress and main)
-    seconds: dict = {}
     t_all = t = time.perf_counter()
     parse_pairs_spec(pairs)
     images = list_images(image_dir)

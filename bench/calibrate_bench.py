@@ -1,0 +1,125 @@
+"""Throughput of calibrate.py: images/s and pairs/s per stage, and its growth with the number of images.
+
+    PYTHONPATH=. python bench/calibrate_bench.py --views 20 50 100 200 --matchers sift \\
+        --size 192x256 --pairs sequential:3 --workdir /tmp/calib_bench
+    PYTHONPATH=. python bench/calibrate_bench.py --views 20 50 --matchers spider-tiny --coarse-size 256
+
+Each (matcher, number of views) runs in its own process (so its peak RSS is its own) on a synthetic
+arc of views (:func:`spider_jax.sfm.synthetic.make_multiview_scene`, rendered once per size and kept in
+``--workdir``), with the true model as ``--gt``. ``spider-tiny`` is the tiny architecture with random
+weights: it measures matching speed only (random matches do not register, so its mapping stage fails
+and is reported as such). Prints one JSON line per run and a Markdown table at the end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+
+
+def _scene(workdir, n, H, W):
+    from spider_jax.sfm.synthetic import make_multiview_scene, write_scene
+
+    root = os.path.join(workdir, f"scene_{n}_{H}x{W}")
+    if not os.path.exists(os.path.join(root, "gt", "images.txt")):
+        write_scene(make_multiview_scene(n, H=H, W=W, seed=0), os.path.join(root, "images"), os.path.join(root, "gt"))
+    return root
+
+
+def run_one(args) -> dict:
+    """One run in this process (``--child``): returns the row of the table."""
+    from spider_jax.sfm import CalibrationError
+    from spider_jax.sfm.matching import make_calibration_matcher
+    from spider_jax.sfm.pipeline import calibrate
+
+    H, W = (int(v) for v in args.size.split("x"))
+    t0 = time.perf_counter()
+    root = _scene(args.workdir, args.n, H, W)
+    render_s = time.perf_counter() - t0
+    out = os.path.join(args.workdir, f"out_{args.matcher}_{args.n}_{H}x{W}")
+    if args.matcher == "sift":
+        matcher, extra = make_calibration_matcher("sift")
+    else:
+        matcher, extra = make_calibration_matcher(
+            "spider", random_weights=True, config="tiny", coarse_size=args.coarse_size, num=args.num
+        )
+    row = {"matcher": args.matcher, "views": args.n, "size": args.size, "pairs_spec": args.pairs, "render_s": render_s}
+    try:
+        s = calibrate(
+            os.path.join(root, "images"), out, matcher, pairs=args.pairs, camera_model="PINHOLE", single_camera=True,
+            gt_dir=os.path.join(root, "gt"), batch=args.batch, progress=False, config=extra, rematch=True,
+        )  # fmt: skip
+        row |= {"registered": s["registered"], "pairs": s["n_pairs"], "seconds": s["seconds"]}
+        row |= {"points3d": s["points3d"], "auc30": s["scores"]["auc30"], "rra5": s["scores"]["rra5"]}
+        row["max_rot_err_deg"] = s["scores"]["max_rotation_error_deg"]
+    except CalibrationError as e:
+        row |= {"error": str(e).splitlines()[0][:160], "seconds": getattr(e, "seconds", {})}
+        from spider_jax.sfm.pairs import make_pairs
+
+        row["pairs"] = len(make_pairs(args.pairs, args.n)) if not args.pairs.startswith("retrieval") else None
+    sec = row["seconds"]
+    row["images_per_s"] = {k: args.n / v for k, v in sec.items() if v > 0 and k in ("matching", "mapping", "total")}
+    if row.get("pairs"):
+        row["pairs_per_s"] = {k: row["pairs"] / v for k, v in sec.items() if v > 0 and k in ("matching", "keypoints",
+                                                                                           "verification")}  # fmt: skip
+    row["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return row
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--views", type=int, nargs="+", default=[20, 50, 100, 200])
+    ap.add_argument("--matchers", nargs="+", default=["sift"], choices=("sift", "spider-tiny"))
+    ap.add_argument("--size", default="192x256", help="HxW of the rendered views")
+    ap.add_argument("--pairs", default="sequential:3")
+    ap.add_argument("--coarse-size", type=int, default=256, help="spider-tiny: matcher resolution")
+    ap.add_argument("--num", type=int, default=2000, help="spider-tiny: warp samples per pair")
+    ap.add_argument("--batch", type=int, default=4)
+    ap.add_argument("--workdir", default="/tmp/calib_bench")
+    ap.add_argument("--out", help="write the rows as JSON here")
+    ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--n", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--matcher", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    os.makedirs(args.workdir, exist_ok=True)
+    if args.child:
+        print("ROW " + json.dumps(run_one(args), default=float), flush=True)
+        return 0
+    rows = []
+    for matcher in args.matchers:
+        for n in args.views:
+            cmd = [sys.executable, __file__, "--child", "--n", str(n), "--matcher", matcher, "--size", args.size,
+                   "--pairs", args.pairs, "--coarse-size", str(args.coarse_size), "--num", str(args.num),
+                   "--batch", str(args.batch), "--workdir", args.workdir]  # fmt: skip
+            proc = subprocess.run(cmd, capture_output=True, text=True)
+            lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("ROW ")]
+            if proc.returncode or not lines:
+                print(proc.stderr[-3000:], file=sys.stderr)
+                return 1
+            row = json.loads(lines[-1][4:])
+            print(json.dumps(row), flush=True)
+            rows.append(row)
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(rows, f, indent=1)
+    print("\n| matcher | views | pairs | registered | match pairs/s | keypoints pairs/s | verify pairs/s | "
+          "mapping s | total s | total images/s | peak RSS MB |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        s, pps = r["seconds"], r.get("pairs_per_s", {})
+        reg = r.get("registered", "fails (" + r.get("error", "")[:30] + ")")
+        cells = [r["matcher"], r["views"], r.get("pairs"), reg, f"{pps.get('matching', 0):.1f}",
+                 f"{pps.get('keypoints', 0):.0f}", f"{pps.get('verification', 0):.1f}", f"{s.get('mapping', 0):.1f}",
+                 f"{s.get('total', sum(s.values())):.1f}", f"{r['images_per_s'].get('total', 0):.2f}",
+                 f"{r['peak_rss_mb']:.0f}"]  # fmt: skip
+        print("| " + " | ".join(str(c) for c in cells) + " |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
