@@ -1,21 +1,37 @@
 """Parity tool: compare spider_jax against the official PyTorch outputs stored in a fixture.
 
     python -m spider_jax.parity FIXTURE.npz [--mode eval|official|both] [--weights CKPT_DIR] [-v]
+    python -m spider_jax.parity FIXTURE.npz --measure-noise      # (re)measure its tolerances, see below
 
 Builds the model from the fixture's JSON (constructor string + the key → shape manifest, so unseen
 depths, widths and image sizes work), fills the weights by the fixture rule (or loads a converted
 checkpoint), runs every stage the fixture records and prints, per array, the max absolute error and
 the error relative to the reference's largest magnitude. The last line counts compared and skipped
-arrays and gives the worst relative error; the exit status is 0 only when every compared array is
-within tolerance.
+arrays, gives the worst relative error and the worst ratio error / tolerance (the headroom: below 1
+passes); the exit status is 0 only when every compared array is within its tolerance.
 
-Tolerance: ``error / max|reference| <= 1e-4`` for every array, except the outputs of the two finest
-refiners (scales 2 and 1, and the warps/certainties they produce), where it is ``1e-3``. There the
-float32 reference itself is that far from exact arithmetic: ``--x64`` runs our port in float64, and on
-``tiny`` (official BatchNorm mode, where 24-channel batch statistics of one image amplify rounding)
-the exact port differs from the reference by up to 3.5e-4 at ``refiner1`` while every coarser array
-agrees to < 1e-4. The fixtures' README expects "1e-4–1e-3 after the refiners". The dense match fields
-(``post/match*``) are functions of the scale-1 outputs and get the same ``1e-3``.
+**Tolerance, from measured noise.** Two float32 implementations of the same network differ by rounding,
+and how much depends on the array: ~1e-6 after the encoder, up to ~1e-3 after the finest refiners,
+where per-call BatchNorm statistics of a few channels amplify it. A fixed bound is either too loose
+early or a coin toss late (a 1e-4 bound below scale 2 failed on some machines). So every float array
+``a`` of a known fixture gets
+
+    tol(a) = max(FLOOR, K * (e_ref(a) + e_ours(a))),    FLOOR = 1e-4, K = 3
+
+where, relative to ``max|reference|``, ``e_ref = |reference - exact|`` is the reference's own float32
+error and ``e_ours = |ours_float32 - exact|`` ours, "exact" being this port run in float64
+(``--x64``). By the triangle inequality ``|ours - reference| <= e_ref + e_ours`` on the machine that
+measured them, so the worst ratio there is at most ``1 / K``; another CPU (other kernels, threads)
+changes our rounding but not its size, and has a 3x margin. Both errors are stored per array in
+``parity_noise.json`` beside this module, keyed by the fixture file's SHA-256, so a check needs no
+float64 run; ``--measure-noise`` recomputes them (a float32 and a float64 pass) and rewrites the
+entry. Why not a multiple of ``e_ref`` alone: measured on the shared fixtures our own float32 error
+reaches 5.5x the reference's on some arrays (``post/match*/certainty``), so ``e_ref`` alone
+under-estimates the noise. A fixture without an entry falls back to the stage rule ``1e-4``, and
+``1e-3`` for the two finest refiners and the dense match fields (with a note to measure it).
+Integer arrays (reciprocal nearest-neighbour pixel indices) must match exactly. ``tests/test_model.py``
+injects real mistakes (a BatchNorm epsilon off by 10x, a half-pixel shift in one refiner's flow,
+swapped decoder blocks) and checks that parity fails.
 
 The ``post/*`` arrays (:func:`post_arrays`) are recomputed from *our* symmetric outputs, so they test the
 whole chain; their integer pixel indices (reciprocal nearest neighbours) must match exactly.
@@ -24,9 +40,12 @@ whole chain; their integer pixel indices (reciprocal nearest neighbours) must ma
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
+import os
 import re
 import sys
+import tempfile
 from pathlib import Path
 
 import jax
@@ -39,10 +58,12 @@ from spider_jax.convert.rule import rule_state_dict
 from spider_jax.matching.dense import match_single
 from spider_jax.matching.reciprocal import extract_correspondences, fast_reciprocal_nns
 
-RTOL = 1e-4  # float32 port: error / max|reference| per array
-RTOL_FINE = 1e-3  # outputs of the scale-2 and scale-1 refiners (see the module docstring)
+FLOOR = 1e-4  # the smallest tolerance (relative to max|reference|) of any float array
+K = 3.0  # tolerance = K x the measured noise (module docstring)
+RTOL_FINE = 1e-3  # fallback for fixtures without measured noise: the finest refiners and dense matches
 _FINE = re.compile(r"(refiner[21]/|/s[21]/|^post/match)")
 MODES = ("eval", "official")
+NOISE_TABLE = Path(__file__).with_name("parity_noise.json")
 
 
 def load_fixture(npz_path: str | Path):
@@ -63,8 +84,30 @@ def load_fixture(npz_path: str | Path):
     return arrays, meta
 
 
-def tolerance(name: str) -> float:
-    return RTOL_FINE if _FINE.search(name) else RTOL
+def fixture_digest(npz_path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(npz_path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def read_noise_table(path: Path = NOISE_TABLE) -> dict:
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def fixture_noise(npz_path: str | Path, table: dict | None = None) -> dict | None:
+    """``{'mode/array': (e_ref, e_ours)}`` measured for this fixture file, or ``None`` when it has no entry."""
+    table = read_noise_table() if table is None else table
+    entry = table.get(fixture_digest(npz_path))
+    return None if entry is None else {k: tuple(v) for k, v in entry["arrays"].items()}
+
+
+def tolerance(name: str, noise: dict | None = None) -> float:
+    """Tolerance of array ``name`` (``mode/...``): from its measured noise, else the stage rule."""
+    if noise is not None and name in noise:
+        return max(FLOOR, K * sum(noise[name]))
+    return RTOL_FINE if _FINE.search(name) else FLOOR
 
 
 def build_model(meta: dict, weights: str | None = None, x64: bool = False):
@@ -212,6 +255,57 @@ def first_order(sym: dict) -> dict:
     return {**fwd, "encodings": sym["encodings"]}
 
 
+def _rel_errors(reference: dict, ours: dict) -> dict:
+    """``compare``'s relative error per shared float array name."""
+    out = {}
+    for name, ref in reference.items():
+        if name in ours and not np.issubdtype(np.asarray(ref).dtype, np.integer):
+            out[name] = compare(np.asarray(ref), np.asarray(ours[name]))[1]
+    return out
+
+
+def measure_noise(fixture: str | Path, modes=MODES, table_path: Path = NOISE_TABLE) -> dict:
+    """Measure ``(e_ref, e_ours)`` of every float array of ``fixture`` (a float32 pass, then a float64
+    pass of the same weights) and store them in ``table_path`` under the fixture's SHA-256."""
+    arrays, meta = load_fixture(fixture)
+    f32 = {}
+    model = build_model(meta)
+    for mode in modes:
+        f32.update({f"{mode}/{k}": v for k, v in run_mode(model, arrays, mode).items()})
+    del model
+    jax.config.update("jax_enable_x64", True)
+    try:
+        model = build_model(meta, x64=True)
+        f64 = {}
+        for mode in modes:
+            f64.update({f"{mode}/{k}": v for k, v in run_mode(model, arrays, mode, np.float64).items()})
+    finally:
+        jax.config.update("jax_enable_x64", False)
+    reference = {k: arrays[k] for k in f64 if k in arrays}
+    e_ref = _rel_errors(reference, f64)
+    # e_ours relative to max|reference|, as every parity error is
+    e_ours = {k: compare(np.asarray(f64[k]), np.asarray(f32[k]))[0] / max(float(np.max(np.abs(reference[k]))), 1e-30)
+              for k in e_ref}  # fmt: skip
+    entry = {
+        "fixture": Path(fixture).name,
+        "modes": list(modes),
+        "arrays": {k: [float(f"{e_ref[k]:.3e}"), float(f"{e_ours[k]:.3e}")] for k in sorted(e_ref)},
+    }
+    table = read_noise_table(table_path)
+    table[fixture_digest(fixture)] = entry
+    _write_json_atomic(table_path, table)
+    return entry
+
+
+def _write_json_atomic(path: Path, obj) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        json.dump(obj, f, indent=0, sort_keys=True)
+        f.write("\n")
+    os.chmod(tmp, 0o644)
+    os.replace(tmp, path)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m spider_jax.parity", description=__doc__.split("\n\n")[0])
     ap.add_argument("fixture", help="a model fixture .npz (its .json must sit beside it)")
@@ -219,17 +313,30 @@ def main(argv=None) -> int:
     ap.add_argument("--weights", help="a converted spider_jax checkpoint instead of the fixture weight rule")
     ap.add_argument("--x64", action="store_true", help="run the port in float64 (shows the reference's own noise)")
     ap.add_argument("-v", "--verbose", action="store_true", help="print every array, not only failures")
+    what = f"measure this fixture's float32 noise (a float32 and a float64 pass) into {NOISE_TABLE.name}"
+    ap.add_argument("--measure-noise", action="store_true", help=what)
     args = ap.parse_args(argv)
+    modes = MODES if args.mode == "both" else (args.mode,)
+    if args.measure_noise:
+        if args.weights or args.x64:
+            print("error: --measure-noise uses the fixture weight rule and runs both precisions", file=sys.stderr)
+            return 2
+        try:
+            entry = measure_noise(args.fixture, modes)
+        except (FileNotFoundError, ValueError, KeyError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        print(f"{Path(args.fixture).name}: measured the noise of {len(entry['arrays'])} arrays into {NOISE_TABLE}")
     if args.x64:
         jax.config.update("jax_enable_x64", True)
     try:
         arrays, meta = load_fixture(args.fixture)
         model = build_model(meta, args.weights, args.x64)
+        noise = fixture_noise(args.fixture)
     except (FileNotFoundError, ValueError, KeyError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    modes = MODES if args.mode == "both" else (args.mode,)
-    compared, skipped, worst, failed = 0, {}, (0.0, ""), []
+    compared, skipped, worst, headroom, failed = 0, {}, (0.0, ""), (0.0, ""), []
     for mode in modes:
         ours = run_mode(model, arrays, mode, np.float64 if args.x64 else np.float32)
         for name in sorted(k for k in arrays if k.startswith(mode + "/")):
@@ -239,21 +346,28 @@ def main(argv=None) -> int:
                 continue
             err, rel = compare(arrays[name], ours[short])
             compared += 1
-            ok = rel <= tolerance(short)
+            tol = 0.0 if np.issubdtype(arrays[name].dtype, np.integer) else tolerance(name, noise)
+            ok = rel <= tol
             if rel > worst[0]:
                 worst = (rel, name)
+            if tol and rel / tol > headroom[0]:
+                headroom = (rel / tol, name)
             if not ok:
                 failed.append(name)
             if args.verbose or not ok:
-                print(f"{'ok  ' if ok else 'FAIL'} {name:60s} max_abs={err:.3e} rel={rel:.3e}")
+                print(f"{'ok  ' if ok else 'FAIL'} {name:60s} max_abs={err:.3e} rel={rel:.3e} tol={tol:.1e}")
     reasons: dict = {}
     for r in skipped.values():
         reasons[r] = reasons.get(r, 0) + 1
     why = ", ".join(f"{n} {r}" for r, n in reasons.items()) or "none"
+    if noise is None:
+        rule = f"stage rule {FLOOR:g} ({RTOL_FINE:g} scales 2, 1, dense matches; no measured noise: --measure-noise)"
+    else:
+        rule = f"measured noise, max({FLOOR:g}, {K:g} x (e_ref + e_ours))"
     print(
         f"{Path(args.fixture).name}: compared {compared} arrays, {len(failed)} failed, skipped {len(skipped)} "
-        f"({why}); worst rel error {worst[0]:.2e} ({worst[1]}); tolerance {RTOL:g} ({RTOL_FINE:g} scales 2, 1, "
-        "dense matches)"
+        f"({why}); worst rel error {worst[0]:.2e} ({worst[1]}); worst error/tolerance {headroom[0]:.2f} "
+        f"({headroom[1]}); tolerance: {rule}"
     )
     return 0 if not failed and compared else 1
 

@@ -33,6 +33,82 @@ def test_parity_micro_both_modes(capsys):
 def test_parity_tiny_fixtures(name, capsys):
     path = shared_fixture(f"{name}.npz")
     assert parity.main([str(path)]) == 0, capsys.readouterr().out
+    assert "tolerance: measured noise" in capsys.readouterr().out  # the fixture has a noise-table entry
+
+
+def test_parity_noise_table_covers_the_bundled_fixture():
+    """The bundled micro fixture's tolerances come from measured noise, and the rule has its floor."""
+    noise = parity.fixture_noise(DATA / "micro.npz")
+    assert noise is not None, "micro.npz has no entry in parity_noise.json: run --measure-noise"
+    assert len(noise) >= 180 and all(len(v) == 2 and min(v) >= 0 for v in noise.values())
+    fine = "eval/warp/refiner1/delta_flow"
+    assert parity.tolerance(fine, noise) == max(parity.FLOOR, parity.K * sum(noise[fine]))
+    assert parity.tolerance("eval/encoder/img1/out", noise) == parity.FLOOR  # exact-ish early stages: the floor
+    assert parity.tolerance("eval/warp/refiner1/delta_flow", None) == parity.RTOL_FINE  # fallback stage rule
+
+
+def _inject(monkeypatch, mutate):
+    """Make the parity tool build the micro model and then apply ``mutate(model)`` to it."""
+    build = parity.build_model
+
+    def build_and_mutate(*args, **kwargs):
+        model = build(*args, **kwargs)
+        mutate(model)
+        return model
+
+    monkeypatch.setattr(parity, "build_model", build_and_mutate)
+
+
+def _failed(out: str) -> set[str]:
+    return {line.split()[1] for line in out.splitlines() if line.startswith("FAIL")}
+
+
+def _bn_eps_10x(model):
+    from spider_jax.models.layers import BatchNorm
+
+    for _, m in nnx.iter_graph(model):
+        if isinstance(m, BatchNorm):
+            m.eps = 10 * m.eps
+
+
+def _swap_decoder_blocks(model):
+    stack = model.backbone.dec_blocks
+    nnx.update(stack, jax.tree.map(lambda v: v[::-1], nnx.state(stack)))
+
+
+def _half_pixel_shift_refiner2(model, monkeypatch):
+    """Refiner 2's flow moves by half a full-resolution pixel in x (1 / W in normalized coordinates):
+    its flow delta is scaled by ``s / (4 W)``, so the delta moves by ``4 / s = 2``."""
+    from spider_jax.models.warp_head import ConvRefiner
+
+    model.warp_head.refiners["s2"].injected_shift = 2.0  # a static attribute: survives nnx.jit's copies
+    call = ConvRefiner.__call__
+
+    def shifted(self, fa, fb, flow):
+        delta, dcert, d = call(self, fa, fb, flow)
+        return delta + jnp.array([getattr(self, "injected_shift", 0.0), 0.0]), dcert, d
+
+    monkeypatch.setattr(ConvRefiner, "__call__", shifted)
+
+
+@pytest.mark.parametrize(
+    "bug, first_wrong, still_right",
+    [
+        # no BatchNorm in the ViT: the encoder and decoders stay within tolerance, the VGG levels do not
+        ("bn_eps_10x", "official/vgg_warp/img1/s8", "official/decoder/img1/out"),
+        ("swapped_decoder_blocks", "official/decoder/img1/out", "official/encoder/img1/out"),
+        ("half_pixel_shift_refiner2", "official/warp/out/s2/flow", "official/warp/out/s4/flow"),
+    ],
+)
+def test_parity_catches_injected_mistakes(bug, first_wrong, still_right, monkeypatch, capsys):
+    """The measured-noise tolerances are tight enough to fail on real mistakes, and only downstream of them."""
+    if bug == "half_pixel_shift_refiner2":
+        _inject(monkeypatch, lambda m: _half_pixel_shift_refiner2(m, monkeypatch))
+    else:
+        _inject(monkeypatch, {"bn_eps_10x": _bn_eps_10x, "swapped_decoder_blocks": _swap_decoder_blocks}[bug])
+    assert parity.main([str(DATA / "micro.npz"), "--mode", "official"]) == 1
+    failed = _failed(capsys.readouterr().out)
+    assert first_wrong in failed and still_right not in failed, sorted(failed)
 
 
 @pytest.mark.parametrize("case", ["r2_flow_samesize", "r3_flow_othersize", "r7_flow_outofrange", "r2_noflow"])
