@@ -44,6 +44,7 @@ def parse_args(argv=None):
     ap.add_argument("--gt", help="COLMAP model (text or binary) with the true poses: adds scores")
     ap.add_argument("--batch", type=int, help="pairs per forward pass per process (default: local devices)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--min-registered", type=int, default=3, help="fewer registered images is a failure")
     ap.add_argument("--rematch", action="store_true", help="delete the match cache first")
     ap.add_argument("--no-progress", action="store_true")
     distributed.add_arguments(ap)
@@ -70,6 +71,7 @@ def main(argv=None) -> int:
             single_camera=args.single_camera, camera_params=args.camera_params, gt_dir=args.gt, cell=args.cell,
             min_conf=args.min_conf, batch=args.batch or n_dev, seed=args.seed, progress=not args.no_progress,
             config=extra, max_error=args.max_error, rematch=args.rematch,
+            min_registered=args.min_registered,
         )  # fmt: skip
     except (CalibrationError, ValueError, OSError, ImportError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -354,7 +354,7 @@ def test_spider_matcher_path_tiny_random_weights(scene, tmp_path):
             return matcher.match_pairs(pairs, keys)
 
     out = tmp_path / "out"
-    with pytest.raises(CalibrationError, match="verification|mapper"):
+    with pytest.raises(CalibrationError, match="verification|mapper|only [0-2] of 3 images registered"):
         calibrate(three, out, Counting(), pairs="retrieval:2", batch=4, config=extra, progress=False)
     assert calls == [3]  # the 3 pairs of 3 images in one batch
     cached = [f for f in os.listdir(out / "matches") if f.endswith(".npz")]

@@ -48,7 +48,8 @@ def _progress(enabled: bool):
 
 def calibrate(image_dir, out_dir, matcher, *, pairs="exhaustive", mapper="incremental", camera_model="SIMPLE_RADIAL",
               single_camera=False, camera_params="", intrinsics=None, gt_dir=None, cell=None, min_conf=0.0,
-              batch=1, seed=0, progress=True, config=None, max_error=4.0, rematch=False) -> dict:  # fmt: skip
+              batch=1, seed=0, progress=True, config=None, max_error=4.0, rematch=False,
+              min_registered=3) -> dict:  # fmt: skip
     """Run every stage; returns the summary (also written to ``out_dir/summary.json`` by process 0).
 
     Args:
@@ -61,6 +62,8 @@ def calibrate(image_dir, out_dir, matcher, *, pairs="exhaustive", mapper="increm
       batch: pairs per matcher call (SPIDER: one forward of same-size pairs over the data mesh).
       config: extra entries of the summary's ``config`` and of the match cache's key (e.g. the weights).
       rematch: delete the match cache first.
+      min_registered: fewer registered images (at most the number of images) is a failure, not a model: a
+        two-view model is what spurious matches that pass verification typically give.
 
     Raises:
       CalibrationError: bad input or a failed stage (the message says which and why).
@@ -69,14 +72,15 @@ def calibrate(image_dir, out_dir, matcher, *, pairs="exhaustive", mapper="increm
     try:
         return _calibrate(seconds, image_dir, out_dir, matcher, pairs, mapper, camera_model, single_camera,
                           camera_params, intrinsics, gt_dir, cell, min_conf, batch, seed, progress, config, max_error,
-                          rematch)  # fmt: skip
+                          rematch, min_registered)  # fmt: skip
     except CalibrationError as e:
         e.seconds = {k: round(v, 3) for k, v in seconds.items()}  # the stages that ran (the benchmark reads them)
         raise
 
 
 def _calibrate(seconds, image_dir, out_dir, matcher, pairs, mapper, camera_model, single_camera, camera_params,
-               intrinsics, gt_dir, cell, min_conf, batch, seed, progress, config, max_error, rematch):  # fmt: skip
+               intrinsics, gt_dir, cell, min_conf, batch, seed, progress, config, max_error, rematch,
+               min_registered):  # fmt: skip
     import jax
 
     main = jax.process_index() == 0
@@ -96,6 +100,10 @@ def _calibrate(seconds, image_dir, out_dir, matcher, pairs, mapper, camera_model
         shutil.rmtree(os.path.join(out_dir, "sparse", "0"), ignore_errors=True)
         if rematch:
             shutil.rmtree(os.path.join(out_dir, "matches"), ignore_errors=True)
+    if jax.process_count() > 1:  # the other hosts write into matches/ only after process 0 cleaned up
+        from spider_jax import distributed
+
+        distributed.barrier()
 
     # -- pairs
     t = time.perf_counter()
@@ -201,9 +209,14 @@ def _calibrate(seconds, image_dir, out_dir, matcher, pairs, mapper, camera_model
         scores["gt_images_not_in_input"] = unknown
         seconds["scores"] = time.perf_counter() - t
 
+    registered = {rec.image(i).name for i in rec.reg_image_ids()}
+    if len(registered) < min(min_registered, n):
+        raise CalibrationError(
+            f"only {len(registered)} of {n} images registered (--min-registered {min_registered}): no model written "
+            f"[{ver['verified_pairs']} of {len(written)} matched pairs verified; the database is kept in {db_path}]"
+        )
     model_dir = write_model(rec, os.path.join(out_dir, "sparse"))
     seconds["total"] = time.perf_counter() - t_all
-    registered = {rec.image(i).name for i in rec.reg_image_ids()}
     n_pairs = len(pair_list)
     summary = {
         "registered": len(registered),
