@@ -211,6 +211,20 @@ def test_pair_without_matches_is_skipped(scene, tmp_path):
 
 
 @needs_pycolmap
+def test_oracle_retrieval_pairs(scene, tmp_path):
+    from spider_jax.sfm.pipeline import calibrate
+    from spider_jax.sfm.synthetic import OracleMatcher
+
+    s, root = scene
+    summary = calibrate(root / "images", tmp_path / "out", OracleMatcher(s, stride=2), pairs="retrieval:2", cell=2.0,
+                        camera_model="PINHOLE", single_camera=True, gt_dir=root / "gt", progress=False)  # fmt: skip
+    assert 8 <= summary["n_pairs"] < 28  # each image with its 2 nearest (thumbnail descriptor), symmetrised
+    pairs = [line.split() for line in (tmp_path / "out" / "pairs.txt").read_text().splitlines()]
+    assert {n for p in pairs for n in p} == set(s.names) and len({tuple(sorted(p)) for p in pairs}) == len(pairs)
+    assert summary["registered"] == 8 and summary["scores"]["rra5"] == 100.0
+
+
+@needs_pycolmap
 def test_sift_calibration_via_cli(tmp_path):
     import calibrate as cli
     from spider_jax.sfm.synthetic import make_multiview_scene, write_scene
