@@ -87,6 +87,10 @@ def _calibrate(seconds, image_dir, out_dir, matcher, pairs, mapper, camera_model
     prog = _progress(progress and main)
     t_all = t = time.perf_counter()
     parse_pairs_spec(pairs)
+    if main:  # before hours of matching, not after
+        from spider_jax.sfm.database import require_pycolmap
+
+        require_pycolmap()
     images = list_images(image_dir)
     n = len(images)
     seconds["images"] = time.perf_counter() - t
@@ -94,7 +98,7 @@ def _calibrate(seconds, image_dir, out_dir, matcher, pairs, mapper, camera_model
         raise CalibrationError(f"--gt {gt_dir}: not a directory")
     os.makedirs(out_dir, exist_ok=True)
     if main:  # a run that fails or is interrupted leaves no model of an earlier run that looks like its own
-        for stale in ("summary.json",):
+        for stale in ("summary.json", "database.db", "pairs.txt"):
             if os.path.exists(os.path.join(out_dir, stale)):
                 os.remove(os.path.join(out_dir, stale))
         shutil.rmtree(os.path.join(out_dir, "sparse", "0"), ignore_errors=True)
