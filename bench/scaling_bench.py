@@ -23,34 +23,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import re
 import sys
 import time
 from pathlib import Path
 
-import numpy as np
+from spider_jax.aot import COLLECTIVES, count_collectives  # stdlib-only import: jax is not initialised yet
 
 ROOT = Path(__file__).resolve().parents[1]
-COLLECTIVES = ("all-gather", "reduce-scatter", "all-reduce", "collective-permute", "all-to-all")
-_DTYPE_BYTES = {"pred": 1, "s8": 1, "u8": 1, "bf16": 2, "f16": 2, "s16": 2, "u16": 2, "f32": 4, "s32": 4, "u32": 4}
-_DTYPE_BYTES.update({"f64": 8, "s64": 8, "u64": 8})
-_OP = re.compile(r"=\s*(\(?[^=]*?\)?)\s+(" + "|".join(COLLECTIVES) + r")(-start)?\(")
-_SHAPE = re.compile(r"(\w+)\[([\d,]*)\]")
-
-
-def count_collectives(hlo_text: str) -> dict[str, dict[str, int]]:
-    """``{op: {'count': n, 'bytes': result bytes}}`` of the collectives in an HLO module's text."""
-    out = {op: {"count": 0, "bytes": 0} for op in COLLECTIVES}
-    for line in hlo_text.splitlines():
-        m = _OP.search(line)
-        if not m:
-            continue
-        result, op = m.group(1), m.group(2)
-        out[op]["count"] += 1
-        for dtype, dims in _SHAPE.findall(result):
-            n = int(np.prod([int(d) for d in dims.split(",") if d])) if dims else 1
-            out[op]["bytes"] += n * _DTYPE_BYTES.get(dtype, 4)
-    return out
 
 
 def _setup(fake_devices: int) -> None:

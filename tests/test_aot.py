@@ -1,0 +1,189 @@
+"""``python -m spider_jax.aot``: ahead-of-time compiles report memory, collectives and whether they fit.
+
+The compiles run in a fresh interpreter with 8 fake CPU devices (``XLA_FLAGS`` must be set before jax
+starts) on the tiny config; the deviceless TPU compile needs ``libtpu`` (``pip install -e ".[tpu]"``)
+and is skipped without it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from spider_jax import aot
+
+ROOT = Path(__file__).resolve().parents[1]
+KEYS = {
+    "program", "config", "target", "mesh", "batch", "size", "precision", "remat", "per_device_bytes",
+    "hbm_bytes", "fits", "flops", "bytes_accessed", "collectives", "compile_s",
+}  # fmt: skip
+SIZE = "32x32"
+
+needs_libtpu = pytest.mark.skipif(not aot.has_libtpu(), reason=f"libtpu not installed ({aot.INSTALL_TPU})")
+
+
+def _env(devices: int = 8) -> dict:
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_PLATFORMS")}
+    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    env["JAX_PLATFORMS"] = "cpu"
+    return env
+
+
+def _cli(*args: str, timeout: float = 600, env=None) -> subprocess.CompletedProcess:
+    cmd = [sys.executable, "-m", "spider_jax.aot", *args]
+    return subprocess.run(cmd, cwd=ROOT, env=env or _env(), capture_output=True, text=True, timeout=timeout)
+
+
+# -- pure parts ----------------------------------------------------------------------------------------
+def test_count_collectives_of_hlo_text():
+    hlo = textwrap.dedent("""\
+        %ag = f32[8,128]{1,0} all-gather(f32[1,128]{1,0} %p), replica_groups={{0,1}}, dimensions={0}
+        %ar-start = (f32[4]{0}, f32[4]{0}) all-reduce-start(f32[4]{0} %x), to_apply=%add
+        %ar-done = f32[4]{0} all-reduce-done((f32[4]{0}, f32[4]{0}) %ar-start)
+        %cp = bf16[2,3]{1,0} collective-permute(bf16[2,3]{1,0} %y), source_target_pairs={{0,1}}
+        %rs = f32[2]{0} reduce-scatter(f32[4]{0} %z), dimensions={0}, to_apply=%add
+        %not = f32[2]{0} add(f32[2]{0} %a, f32[2]{0} %b)
+    """)
+    c = aot.count_collectives(hlo)
+    assert {k: v["count"] for k, v in c.items()} == {
+        "all-gather": 1, "reduce-scatter": 1, "all-reduce": 1, "collective-permute": 1, "all-to-all": 0,
+    }  # fmt: skip
+    assert c["all-gather"]["bytes"] == 8 * 128 * 4 and c["collective-permute"]["bytes"] == 6 * 2
+    assert c["all-reduce"]["bytes"] == 2 * 4 * 4  # the async start's tuple result
+
+
+def test_hbm_table_and_fits():
+    assert aot.hbm_bytes("TPU v5 lite") == 16 * aot.GiB  # v5e
+    assert aot.hbm_bytes("TPU v4") == 32 * aot.GiB
+    assert aot.hbm_bytes("TPU v5") == 95 * aot.GiB  # v5p
+    assert aot.hbm_bytes("TPU v6 lite") == 32 * aot.GiB  # v6e
+    assert aot.hbm_bytes("NVIDIA H100 80GB HBM3") == 80 * aot.GiB
+    assert aot.hbm_bytes("cpu") is None
+    v5e = aot.hbm_bytes("TPU v5 lite")
+    assert aot.fits(v5e, v5e) is True and aot.fits(v5e + 1, v5e) is False
+    assert aot.fits(10**12, None) is None
+
+
+def test_out_of_memory_message_and_argument_bytes():
+    err = RuntimeError(
+        "RESOURCE_EXHAUSTED: Ran out of memory on HBM, the total memory required for HLO temporaries (36.41G) "
+        "exceeds available HBM (15.75G)."
+    )
+    oom = aot.out_of_memory(err)
+    assert oom["temp"] == round(36.41 * aot.GiB) and oom["available"] == round(15.75 * aot.GiB)
+    assert aot.out_of_memory(ValueError("shapes differ")) is None
+    import jax
+    import numpy as np
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    mesh = jax.sharding.Mesh(np.array(jax.devices()[:1]), ("data",))
+    sds = jax.ShapeDtypeStruct((4, 8), np.float32, sharding=NamedSharding(mesh, PartitionSpec()))
+    assert aot.argument_bytes({"a": sds, "b": (sds,)}) == 2 * 4 * 8 * 4
+
+
+def test_bad_settings_are_clear_errors(monkeypatch):
+    with pytest.raises(aot.AotError, match="expected 'cpu', 'gpu' or 'tpu:<topology>'"):
+        aot.target_devices("tpu-v5e")
+    with pytest.raises(aot.AotError, match="expected HxW"):
+        aot.parse_size("384")
+    with pytest.raises(aot.AotError, match="multiples of 16"):
+        aot.parse_size("380x512")
+    with pytest.raises(aot.AotError, match="only --precision float32 --remat none"):
+        aot._check_policy_available("bfloat16", "full", available=False)
+    aot._check_policy_available("float32", "none", available=False)
+    monkeypatch.setattr(aot, "has_libtpu", lambda: False)
+    with pytest.raises(aot.AotError, match=r'pip install -e "\.\[tpu\]"'):
+        aot.target_devices("tpu:v5e:2x2")
+
+
+def test_cli_reports_errors_without_a_traceback():
+    r = _cli("--config", "warp_head_tiny", "--target", "cpu", "--size", SIZE, "--batch", "3", timeout=300)
+    assert r.returncode == 2 and "multiple of the 8 devices" in r.stderr and "Traceback" not in r.stderr
+
+
+# -- compiles on 8 fake CPU devices --------------------------------------------------------------------
+_WORKER = """
+import json, sys
+from spider_jax import aot
+for kw in json.loads(sys.argv[1]):
+    print(json.dumps(aot.compile_program(config="warp_head_tiny", target="cpu", **kw)), flush=True)
+"""
+
+
+def _check_report(rep: dict) -> None:
+    assert KEYS <= set(rep), KEYS - set(rep)
+    mem = rep["per_device_bytes"]
+    assert set(mem) >= {"argument", "temp", "output", "alias", "total"}
+    assert mem["total"] == mem["argument"] + mem["output"] - mem["alias"] + mem["temp"] > 0
+    assert rep["hbm_bytes"] is None and rep["fits"] is None and rep["compile_s"] > 0
+    assert rep["target"] == "cpu" and rep["size"] == SIZE
+    assert (rep["precision"], rep["remat"]) == ("float32", "none")
+    assert set(rep["collectives"]) == set(aot.COLLECTIVES)
+
+
+def test_cli_compiles_a_train_step_on_8_cpu_devices(tmp_path):
+    out = tmp_path / "r.jsonl"
+    r = _cli("--config", "warp_head_tiny", "--target", "cpu", "--size", SIZE, "--batch", "8", "--mesh", "8x1",
+             "--min-shard-bytes", "4096", "--out", str(out))  # fmt: skip
+    assert r.returncode == 0, r.stderr[-4000:]
+    rep = json.loads(r.stdout.strip().splitlines()[-1])
+    assert rep == json.loads(out.read_text())
+    _check_report(rep)
+    assert (rep["program"], rep["mesh"], rep["batch"]) == ("train", "8x1", 8)
+    # Data parallel: the state is donated (outputs alias it), the gradients are all-reduced.
+    assert rep["per_device_bytes"]["alias"] > 0 and rep["collectives"]["all-reduce"] > 0
+
+
+@pytest.mark.slow
+def test_cpu_memory_grows_with_batch_and_fsdp_shrinks_the_state():
+    runs = [
+        {"program": "train", "batch": 8, "mesh": "8x1", "min_shard_bytes": 4096},
+        {"program": "train", "batch": 16, "mesh": "8x1", "min_shard_bytes": 4096},
+        {"program": "train", "batch": 8, "mesh": "1x8", "min_shard_bytes": 4096, "shard_backbone": True},
+        {"program": "infer", "batch": 8},
+        {"program": "infer", "batch": 16},
+    ]
+    runs = [{**kw, "size": SIZE} for kw in runs]
+    cmd = [sys.executable, "-c", _WORKER, json.dumps(runs)]
+    r = subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-4000:]
+    dp8, dp16, fsdp8, inf8, inf16 = [json.loads(line) for line in r.stdout.strip().splitlines()]
+    for rep in (dp8, fsdp8, inf8):
+        _check_report(rep)
+    assert (dp8["mesh"], fsdp8["mesh"], inf8["mesh"]) == ("8x1", "1x8", "8")
+    # Twice the pairs per device: more activations; the same state.
+    assert dp16["per_device_bytes"]["temp"] > dp8["per_device_bytes"]["temp"]
+    assert dp16["per_device_bytes"]["argument"] > dp8["per_device_bytes"]["argument"]  # the batch itself
+    # FSDP over 8 (backbone too): each device holds a fraction of the state, gathered when used.
+    assert fsdp8["per_device_bytes"]["argument"] < 0.7 * dp8["per_device_bytes"]["argument"]
+    assert fsdp8["collectives"]["all-gather"] > 0
+    # Inference: replicated weights (never gathered; a few collectives move the swapped halves of the
+    # both-orders batch), pairs split: activations grow with the pairs.
+    assert inf16["per_device_bytes"]["temp"] > inf8["per_device_bytes"]["temp"]
+    assert inf8["collectives"]["all-gather"] == 0 and inf8["per_device_bytes"]["alias"] == 0
+
+
+# -- deviceless TPU ------------------------------------------------------------------------------------
+@needs_libtpu
+def test_bad_topology_is_a_clear_error():
+    r = _cli("--config", "warp_head_tiny", "--target", "tpu:v5e:3x3", "--size", SIZE, timeout=300)
+    assert r.returncode == 2 and "unknown or unsupported TPU topology 'v5e:3x3'" in r.stderr, r.stderr[-2000:]
+
+
+@needs_libtpu
+@pytest.mark.slow
+def test_tpu_compile_reports_v5e_memory(tmp_path):
+    out = tmp_path / "r.jsonl"
+    r = _cli("--config", "warp_head_tiny", "--target", "tpu:v5e:2x2", "--size", SIZE, "--batch", "4",
+             "--out", str(out), env={**os.environ})  # fmt: skip
+    assert r.returncode == 0, r.stderr[-4000:]
+    rep = json.loads(r.stdout.strip().splitlines()[-1])
+    assert rep == json.loads(out.read_text())
+    assert rep["device_kind"] == "TPU v5 lite" and rep["hbm_bytes"] == 16 * aot.GiB and rep["fits"] is True
+    assert rep["mesh"] == "4x1" and rep["collectives"]["all-reduce"] > 0 and rep["flops"] > 0
