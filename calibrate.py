@@ -38,7 +38,7 @@ def parse_args(argv=None):
     ap.add_argument("--res", default="low", choices=("low", "high"), help="SPIDER: 512, or 512 + 1600 refinement")
     ap.add_argument("--num-matches", type=int, default=5000, help="SPIDER warp samples per pair")
     ap.add_argument("--coarse-size", type=int, default=512)
-    ap.add_argument("--cell", type=float, help="keypoint cell in pixels (default: SIFT exact, SPIDER max(W,H)/128)")
+    ap.add_argument("--cell", type=float, help="keypoint cell in pixels (default: SIFT exact, SPIDER max(W,H)/192)")
     ap.add_argument("--min-conf", type=float, default=0.0, help="drop matches below this confidence")
     ap.add_argument("--max-error", type=float, default=4.0, help="RANSAC threshold of the verification (px)")
     ap.add_argument("--gt", help="COLMAP model (text or binary) with the true poses: adds scores")

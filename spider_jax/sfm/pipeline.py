@@ -28,14 +28,20 @@ from spider_jax.sfm.pairs import SpiderGlobalDescriptor, make_pairs, parse_pairs
 
 
 def default_cell(matcher_name: str, width: int, height: int) -> float:
-    """Keypoint cell in pixels: exact keypoints for SIFT, one pixel for the oracle, and for SPIDER
-    ``max(W, H) / 128`` (4 px at the matcher's 512 resolution: its 5000 sampled warp matches per pair then
-    land on shared cells often enough to form tracks)."""
+    """Keypoint cell in pixels: exact keypoints for SIFT, one pixel for the (fully dense) oracle, and for
+    SPIDER ``max(W, H) / 192`` (2.7 px at the matcher's 512 resolution).
+
+    Tracks form when a cell is hit by several pairs: with ~5000 warp samples per 512x384 pair SPIDER
+    hits ~2.5 % of the pixels. Measured on the 8-view oracle scene at 96x128 with that sampling rate and
+    0.5 px noise: 1 px cells register 2 of 8 views, 2 px cells 8/8 (largest rotation error 0.64 deg), 4 px
+    8/8 (0.60 deg); at a 10 % rate 1/2/4 px give 0.29/0.26/0.79 deg: big cells cost accuracy, small ones
+    tracks.
+    """
     if matcher_name == "sift":
         return 0.0
     if matcher_name == "oracle":
         return 1.0
-    return max(1.0, max(width, height) / 128)
+    return max(1.0, max(width, height) / 192)
 
 
 def _progress(enabled: bool):
