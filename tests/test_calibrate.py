@@ -150,6 +150,22 @@ def test_oracle_calibration_registers_every_view(scene, tmp_path):
 
 
 @needs_pycolmap
+def test_sampled_noisy_dense_matches_form_tracks(scene, tmp_path):
+    """SPIDER-like matches: 4 % of the dense warp per pair, 0.5 px noise. Cells merge them into tracks."""
+    from spider_jax.sfm.pipeline import calibrate
+    from spider_jax.sfm.synthetic import OracleMatcher
+
+    s, root = scene
+    kw = dict(camera_model="PINHOLE", single_camera=True, gt_dir=root / "gt", progress=False)
+    summary = calibrate(root / "images", tmp_path / "a", OracleMatcher(s, noise_px=0.5, keep=0.04), cell=2.0, **kw)
+    assert summary["registered"] == 8 and summary["scores"]["max_rotation_error_deg"] < 1.5, summary["scores"]
+    assert summary["mean_track_length"] > 3
+    # Without merging (exact coordinates) the same matches share almost no keypoint across pairs.
+    with pytest.raises(CalibrationError, match="registered|mapper"):
+        calibrate(root / "images", tmp_path / "b", OracleMatcher(s, noise_px=0.5, keep=0.04), cell=0, **kw)
+
+
+@needs_pycolmap
 @pytest.mark.parametrize("mapper", ["global"])
 def test_oracle_global_mapper_and_resume(scene, tmp_path, mapper):
     from spider_jax.sfm.pipeline import calibrate

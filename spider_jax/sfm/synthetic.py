@@ -115,18 +115,19 @@ class OracleMatcher:
 
     For a pair, every ``stride``-th pixel centre of image 0 with a valid, depth-consistent warp becomes a
     match into image 1, exactly as a dense matcher's warp would; ``noise_px`` adds Gaussian noise to
-    image 1's side. ``conf`` is 1. Pairs are looked up by the file names of their images.
+    image 1's side and ``keep < 1`` keeps that random fraction of the matches (SPIDER samples ~2.5 % of a
+    512x384 warp). ``conf`` is 1. Pairs are looked up by the file names of their images.
     """
 
     name = "oracle"
 
-    def __init__(self, scene: MultiViewScene, stride: int = 1, noise_px: float = 0.0, seed: int = 0):
-        self.scene, self.stride, self.noise_px = scene, stride, noise_px
+    def __init__(self, scene: MultiViewScene, stride: int = 1, noise_px: float = 0.0, keep: float = 1.0, seed=0):
+        self.scene, self.stride, self.noise_px, self.keep = scene, stride, noise_px, keep
         self.index = {n: i for i, n in enumerate(scene.names)}
         self.rng = np.random.default_rng(seed)
 
     def describe(self) -> dict:
-        return {"matcher": "oracle", "stride": self.stride, "noise_px": self.noise_px}
+        return {"matcher": "oracle", "stride": self.stride, "noise_px": self.noise_px, "keep": self.keep}
 
     def match_pairs(self, pairs, keys=None) -> list[Matches]:
         s = self.scene
@@ -149,6 +150,8 @@ class OracleMatcher:
         out = []
         for b in range(len(pairs)):
             valid = prob[b]
+            if self.keep < 1:
+                valid = valid & (self.rng.random(valid.shape) < self.keep)
             k0 = grid[valid]
             k1 = ((x2[b][valid] + 1) / 2 * np.array([W, H])).astype(np.float32)
             if self.noise_px:
