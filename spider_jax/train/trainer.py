@@ -210,6 +210,18 @@ def _check_finite(pending: list, last_saved: int | None) -> None:
             )
 
 
+def held_out_batches(cfg: TrainConfig, n_local_devices: int = 1) -> list:
+    """The fixed held-out batches, sized to the mesh: every batch is split over this process's devices,
+    so ``eval_batch`` is rounded up to a multiple of their number and ``eval_pairs`` up to a multiple of
+    that (the extra pairs are further held-out records, never repeats: a mean over them is unbiased)."""
+    batch = -(-cfg.eval_batch // n_local_devices) * n_local_devices
+    pairs = -(-cfg.eval_pairs // batch) * batch
+    if (batch, pairs) != (cfg.eval_batch, cfg.eval_pairs):
+        log.info("held-out evaluation: %d pairs in batches of %d (%d devices per process; configured %d in %d)",
+                 pairs, batch, n_local_devices, cfg.eval_pairs, cfg.eval_batch)  # fmt: skip
+    return fixed_batches(cfg.eval_source, pairs, cfg.eval_size, batch, cfg.data.n_corres)
+
+
 def evaluate(eval_step, state, batches, to_device=put_batch) -> dict:
     """Mean of the eval metrics over the fixed held-out batches."""
     return mean_metrics([jax.device_get(eval_step(state, to_device(b))) for b in batches])
@@ -233,9 +245,6 @@ def train(
     # ---- Input pipeline
     data_iter = iter(make_dataset(cfg.data))
     pipeline = describe(cfg.data)
-    eval_sets = []
-    if cfg.eval_pairs:
-        eval_sets = fixed_batches(cfg.eval_source, cfg.eval_pairs, cfg.eval_size, cfg.eval_batch, cfg.data.n_corres)
 
     # ---- Model and initialisation
     tx = make_optimizer(cfg.optim, cfg.steps)
@@ -255,6 +264,11 @@ def train(
 
         def to_device(batch):
             return sh.global_batch(batch, grid)
+
+    eval_sets = []
+    if cfg.eval_pairs:
+        n_local = 1 if mesh is None else len(grid.local_devices)
+        eval_sets = held_out_batches(cfg, n_local)
 
     # ---- Load checkpoint
     mgr = checkpoint_manager(workdir, cfg.keep_ckpts)
