@@ -33,10 +33,11 @@ from spider_jax.eval import BENCHMARKS, make_matcher, run_benchmark
 from spider_jax.eval.common import DatasetError, write_outputs
 from spider_jax.eval.estimators import CHOICES as ESTIMATORS
 from spider_jax.eval.estimators import make_estimator
+from spider_jax.models.policy import PRECISIONS
 
 MULTIHOST = ("coordinator", "num_processes", "process_id", "distributed")
 SPIDER_ONLY = ("weights", "random_weights", "config", "res", "bn_mode", "ensemble", "coarse_size", "fine_size")
-SPIDER_ONLY += ("no_crops",)
+SPIDER_ONLY += ("no_crops", "precision")
 
 
 def parse_args(argv=None):
@@ -49,6 +50,7 @@ def parse_args(argv=None):
     ap.add_argument("--config", help="SpiderConfig or fixture JSON for --random-weights (default: released)")
     ap.add_argument("--res", default="low", choices=("low", "high"), help="512, or 512 + 1600 refinement")
     ap.add_argument("--bn-mode", default="official", choices=("official", "eval"))
+    ap.add_argument("--precision", default="float32", choices=PRECISIONS, help="spider_jax.models.policy")
     ap.add_argument("--ensemble", default="concat", choices=("concat", "balanced"))
     ap.add_argument("--coarse-size", type=int, default=512)
     ap.add_argument("--fine-size", type=int, default=1600)
@@ -87,6 +89,7 @@ def main(argv=None) -> int:
         return 2
     batch = args.batch or n_dev
     spider_kw = dict(bn_mode=args.bn_mode, coarse_size=args.coarse_size, fine_size=args.fine_size)
+    spider_kw["precision"] = args.precision
     spider_kw["crops"] = not args.no_crops
     spider_kw["mesh"] = data_mesh(local[:n_dev]) if n_dev > 1 else None
     try:

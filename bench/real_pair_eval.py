@@ -92,7 +92,7 @@ def main(argv=None) -> int:
     @jax.jit
     def metrics(state):
         model = nnx.merge(eval_graphdef, state["params"], state["batch_stats"], state["frozen"])
-        corresps = S.warp_forward(model, img0, img1, jnp.dtype(cfg.compute_dtype))
+        corresps = S.forward(model, {"img0": img0, "img1": img1}, "warp")["corresps"]
         return warp_metrics(corresps[1]["flow"][:1], gt, valid)
 
     # Reference: the identity warp (every pixel stays put) scores the disparity alone.

@@ -1,7 +1,7 @@
 """Training-step benchmark of the full ``warp_head`` configuration (released widths, frozen backbone).
 
     PYTHONPATH=. python bench/train_bench.py [--size 256x320] [--batch 1] [--runs 2] [--stages]
-                                             [--dtype float32|bfloat16]
+                                             [--precision float32|official|bfloat16] [--remat none|heads|full]
 
 Times the jitted, donated ``train_step`` of ``configs/warp_head.py`` (batch ``--batch`` pairs, symmetrised
 to ``2 x batch`` ordered pairs) on synthetic pairs of ``--size`` (HxW): model build, compile, the median
@@ -26,7 +26,9 @@ from flax import nnx
 
 from spider_jax.bench import timed as bench_timed
 from spider_jax.data.pipeline import SourceConfig, fixed_batches, put_batch
+from spider_jax.models.policy import PRECISIONS, REMATS, apply_policy
 from spider_jax.models.spider import FINE_SCALES
+from spider_jax.models.spider import _swap as swap_halves
 from spider_jax.train import step as S
 from spider_jax.train.config import load_config
 from spider_jax.train.losses import robust_losses
@@ -75,10 +77,11 @@ def bench_stages(cfg, batch, runs: int, common: dict) -> None:
     """Backbone forward, VGG forward + backward, warp head + loss forward + backward, each on its own
     (one JSON row per stage as soon as it is measured)."""
     model = build_model(cfg)
+    apply_policy(model, precision=cfg.precision, remat=cfg.remat)
     S.set_modes(model, cfg, "train")
-    dtype = jnp.dtype(cfg.compute_dtype)
-    img = jnp.concatenate([batch["img0"], batch["img1"]])
-    gd_bb, bb = nnx.split(model.backbone)
+    img0, img1 = batch["img0"], batch["img1"]
+    img = jnp.concatenate([img0, img1])
+    gd, everything = nnx.split(model)
     gd_vgg, vgg = nnx.split(model.cnn1)
     gd_wh, wh = nnx.split(model.warp_head)
 
@@ -87,11 +90,11 @@ def bench_stages(cfg, batch, runs: int, common: dict) -> None:
         emit(what="stage", stage=stage, **common, compile_s=compile_s, first_run_s=first_s, run_s=run_s,
              peak_rss_gb=peak_rss_gb())  # fmt: skip
 
-    def backbone(s, img):
-        return S.encode_pairs(nnx.merge(gd_bb, s), img, dtype)
+    def backbone(s, img0, img1):  # the model's pass without heads: encoder + both decoders
+        return nnx.merge(gd, s).both_orders(img0, img1, heads=())["feat16"]
 
-    report("backbone_fwd", timed(backbone, (bb, img), runs))
-    fa16, fb16 = jax.jit(backbone)(bb, img)
+    report("backbone_fwd", timed(backbone, (everything, img0, img1), runs))
+    fa16, fb16 = jax.jit(backbone)(everything, img0, img1)
 
     def vgg_loss(s, img):
         return sum(jnp.mean(f) for f in nnx.merge(gd_vgg, *jax.tree.map(jnp.asarray, (s,)))(img))
@@ -103,7 +106,7 @@ def bench_stages(cfg, batch, runs: int, common: dict) -> None:
     def head_loss(s, feats, fa16, fb16):
         head = nnx.merge(gd_wh, *jax.tree.map(jnp.asarray, (s,)))
         proj = {sc: head.project(sc, f) for sc, f in zip(FINE_SCALES, feats)}
-        pa, pb = {**proj, 16: head.project(16, fa16)}, {**S._swap(proj), 16: head.project(16, fb16)}
+        pa, pb = {**proj, 16: head.project(16, fa16)}, {**swap_halves(proj), 16: head.project(16, fb16)}
         (da, db), (ta, tb), (ka, kb) = geo
         return robust_losses(head.decode(pa, pb), da, db, ta, tb, ka, kb)[0]
 
@@ -115,14 +118,16 @@ def main(argv=None) -> int:
     p.add_argument("--size", default="256x320", help="HxW, multiples of 16")
     p.add_argument("--batch", type=int, default=1)
     p.add_argument("--runs", type=int, default=2)
-    p.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
+    p.add_argument("--precision", default="float32", choices=PRECISIONS)
+    p.add_argument("--remat", default="none", choices=REMATS)
     p.add_argument("--stages", action="store_true")
     args = p.parse_args(argv)
     h, w = (int(v) for v in args.size.split("x"))
-    cfg = dataclasses.replace(load_config("warp_head"), compute_dtype=args.dtype)
+    cfg = dataclasses.replace(load_config("warp_head"), precision=args.precision, remat=args.remat)
     source = SourceConfig("synthetic", length=args.batch, render_hw=(h, w))
     batch = put_batch(fixed_batches(source, args.batch, (w, h), args.batch)[0])
-    common = dict(size=args.size, batch=args.batch, dtype=args.dtype, device=str(jax.devices()[0]))
+    common = dict(size=args.size, batch=args.batch, precision=args.precision, remat=args.remat)
+    common["device"] = str(jax.devices()[0])
     if args.stages:
         bench_stages(cfg, batch, args.runs, common)
     emit(what="train_step", **common, **bench_step(cfg, batch, args.runs), peak_rss_gb=peak_rss_gb())

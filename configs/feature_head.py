@@ -39,7 +39,7 @@ def get_config() -> TrainConfig:
         optim=OptimConfig(lr=1e-4, warmup_steps=STEPS // 20),
         steps=STEPS,
         train_fine_encoder=True,
-        compute_dtype="bfloat16",
+        precision="bfloat16",
         log_every=100,
         ckpt_every=5000,
         eval_every=5000,

@@ -48,6 +48,7 @@ from spider_jax.matching.crops import cut, select_crop_pairs
 from spider_jax.matching.dense import match_single, sample_threshold_balanced
 from spider_jax.matching.ensemble import ENSEMBLES, EnsembleMatches
 from spider_jax.matching.reciprocal import extract_correspondences, fast_reciprocal_nns
+from spider_jax.models.policy import set_precision
 from spider_jax.models.spider import SPIDER
 from spider_jax.preprocess import load_image, resize_image_with_intrinsics
 
@@ -210,6 +211,8 @@ class SpiderMatcher:
         the padding from touching real pairs). ``None``: the default device.
       crops: ``res='high'`` descriptor matches from crop pairs (module docstring); ``False``: the scaled
         512 matches. crop_batch: crop pairs per forward pass (padded to a power of two, at most this).
+      precision: ``'float32'`` (default), ``'official'`` (heads in bfloat16, as the released CUDA inference)
+        or ``'bfloat16'`` (:mod:`spider_jax.models.policy`).
     """
 
     def __init__(
@@ -222,9 +225,11 @@ class SpiderMatcher:
         mesh: jax.sharding.Mesh | None = None,
         crops: bool = True,
         crop_batch: int = 16,
+        precision: str = "float32",
     ):
         model.set_bn_mode(bn_mode)
-        self.model, self.bn_mode, self.mesh = model, bn_mode, mesh
+        set_precision(model, precision)
+        self.model, self.bn_mode, self.mesh, self.precision = model, bn_mode, mesh, precision
         self.coarse_size, self.fine_size = coarse_size, fine_size
         self.crops, self.crop_batch = crops, crop_batch
         if mesh is not None:

@@ -1,6 +1,6 @@
 """Inference benchmark of the full released SPIDER configuration (random weights).
 
-    python -m spider_jax.bench [--size 384x512] [--runs 3] [--dtype float32|bfloat16] [--stages]
+    python -m spider_jax.bench [--size 384x512] [--runs 3] [--precision float32|official|bfloat16] [--stages]
 
 Symmetric inference (both orders, both heads) on one pair: compile time, median wall time of
 ``--runs`` runs, peak RSS and achieved GFLOP/s against the official pass's 4.24 TFLOP at 384x512
@@ -24,6 +24,7 @@ import numpy as np
 from flax import nnx
 
 from spider_jax.config import SpiderConfig
+from spider_jax.models.policy import PRECISIONS, apply_policy
 from spider_jax.models.spider import SPIDER
 
 OFFICIAL_FLOPS_384x512 = 4.244414548992e12
@@ -61,11 +62,11 @@ def _outputs(sym: dict) -> dict:
     return keep
 
 
-def make_model(dtype) -> tuple[nnx.GraphDef, nnx.State]:
+def make_model(precision: str = "float32") -> tuple[nnx.GraphDef, nnx.State]:
     model = SPIDER(SpiderConfig(), rngs=nnx.Rngs(0))
     model.set_bn_mode("eval")
-    graphdef, state = nnx.split(model)
-    return graphdef, jax.tree.map(lambda a: a.astype(dtype) if a.dtype == jnp.float32 else a, state)
+    apply_policy(model, precision=precision)
+    return nnx.split(model)
 
 
 def stage_fns(graphdef):
@@ -111,16 +112,15 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m spider_jax.bench", description=__doc__.split("\n\n")[0])
     ap.add_argument("--size", default="384x512", help="HxW of both images (multiples of 16)")
     ap.add_argument("--runs", type=int, default=3)
-    ap.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32")
+    ap.add_argument("--precision", choices=PRECISIONS, default="float32", help="spider_jax.models.policy")
     ap.add_argument("--stages", action="store_true", help="also time the per-image work and the decoders alone")
     args = ap.parse_args(argv)
     h, w = (int(v) for v in args.size.lower().split("x"))
-    dtype = jnp.dtype(args.dtype)
     t0 = time.perf_counter()
-    graphdef, state = make_model(dtype)
+    graphdef, state = make_model(args.precision)
     init_s = time.perf_counter() - t0
     rng = np.random.default_rng(0)
-    x0, x1 = (jnp.asarray(rng.uniform(-1, 1, (1, h, w, 3)), dtype) for _ in range(2))
+    x0, x1 = (jnp.asarray(rng.uniform(-1, 1, (1, h, w, 3)), jnp.float32) for _ in range(2))
     fns = stage_fns(graphdef)
     flops = OFFICIAL_FLOPS_384x512 * (h * w) / (384 * 512)
     comp, first, times = timed(fns["total"], state, x0, x1, runs=args.runs)
@@ -130,7 +130,7 @@ def main(argv=None) -> int:
         "device": str(jax.devices()[0].device_kind),
         "backend": jax.default_backend(),
         "size": [h, w],
-        "dtype": args.dtype,
+        "precision": args.precision,
         "init_s": round(init_s, 2),
         "compile_s": round(comp, 2),
         "first_run_s": round(first, 2),

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from spider_jax.config import SCALES, SpiderConfig
-from spider_jax.models.layers import BatchNorm, conv
+from spider_jax.models.layers import BatchNorm, at_least_f32, call, conv
 from spider_jax.ops.sampling import resize_bilinear
 
 
@@ -26,8 +26,12 @@ class ResidualBottleneck(nnx.Module):
         self.conv2 = conv(mid, cout, 3, bias=False, rngs=rngs)
         self.bn2 = BatchNorm(cout)
         self.short = conv(cin, cout, 1, bias=False, rngs=rngs) if cin != cout else None
+        self.remat = False  # recompute in the backward pass (spider_jax.models.policy)
 
     def __call__(self, x):
+        return call(self, ResidualBottleneck._forward, x)
+
+    def _forward(self, x):
         y = self.bn2(self.conv2(jax.nn.relu(self.bn1(self.conv1(x)))))
         return jax.nn.relu(y + (self.short(x) if self.short is not None else x))
 
@@ -42,8 +46,13 @@ class FusionGate(nnx.Module):
         # zero-initialised last gate conv: alpha = 0.5 at the start of training (official init)
         self.gate_conv2.kernel[...] = jnp.zeros_like(self.gate_conv2.kernel[...])
         self.refine = conv(ch, ch, 3, rngs=rngs)
+        self.remat = False  # recompute in the backward pass (spider_jax.models.policy)
 
     def __call__(self, x_up, f):
+        return call(self, FusionGate._forward, x_up, f)
+
+    def _forward(self, x_up, f):
+        x_up = x_up.astype(f.dtype)
         g = self.gate_conv2(jax.nn.relu(self.gate_bn(self.gate_conv1(jnp.concatenate([x_up, f], -1)))))
         alpha = jax.nn.sigmoid(g)
         return self.refine(alpha * x_up + (1.0 - alpha) * f), alpha[..., 0]
@@ -77,8 +86,8 @@ class DescriptorHead(nnx.Module):
             x, alpha = self.fuse[i](resize_bilinear(x, f.shape[1:3]), f)
             rec[f"fuse{SCALES[i]}_{s}/y"] = x
             rec[f"fuse{SCALES[i]}_{s}/alpha"] = alpha
-        desc = self.head_desc2(jax.nn.relu(self.head_desc1(x)))
-        conf = self.head_conf2(jax.nn.relu(self.head_conf1(x)))[..., 0]
+        desc = at_least_f32(self.head_desc2(jax.nn.relu(self.head_desc1(x))))
+        conf = at_least_f32(self.head_conf2(jax.nn.relu(self.head_conf1(x)))[..., 0])
         rec["desc"] = desc / jnp.linalg.norm(desc, axis=-1, keepdims=True)
         rec["desc_conf"] = jnp.exp(conf)
         return rec

@@ -1,6 +1,10 @@
-"""Shared building blocks: BatchNorm with SPIDER's three modes, attention, 2-D RoPE, block stacking.
+"""Shared building blocks: BatchNorm with SPIDER's three modes, attention, 2-D RoPE, block stacking, and
+the two per-module switches of :mod:`spider_jax.models.policy` (compute ``dtype``, ``remat``).
 
-All maps are NHWC and all token sequences ``[B, N, C]`` (row-major over the token grid).
+All maps are NHWC and all token sequences ``[B, N, C]`` (row-major over the token grid). Parameters are
+always float32; a module's compute ``dtype`` (``None`` = float32) casts its inputs and weights for the
+matmul or convolution only. Normalisation statistics, softmax and everything the losses read stay in
+float32.
 """
 
 from __future__ import annotations
@@ -44,6 +48,7 @@ class BatchNorm(nnx.Module):
         self.mode = "official"
 
     def __call__(self, x, groups: int = 1):
+        out_dtype, x = x.dtype, at_least_f32(x)  # statistics in float32 (or wider)
         if self.mode == "eval":
             mean, var = self.mean[...], self.var[...]
         elif self.mode == "official":
@@ -64,7 +69,12 @@ class BatchNorm(nnx.Module):
         else:
             raise ValueError(f"unknown BatchNorm mode {self.mode!r}; expected one of {BN_MODES}")
         inv = jax.lax.rsqrt(var + self.eps) * self.scale[...]
-        return (x - mean) * inv + self.bias[...]
+        return ((x - mean) * inv + self.bias[...]).astype(out_dtype)
+
+
+def at_least_f32(x):
+    """``x`` in float32, or kept in float64 (``--x64`` runs): what outputs and accumulators are kept in."""
+    return x.astype(jnp.promote_types(x.dtype, jnp.float32))
 
 
 def set_bn_mode(model: nnx.Module, mode: str) -> None:
@@ -93,9 +103,12 @@ class Conv2d(nnx.Module):
         self.kernel = nnx.Param(init(rngs.params(), (k, k, cin // groups, cout), jnp.float32))
         self.bias = nnx.Param(jnp.zeros((cout,), jnp.float32)) if bias else None
         self.k, self.groups, self.stride = k, groups, stride
+        self.dtype = None  # compute dtype (spider_jax.models.policy); None = float32
 
     def __call__(self, x):
         w = self.kernel[...]
+        if self.dtype is not None:
+            x, w = x.astype(self.dtype), w.astype(self.dtype)
         if self.stride == self.k and self.k > 1:  # non-overlapping patches ("VALID")
             b, h, wd, c = x.shape
             p = self.k
@@ -107,7 +120,7 @@ class Conv2d(nnx.Module):
             y = _depthwise_same(x, w[:, :, 0, :])
         else:
             y = jax.lax.conv_general_dilated(x, w, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"))
-        return y if self.bias is None else y + self.bias[...]
+        return y if self.bias is None else y + self.bias[...].astype(y.dtype)
 
 
 def _depthwise_same(x, w):
@@ -134,11 +147,23 @@ def gelu(x):
 
 
 def attention(q, k, v):
-    """Softmax attention. ``q [B, N, H, D]``, ``k, v [B, M, H, D]`` → ``[B, N, H * D]``."""
+    """Softmax attention. ``q [B, N, H, D]``, ``k, v [B, M, H, D]`` → ``[B, N, H * D]`` in ``v``'s dtype.
+
+    Logits and softmax are float32 whatever the inputs' dtype. On GPU this is
+    ``jax.nn.dot_product_attention`` (cuDNN flash attention where it applies; the same function, checked
+    against this one in ``tests/test_model.py``); elsewhere the einsum form, ~20 % faster on XLA:CPU.
+    """
     b, n, h, d = q.shape
-    logits = jnp.einsum("bnhd,bmhd->bhnm", q * (d**-0.5), k)
-    weights = jax.nn.softmax(logits, axis=-1)
-    return jnp.einsum("bhnm,bmhd->bnhd", weights, v).reshape(b, n, h * d)
+    if jax.default_backend() == "gpu":
+        return jax.nn.dot_product_attention(q, k, v).reshape(b, n, h * d)
+    return _einsum_attention(q, k, v).reshape(b, n, h * d)
+
+
+def _einsum_attention(q, k, v):
+    d = q.shape[-1]
+    logits = jnp.einsum("bnhd,bmhd->bhnm", q * jnp.asarray(d**-0.5, q.dtype), k, preferred_element_type=jnp.float32)
+    weights = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
+    return jnp.einsum("bhnm,bmhd->bnhd", weights, v)
 
 
 def rope_tables(h: int, w: int, head_dim: int, base: float):
@@ -177,10 +202,12 @@ def make_stack(make: Callable[[nnx.Rngs], nnx.Module], depth: int, rngs: nnx.Rng
     return nnx.merge(graphdef, state)
 
 
-def scan_stack(stack: nnx.Module, step: Callable, carry, *, collect: bool = False):
+def scan_stack(stack: nnx.Module, step: Callable, carry, *, collect: bool = False, remat: bool = False):
     """``carry = step(block_i, carry)`` for every block of a :func:`make_stack` module, in order.
 
-    Returns ``(carry, per_block)`` where ``per_block`` stacks each step's carry when ``collect``.
+    Returns ``(carry, per_block)`` where ``per_block`` stacks each step's carry when ``collect``. ``remat``
+    recomputes each block in the backward pass instead of keeping its activations (the blocks must not
+    update state, which holds for the attention blocks stacked here).
     """
     graphdef, state = nnx.split(stack)
 
@@ -188,4 +215,12 @@ def scan_stack(stack: nnx.Module, step: Callable, carry, *, collect: bool = Fals
         c = step(nnx.merge(graphdef, s), c)
         return c, (c if collect else None)
 
-    return jax.lax.scan(body, carry, state)
+    return jax.lax.scan(jax.checkpoint(body) if remat else body, carry, state)
+
+
+def call(module: nnx.Module, method: Callable, *args):
+    """``method(module, *args)``, rematerialised (``nnx.remat``: activations recomputed in the backward
+    pass, BatchNorm statistics still updated) when ``module.remat`` is set (:mod:`spider_jax.models.policy`)."""
+    if getattr(module, "remat", False):
+        return nnx.remat(method)(module, *args)
+    return method(module, *args)

@@ -23,6 +23,7 @@ from spider_jax.models.vgg import VGG19BN
 from spider_jax.models.warp_head import WarpHead
 
 FINE_SCALES = (1, 2, 4, 8)
+HEADS = ("warp", "desc")  # the warp head (on cnn1) and the descriptor heads (on cnn2)
 
 
 def check_images(img0, img1, patch: int = 16) -> None:
@@ -70,31 +71,32 @@ class SPIDER(nnx.Module):
         set_bn_mode(self, mode)
 
     # -- per-image work -------------------------------------------------------------------------
-    def encode(self, img, *, groups: int = 1, collect: bool = False) -> dict:
-        """Everything that depends on one image only.
+    def encode(self, img, *, groups: int = 1, collect: bool = False, heads: tuple[str, ...] = HEADS) -> dict:
+        """Everything that depends on one image only: the ViT encoder, and for each of ``heads`` its VGG
+        trunk (``'warp'``: ``cnn1`` and the warp head's per-level projections; ``'desc'``: ``cnn2``).
 
         ``groups = 2`` when ``img`` stacks ``[images0; images1]`` of the same size, so that official-mode
         BatchNorm in the VGG trunks pools each pair, as the released code does.
         """
         p = self.cfg.patch_size
         enc = self.backbone.encode(img, collect=collect)
-        vgg_warp = self.cnn1(img, groups)
-        vgg_desc = self.cnn2(img, groups)
-        proj = {s: self.warp_head.project(s, f) for s, f in zip(FINE_SCALES, vgg_warp)}
-        return {
+        out = {
             "grid": (img.shape[1] // p, img.shape[2] // p),
             "enc": enc["out"],
             "patch_tokens": enc["patch_tokens"],
             "enc_blocks": enc["blocks"],
-            "vgg_warp": vgg_warp,
-            "vgg_desc": vgg_desc,
-            "warp_proj": proj,
         }
+        if "warp" in heads:
+            out["vgg_warp"] = self.cnn1(img, groups)
+            out["warp_proj"] = {s: self.warp_head.project(s, f) for s, f in zip(FINE_SCALES, out["vgg_warp"])}
+        if "desc" in heads:
+            out["vgg_desc"] = self.cnn2(img, groups)
+        return out
 
-    def _encode_pair(self, img0, img1, collect: bool):
+    def _encode_pair(self, img0, img1, collect: bool, heads: tuple[str, ...] = HEADS):
         """Encode both images, batched when they have the same size. Returns ``(e0, e1, e_both)``."""
         if img0.shape == img1.shape:
-            both = self.encode(jnp.concatenate([img0, img1]), groups=2, collect=collect)
+            both = self.encode(jnp.concatenate([img0, img1]), groups=2, collect=collect, heads=heads)
             grid = both.pop("grid")
             e0, e1 = _half(both, 0), _half(both, 1)
             for e in (e0, e1, both):
@@ -102,27 +104,23 @@ class SPIDER(nnx.Module):
             if collect:  # per-block outputs are stacked [depth, 2B, ...]: split the batch axis
                 e0["enc_blocks"], e1["enc_blocks"] = jnp.split(both["enc_blocks"], 2, axis=1)
             return e0, e1, both
-        return self.encode(img0, collect=collect), self.encode(img1, collect=collect), None
+        return self.encode(img0, collect=collect, heads=heads), self.encode(img1, collect=collect, heads=heads), None
 
     # -- per-order work -------------------------------------------------------------------------
-    def _order(self, ea: dict, eb: dict, *, collect: bool = False) -> dict:
-        """Decoders + heads for the order (A, B); ``ea``/``eb`` are :meth:`encode` outputs."""
+    def _order(self, ea: dict, eb: dict, *, collect: bool = False, heads: tuple[str, ...] = HEADS) -> dict:
+        """Decoders + ``heads`` for the order (A, B); ``ea``/``eb`` are :meth:`encode` outputs."""
         dec = self.backbone.decode(ea["enc"], eb["enc"], ea["grid"], eb["grid"], collect=collect)
         da, db = dec["out"]
         fa16, fb16 = features16(ea["enc"], da, ea["grid"]), features16(eb["enc"], db, eb["grid"])
-        pa = {**ea["warp_proj"], 16: self.warp_head.project(16, fa16)}
-        pb = {**eb["warp_proj"], 16: self.warp_head.project(16, fb16)}
-        corresps = self.warp_head.decode(pa, pb)
-        res_a = self.head1({**dict(zip(FINE_SCALES, ea["vgg_desc"])), 16: fa16})
-        res_b = self.head2({**dict(zip(FINE_SCALES, eb["vgg_desc"])), 16: fb16})
-        return {
-            "corresps": corresps,
-            "res_a": res_a,
-            "res_b": res_b,
-            "decoder": dec,
-            "feat16": (fa16, fb16),
-            "warp_proj": (pa, pb),
-        }
+        out = {"decoder": dec, "feat16": (fa16, fb16)}
+        if "warp" in heads:
+            pa = {**ea["warp_proj"], 16: self.warp_head.project(16, fa16)}
+            pb = {**eb["warp_proj"], 16: self.warp_head.project(16, fb16)}
+            out.update(corresps=self.warp_head.decode(pa, pb), warp_proj=(pa, pb))
+        if "desc" in heads:
+            out["res_a"] = self.head1({**dict(zip(FINE_SCALES, ea["vgg_desc"])), 16: fa16})
+            out["res_b"] = self.head2({**dict(zip(FINE_SCALES, eb["vgg_desc"])), 16: fb16})
+        return out
 
     def __call__(self, img0, img1, *, collect: bool = False) -> dict:
         """One order (0 → 1): ``{'corresps': {s: {...}}, 'res_a': head1(img0), 'res_b': head2(img1)}``."""
@@ -130,6 +128,23 @@ class SPIDER(nnx.Module):
         e0, e1, _ = self._encode_pair(img0, img1, collect)
         out = self._order(e0, e1, collect=collect)
         out["encodings"] = (e0, e1)
+        return out
+
+    def both_orders(self, img0, img1, *, heads: tuple[str, ...] = HEADS, collect: bool = False) -> dict:
+        """Both orders of same-size pairs as one batch of ``2B`` ordered pairs ``[(0 → 1); (1 → 0)]``, each
+        image encoded once: the pass :meth:`symmetric` splits, and the one training computes its losses on.
+
+        Returns :meth:`_order`'s dict for ``heads`` (``'corresps'``: the warp A → B of every ordered pair,
+        ``'res_a'``: ``head1`` on A, ``'res_b'``: ``head2`` on B) plus ``'encodings'`` ``(e0, e1, e_both)``.
+        """
+        check_images(img0, img1, self.cfg.patch_size)
+        if img0.shape != img1.shape:
+            raise ValueError(f"both_orders needs same-size images, got {img0.shape} and {img1.shape}")
+        e0, e1, both = self._encode_pair(img0, img1, collect, heads)
+        swapped = _swap({k: v for k, v in both.items() if k not in ("grid", "enc_blocks")})
+        swapped["grid"] = both["grid"]
+        out = self._order(both, swapped, collect=collect, heads=heads)
+        out["encodings"] = (e0, e1, both)
         return out
 
     def symmetric(self, img0, img1, *, collect: bool = False) -> dict:
@@ -140,16 +155,15 @@ class SPIDER(nnx.Module):
         ``res12 = head2(img0 | 10)``.
         """
         check_images(img0, img1, self.cfg.patch_size)
-        e0, e1, both = self._encode_pair(img0, img1, collect)
-        if both is not None:  # same size: both orders as one batch [order 01; order 10]
-            swapped = _swap({k: v for k, v in both.items() if k not in ("grid", "enc_blocks")})
-            swapped["grid"] = both["grid"]
-            o = self._order(both, swapped, collect=collect)
+        if img0.shape == img1.shape:  # same size: both orders as one batch [order 01; order 10]
+            o = self.both_orders(img0, img1, collect=collect)
+            e0, e1, _ = o.pop("encodings")
             c12, c21 = _half(o["corresps"], 0), _half(o["corresps"], 1)
             r11, r22 = _half(o["res_a"], 0), _half(o["res_a"], 1)
             r21, r12 = _half(o["res_b"], 0), _half(o["res_b"], 1)
             orders = (o,)
         else:
+            e0, e1, _ = self._encode_pair(img0, img1, collect)
             o12, o21 = self._order(e0, e1, collect=collect), self._order(e1, e0, collect=collect)
             c12, c21 = o12["corresps"], o21["corresps"]
             r11, r21, r22, r12 = o12["res_a"], o12["res_b"], o21["res_a"], o21["res_b"]
@@ -172,22 +186,9 @@ class SPIDER(nnx.Module):
         No warp head and no ``cnn1``. Official-mode BatchNorm statistics are per pair, as in
         :meth:`encode` (the released code pools them over its whole batch of crops instead)."""
         check_images(img0, img1, self.cfg.patch_size)
-        p = self.cfg.patch_size
-
-        def encode(img, groups):
-            return {"enc": self.backbone.encode(img)["out"], "vgg": self.cnn2(img, groups)}
-
-        if img0.shape == img1.shape:
-            both = encode(jnp.concatenate([img0, img1]), 2)
-            e0, e1 = _half(both, 0), _half(both, 1)
-        else:
-            e0, e1 = encode(img0, 1), encode(img1, 1)
-        g0, g1 = (img0.shape[1] // p, img0.shape[2] // p), (img1.shape[1] // p, img1.shape[2] // p)
-        d0, d1 = self.backbone.decode(e0["enc"], e1["enc"], g0, g1)["out"]
-        f0, f1 = features16(e0["enc"], d0, g0), features16(e1["enc"], d1, g1)
-        res0 = self.head1({**dict(zip(FINE_SCALES, e0["vgg"])), 16: f0})
-        res1 = self.head2({**dict(zip(FINE_SCALES, e1["vgg"])), 16: f1})
-        return res0, res1
+        e0, e1, _ = self._encode_pair(img0, img1, False, heads=("desc",))
+        out = self._order(e0, e1, heads=("desc",))
+        return out["res_a"], out["res_b"]
 
     def refine_highres(self, img0, img1, low12: dict, low21: dict) -> tuple[dict, dict]:
         """High-resolution warp refinement (spec §3.8): ``cnn1`` on the large images, refiners 8→1

@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from spider_jax.models.layers import BatchNorm, conv
+from spider_jax.models.layers import BatchNorm, call, conv
 
 BLOCK_CONVS = (2, 2, 4, 4)  # convs per block of features[:40]
 
@@ -36,18 +36,25 @@ class VGG19BN(nnx.Module):
                 cin = w
         self.convs = nnx.List(convs)
         self.bns = nnx.List(bns)
+        self.remat = False  # recompute each conv layer in the backward pass (spider_jax.models.policy)
 
     def __call__(self, img, groups: int = 1):
         """``groups``: BatchNorm 'official' pooling (2 when ``img`` stacks both images of each pair)."""
         feats, x, layer = [], img, 0
         for b, n in enumerate(BLOCK_CONVS):
+            if b:
+                x = _max_pool2(x)
             for _ in range(n):
-                x = jax.nn.relu(self.bns[layer](self.convs[layer](x), groups))
+                x = call(self, _layer_fn(layer, groups), x)
                 layer += 1
             feats.append(x)
-            if b + 1 < len(BLOCK_CONVS):
-                x = _max_pool2(x)
         return feats
+
+
+def _layer_fn(layer: int, groups: int):
+    """``(vgg, x) -> ReLU(BN(conv(x)))`` of conv ``layer``; under remat only its input is kept (the ints
+    stay static)."""
+    return lambda vgg, x: jax.nn.relu(vgg.bns[layer](vgg.convs[layer](x), groups))
 
 
 def _max_pool2(x):

@@ -17,7 +17,7 @@ from flax import nnx
 
 from spider_jax.config import SCALES, SpiderConfig
 from spider_jax.geometry.coords import linspace_centres, normalized_grid
-from spider_jax.models.layers import BatchNorm, attention, conv, gelu, make_stack, scan_stack
+from spider_jax.models.layers import BatchNorm, at_least_f32, attention, call, conv, gelu, make_stack, scan_stack
 from spider_jax.ops.correlation import local_correlation
 from spider_jax.ops.linalg import spd_solve
 from spider_jax.ops.sampling import grid_sample, resize_bilinear
@@ -92,12 +92,13 @@ class EmbeddingDecoder(nnx.Module):
         dim = cfg.gp_dim + cfg.proj_dims[0]
         self.blocks = make_stack(lambda r: MatchBlock(dim, cfg.tf_heads, rngs=r), cfg.tf_depth, rngs)
         self.to_out = nnx.Linear(dim, cfg.cls_res**2 + 1, rngs=rngs)
+        self.remat = False  # recompute each block in the backward pass (spider_jax.models.policy)
 
     def __call__(self, gp_posterior, feats):
         b, h, w, _ = feats.shape
-        tokens = jnp.concatenate([gp_posterior, feats], axis=-1).reshape(b, h * w, -1)
-        z, _ = scan_stack(self.blocks, lambda blk, t: blk(t), tokens)
-        out = self.to_out(z).reshape(b, h, w, -1)
+        tokens = jnp.concatenate([gp_posterior, feats.astype(gp_posterior.dtype)], axis=-1).reshape(b, h * w, -1)
+        z, _ = scan_stack(self.blocks, lambda blk, t: blk(t).astype(t.dtype), tokens, remat=self.remat)
+        out = at_least_f32(self.to_out(z).reshape(b, h, w, -1))
         return out[..., :-1], out[..., -1]
 
 
@@ -125,8 +126,12 @@ class RefineBlock(nnx.Module):
         self.dw = conv(dim, dim, kernel, groups=dim, rngs=rngs)
         self.bn = BatchNorm(dim, momentum=0.01)
         self.pw = conv(dim, dim, 1, rngs=rngs)
+        self.remat = False  # recompute in the backward pass (spider_jax.models.policy)
 
     def __call__(self, x):
+        return call(self, RefineBlock._forward, x)
+
+    def _forward(self, x):
         return self.pw(jax.nn.relu(self.bn(self.dw(x))))
 
 
@@ -144,8 +149,12 @@ class ConvRefiner(nnx.Module):
         )
         self.out_conv = conv(dim, 3, 1, rngs=rngs)
         self.disp_emb = conv(2, cfg.disp_dims[i], 1, rngs=rngs)
+        self.remat = False  # recompute in the backward pass (spider_jax.models.policy)
 
     def __call__(self, fa, fb, flow):
+        return call(self, ConvRefiner._forward, fa, fb, flow)
+
+    def _forward(self, fa, fb, flow):
         b, h, w, _ = fa.shape
         flow = jax.lax.stop_gradient(flow)
         x_hat = grid_sample(jax.lax.stop_gradient(fb), flow)
@@ -154,11 +163,11 @@ class ConvRefiner(nnx.Module):
         parts = [fa, x_hat, emb]
         if self.radius:
             parts.append(local_correlation(fa, fb, flow, self.radius))
-        d = jnp.concatenate(parts, axis=-1)
+        d = jnp.concatenate([p.astype(fa.dtype) for p in parts], axis=-1)
         x = self.block1(d)
         for blk in self.hidden_blocks:
             x = blk(x)
-        out = self.out_conv(x)
+        out = at_least_f32(self.out_conv(x))  # flow and certainty deltas accumulate in float32
         return out[..., :2], out[..., 2], d
 
 

@@ -16,6 +16,7 @@ from typing import Any
 
 from spider_jax.config import SpiderConfig
 from spider_jax.data.pipeline import DataConfig, SourceConfig
+from spider_jax.models import policy
 
 HEADS = ("warp", "feature")
 
@@ -50,9 +51,10 @@ class OptimConfig:
 class TrainConfig:
     """One training run. ``head``: ``'warp'`` (warp head on ``cnn1``) or ``'feature'`` (``head1``/``head2``
     on ``cnn2``). ``init``: a converted checkpoint (``spider_jax.checkpoint.load``) for the frozen
-    backbone, ``init_vgg`` one for the VGG trunks ('' = random init). ``compute_dtype``: dtype of the
-    frozen backbone's forward pass (the heads always run in float32, as the official code forces).
-    ``eval_bn_mode``: BatchNorm mode of periodic evaluation (``'official'`` = released inference)."""
+    backbone, ``init_vgg`` one for the VGG trunks ('' = random init). ``precision``: ``'float32'``,
+    ``'official'`` (heads in bfloat16) or ``'bfloat16'`` (every matmul and convolution), and ``remat``:
+    ``'none'``, ``'heads'`` or ``'full'`` (:mod:`spider_jax.models.policy`). ``eval_bn_mode``: BatchNorm mode
+    of periodic evaluation (``'official'`` = released inference)."""
 
     head: str
     model: SpiderConfig
@@ -63,7 +65,8 @@ class TrainConfig:
     train_fine_encoder: bool = True
     init: str = ""
     init_vgg: str = ""
-    compute_dtype: str = "float32"
+    precision: str = "float32"
+    remat: str = "none"
     seed: int = 0
     log_every: int = 50
     ckpt_every: int = 1000
@@ -77,8 +80,7 @@ class TrainConfig:
     def __post_init__(self):
         if self.head not in HEADS:
             raise ValueError(f"head must be one of {HEADS}, got {self.head!r}")
-        if self.compute_dtype not in ("float32", "bfloat16"):
-            raise ValueError(f"compute_dtype must be 'float32' or 'bfloat16', got {self.compute_dtype!r}")
+        policy.check(self.precision, self.remat)
         if self.head == "feature" and self.data.n_corres <= 0:
             raise ValueError("the feature head needs data.n_corres > 0 correspondences per pair")
 
@@ -97,6 +99,8 @@ def from_json(text: str) -> TrainConfig:
         return cls(**{k: tup(v) for k, v in values.items()})
 
     d = json.loads(text)
+    if "compute_dtype" in d:  # workdirs written before the precision policies: backbone dtype only
+        d.setdefault("precision", d.pop("compute_dtype"))
     data = {**d["data"], "sources": tuple(build(SourceConfig, s) for s in d["data"]["sources"])}
     return build(
         TrainConfig,

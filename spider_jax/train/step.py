@@ -1,4 +1,4 @@
-"""Training forward passes, losses and the pure train / eval steps.
+"""Training losses and the pure train / eval steps, on the model's own forward pass.
 
 The train state is a dict pytree of jax arrays, so a step can be jitted with in/out shardings:
 
@@ -14,9 +14,12 @@ The train state is a dict pytree of jax arrays, so a step can be jitted with in/
 
 ``train_step(state, batch) -> (state, metrics)`` with ``batch`` the device form of the schema in
 :mod:`spider_jax.data.schema`. Batches are **symmetrised** here (spec 6.1): the ``B`` pairs are run as
-``2B`` ordered pairs ``[(0, 1); (1, 0)]``, and every image is encoded once (ViT encoder, VGG trunk and
-the warp head's per-image projections) for both orders. A step whose loss, gradient or update is not
-finite leaves the state unchanged and reports ``finite = False``; the trainer then stops.
+``2B`` ordered pairs ``[(0, 1); (1, 0)]`` by :meth:`SPIDER.both_orders` — the pass inference and the
+parity tool run —, every image encoded once for both orders. The step adds only the losses; the
+precision and rematerialisation policies (``cfg.precision``, ``cfg.remat``; :mod:`spider_jax.models.policy`)
+are static attributes of the model, set by :func:`init_state`, so they are part of the graphdef. A step
+whose loss, gradient or update is not finite leaves the state unchanged and reports ``finite = False``;
+the trainer then stops.
 """
 
 from __future__ import annotations
@@ -26,15 +29,15 @@ import jax.numpy as jnp
 import optax
 from flax import nnx
 
-from spider_jax.models.backbone import features16
 from spider_jax.models.layers import set_bn_mode
-from spider_jax.models.spider import FINE_SCALES
+from spider_jax.models.policy import apply_policy
 from spider_jax.train.config import TrainConfig
 from spider_jax.train.losses import conf_matching_loss, get_gt_warp, robust_losses
 from spider_jax.train.metrics import matching_accuracy, warp_metrics
 from spider_jax.train.optim import schedule
 
 HEAD_MODULES = {"warp": ("warp_head",), "feature": ("head1", "head2")}
+FORWARD_HEADS = {"warp": "warp", "feature": "desc"}  # TrainConfig.head -> SPIDER head name
 FINE_ENCODER = {"warp": "cnn1", "feature": "cnn2"}
 CHECKPOINTED = ("step", "params", "opt_state", "batch_stats")
 
@@ -63,7 +66,9 @@ def set_modes(model, cfg: TrainConfig, mode: str) -> None:
 
 
 def init_state(model, cfg: TrainConfig, tx: optax.GradientTransformation):
-    """``(train_graphdef, eval_graphdef, state)`` of a fresh run; ``model``'s arrays become the state."""
+    """``(train_graphdef, eval_graphdef, state)`` of a fresh run; ``model``'s arrays become the state.
+    ``model`` gets ``cfg``'s precision and rematerialisation policies."""
+    apply_policy(model, precision=cfg.precision, remat=cfg.remat)
     set_modes(model, cfg, cfg.eval_bn_mode)
     eval_graphdef = _split(model, cfg)[0]
     set_modes(model, cfg, "train")
@@ -83,50 +88,23 @@ def init_state(model, cfg: TrainConfig, tx: optax.GradientTransformation):
 # ----------------------------------------------------------------------------------------------------------
 
 
-def _swap(tree):
-    """``[x_0; x_1] -> [x_1; x_0]`` along the batch axis of every leaf (the other order of each pair)."""
-    return jax.tree.map(lambda v: jnp.concatenate(jnp.split(v, 2)[::-1]), tree)
-
-
 def _orders(batch, key0: str, key1: str):
     """``(a, b)`` batch fields of the ``2B`` ordered pairs: ``a = [x0; x1]``, ``b = [x1; x0]``."""
     a = jnp.concatenate([batch[key0], batch[key1]])
-    return a, _swap(a)
+    return a, jnp.concatenate([batch[key1], batch[key0]])
 
 
-def _cast(module, dtype):
-    if dtype == jnp.float32:
-        return module
-    graphdef, state = nnx.split(module)
-    return nnx.merge(graphdef, jax.tree.map(lambda x: x.astype(dtype) if x.dtype == jnp.float32 else x, state))
+def forward(model, batch, head: str) -> dict:
+    """The model's own :meth:`~spider_jax.models.spider.SPIDER.both_orders` pass (the one inference and the
+    parity tool run) for the ``2B`` ordered pairs of ``batch``, with only ``head``'s modules: ``'warp'`` →
+    ``{'corresps': ...}``, ``'feature'`` → ``{'res_a', 'res_b'}``. The frozen backbone is not differentiated
+    (its state is not among the arguments ``jax.grad`` takes), so no backward pass runs through it."""
+    return model.both_orders(batch["img0"], batch["img1"], heads=(FORWARD_HEADS[head],))
 
 
-def encode_pairs(backbone, img, dtype):
-    """Frozen backbone for both orders: ``img [2B, H, W, 3] = [img0; img1]`` →
-    ``(feat16_a, feat16_b)`` ``[2B, H/16, W/16, enc_dim + dec_dim]`` float32 (A = ``img``, B = its swap)."""
-    p = backbone.cfg.patch_size
-    backbone = _cast(backbone, dtype)
-    enc = backbone.encode(img.astype(dtype))["out"]
-    grid = (img.shape[1] // p, img.shape[2] // p)
-    enc_b = _swap(enc)
-    dec_a, dec_b = backbone.decode(enc, enc_b, grid, grid)["out"]
-    fa, fb = features16(enc, dec_a, grid), features16(enc_b, dec_b, grid)
-    return jax.lax.stop_gradient(fa.astype(jnp.float32)), jax.lax.stop_gradient(fb.astype(jnp.float32))
-
-
-def warp_forward(model, img0, img1, dtype=jnp.float32):
-    """Warp head for both orders of each pair: ``corresps`` of the ``2B`` ordered pairs (spec 3.9)."""
-    img = jnp.concatenate([img0, img1])
-    fa16, fb16 = encode_pairs(model.backbone, img, dtype)
-    proj = {s: model.warp_head.project(s, f) for s, f in zip(FINE_SCALES, model.cnn1(img))}
-    pa = {**proj, 16: model.warp_head.project(16, fa16)}
-    pb = {**_swap(proj), 16: model.warp_head.project(16, fb16)}
-    return model.warp_head.decode(pa, pb)
-
-
-def warp_loss(model, batch, dtype=jnp.float32):
+def warp_loss(model, batch):
     """``RobustLosses`` of the symmetrised batch → ``(loss, metrics)`` (per-scale terms, EPE, PCK)."""
-    corresps = warp_forward(model, batch["img0"], batch["img1"], dtype)
+    corresps = forward(model, batch, "warp")["corresps"]
     geometry = [_orders(batch, f"{k}0", f"{k}1") for k in ("depth", "cam2world", "K")]
     (da, db), (ta, tb), (ka, kb) = geometry
     loss, details = robust_losses(corresps, da, db, ta, tb, ka, kb)
@@ -135,20 +113,10 @@ def warp_loss(model, batch, dtype=jnp.float32):
     return loss, {**details, **warp_metrics(corresps[1]["flow"], x2, prob)}
 
 
-def feature_forward(model, img0, img1, dtype=jnp.float32):
-    """Descriptor heads for both orders: ``(res_a, res_b)`` = ``head1`` on A, ``head2`` on B, each
-    ``{'desc' [2B, H, W, D], 'desc_conf' [2B, H, W], ...}``."""
-    img = jnp.concatenate([img0, img1])
-    fa16, fb16 = encode_pairs(model.backbone, img, dtype)
-    feats = model.cnn2(img)
-    res_a = model.head1({**dict(zip(FINE_SCALES, feats)), 16: fa16})
-    res_b = model.head2({**dict(zip(FINE_SCALES, _swap(feats))), 16: fb16})
-    return res_a, res_b
-
-
-def feature_loss(model, batch, dtype=jnp.float32):
+def feature_loss(model, batch):
     """Confidence-weighted InfoNCE of the symmetrised batch → ``(loss, metrics)`` (spec 5.3)."""
-    res_a, res_b = feature_forward(model, batch["img0"], batch["img1"], dtype)
+    out = forward(model, batch, "feature")
+    res_a, res_b = out["res_a"], out["res_b"]
     ca, cb = _orders(batch, "corres0", "corres1")
     valid = jnp.concatenate([batch["valid"], batch["valid"]])
     da, db, conf_a, conf_b = res_a["desc"], res_b["desc"], res_a["desc_conf"], res_b["desc_conf"]
@@ -171,7 +139,7 @@ LOSSES = {"warp": warp_loss, "feature": feature_loss}
 
 def step_fields(cfg: TrainConfig) -> tuple:
     """The :class:`TrainConfig` fields the steps depend on (two configs equal here share compiled steps)."""
-    return cfg.head, cfg.compute_dtype, cfg.optim, cfg.steps
+    return cfg.head, cfg.optim, cfg.steps  # precision and remat travel in the graphdef
 
 
 def make_train_step(graphdef, tx: optax.GradientTransformation, cfg: TrainConfig):
@@ -180,12 +148,12 @@ def make_train_step(graphdef, tx: optax.GradientTransformation, cfg: TrainConfig
     ``tx`` is ``make_optimizer(cfg.optim, cfg.steps)``; ``cfg`` also gives the head, the compute dtype and
     the logged learning-rate schedule.
     """
-    loss_fn, dtype, lr = LOSSES[cfg.head], jnp.dtype(cfg.compute_dtype), schedule(cfg.optim, cfg.steps)
+    loss_fn, lr = LOSSES[cfg.head], schedule(cfg.optim, cfg.steps)
 
     def objective(params, batch_stats, frozen, batch):
         # Variables must be created at this trace level to be mutable here (BatchNorm's running stats).
         model = nnx.merge(graphdef, *jax.tree.map(jnp.asarray, (params, batch_stats, frozen)))
-        loss, metrics = loss_fn(model, batch, dtype)
+        loss, metrics = loss_fn(model, batch)
         return loss, (metrics, nnx.state(model, nnx.BatchStat))
 
     def train_step(state, batch):
@@ -211,11 +179,11 @@ def make_train_step(graphdef, tx: optax.GradientTransformation, cfg: TrainConfig
 
 def make_eval_step(eval_graphdef, cfg: TrainConfig):
     """``eval_step(state, batch) -> metrics`` with the evaluation BatchNorm mode (nothing is updated)."""
-    loss_fn, dtype = LOSSES[cfg.head], jnp.dtype(cfg.compute_dtype)
+    loss_fn = LOSSES[cfg.head]
 
     def eval_step(state, batch):
         model = nnx.merge(eval_graphdef, state["params"], state["batch_stats"], state["frozen"])
-        loss, metrics = loss_fn(model, batch, dtype)
+        loss, metrics = loss_fn(model, batch)
         return {**metrics, "loss": loss}
 
     return eval_step

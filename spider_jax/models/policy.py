@@ -1,0 +1,92 @@
+"""Precision and rematerialisation policies of a SPIDER model, set like the BatchNorm mode: as static
+attributes of its modules, so they travel in the graphdef that training and inference compile.
+
+Precision (``set_precision``):
+
+============  ==========================================================================================
+``float32``   everything in float32 (the parity-tested default)
+``official``  encoder and decoders in float32, the warp head and both descriptor heads in bfloat16: what
+              the released CUDA inference does with ``torch.autocast`` around the heads (the VGG trunks,
+              computed before it, stay float32)
+``bfloat16``  every matmul and convolution in bfloat16 (ViT, VGG trunks, heads)
+============  ==========================================================================================
+
+In every policy parameters, optimizer state, normalisation statistics, softmax, the GP (its Fourier
+embedding ``cos(8 pi x)`` and its Cholesky solve), the flow / certainty accumulators, the descriptors'
+normalisation and the losses are float32; only the inputs of matmuls and convolutions are cast.
+
+Rematerialisation (``set_remat``) trades compute for memory in the backward pass of training:
+
+=========  =============================================================================================
+``none``   keep every activation (fastest)
+``heads``  recompute each warp refiner (only its inputs are kept; while it is recomputed, only the
+           inputs of its conv blocks), the anchor classifier's transformer blocks, and the descriptor
+           heads' bottleneck and fusion-gate blocks (``jax.checkpoint``, nothing saved inside a unit)
+``full``   ``heads`` plus every conv + BatchNorm + ReLU layer of both VGG19-BN trunks (trained with the
+           heads; only each layer's input is kept)
+=========  =============================================================================================
+
+The frozen backbone never has a backward pass (it is not differentiated), so it is never rematerialised.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from flax import nnx
+
+from spider_jax.models.desc_head import FusionGate, ResidualBottleneck
+from spider_jax.models.layers import Conv2d
+from spider_jax.models.vgg import VGG19BN
+from spider_jax.models.warp_head import GP, ConvRefiner, EmbeddingDecoder, RefineBlock
+
+PRECISIONS = ("float32", "official", "bfloat16")
+REMATS = ("none", "heads", "full")
+_BF16_PARTS = {
+    "float32": (),
+    "official": ("warp_head", "head1", "head2"),
+    "bfloat16": ("backbone", "cnn1", "cnn2", "warp_head", "head1", "head2"),
+}
+_REMAT_TYPES = {
+    "none": (),
+    "heads": (ConvRefiner, RefineBlock, EmbeddingDecoder, ResidualBottleneck, FusionGate),
+    "full": (ConvRefiner, RefineBlock, EmbeddingDecoder, ResidualBottleneck, FusionGate, VGG19BN),
+}
+
+
+def check(precision: str | None = None, remat: str | None = None) -> None:
+    """Raise ``ValueError`` naming the choices for an unknown policy name."""
+    if precision is not None and precision not in PRECISIONS:
+        raise ValueError(f"unknown precision {precision!r}; expected one of {PRECISIONS}")
+    if remat is not None and remat not in REMATS:
+        raise ValueError(f"unknown remat policy {remat!r}; expected one of {REMATS}")
+
+
+def set_compute_dtype(module: nnx.Module, dtype) -> None:
+    """Compute dtype of every matmul / convolution under ``module`` (``None`` = float32), except the GP's."""
+    skip = {id(m) for _, gp in nnx.iter_graph(module) if isinstance(gp, GP) for _, m in nnx.iter_graph(gp)}
+    for _, m in nnx.iter_graph(module):
+        if id(m) not in skip and isinstance(m, Conv2d | nnx.Linear):
+            m.dtype = dtype
+
+
+def set_precision(model: nnx.Module, precision: str) -> None:
+    """Apply a precision policy (module docstring) to a :class:`~spider_jax.models.spider.SPIDER`."""
+    check(precision=precision)
+    set_compute_dtype(model, None)
+    for name in _BF16_PARTS[precision]:
+        set_compute_dtype(getattr(model, name), jnp.bfloat16)
+
+
+def set_remat(model: nnx.Module, remat: str) -> None:
+    """Apply a rematerialisation policy (module docstring) to a SPIDER model."""
+    check(remat=remat)
+    for _, m in nnx.iter_graph(model):
+        if isinstance(m, _REMAT_TYPES["full"]):
+            m.remat = isinstance(m, _REMAT_TYPES[remat])
+
+
+def apply_policy(model: nnx.Module, *, precision: str = "float32", remat: str = "none") -> nnx.Module:
+    """``set_precision`` and ``set_remat`` in one call; returns ``model``."""
+    set_precision(model, precision)
+    set_remat(model, remat)
+    return model

@@ -1,0 +1,139 @@
+"""One forward path for training and inference, the precision policies and rematerialisation.
+
+* The training forward (``train.step.forward``) is ``SPIDER.both_orders``, the pass ``SPIDER.symmetric``
+  splits: same weights, inputs and BatchNorm mode give the same outputs.
+* ``official`` / ``bfloat16`` precision move the micro fixture's outputs by a measured, bounded amount
+  (finest flow in pixels, descriptor cosine, certainty), parameters and outputs stay float32, and
+  ``float32`` is restored exactly.
+* Rematerialisation changes neither the loss nor the gradients.
+"""
+
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from spider_jax.data.pipeline import DataConfig, SourceConfig, fixed_batches, put_batch
+from spider_jax.models.layers import _einsum_attention
+from spider_jax.models.policy import check, set_precision
+from spider_jax.train import step as S
+from spider_jax.train.config import TINY_MODEL, TrainConfig
+from spider_jax.train.optim import make_optimizer
+from spider_jax.train.trainer import build_model
+
+from .conftest import DATA
+
+
+def _fixture_pair():
+    arrays = np.load(DATA / "micro.npz")
+    return tuple(jnp.asarray(np.transpose(arrays[f"input/img{k}"], (0, 2, 3, 1))) for k in (1, 2))
+
+
+_sym = nnx.jit(lambda m, a, b: m.symmetric(a, b))
+
+
+@pytest.mark.parametrize("head", ["warp", "feature"])
+def test_training_forward_is_the_symmetric_inference(micro_model, head):
+    micro_model.set_bn_mode("official")
+    set_precision(micro_model, "float32")
+    img0, img1 = _fixture_pair()
+    sym = _sym(micro_model, img0, img1)
+    train = nnx.jit(lambda m, a, b: S.forward(m, {"img0": a, "img1": b}, head))(micro_model, img0, img1)
+
+    def cat(x, y):
+        return jax.tree.map(lambda a, b: jnp.concatenate([a, b]), x, y)
+
+    if head == "warp":
+        assert set(train) >= {"corresps"} and "res_a" not in train  # only the trained head runs
+        chex.assert_trees_all_close(train["corresps"], cat(sym["corresps12"], sym["corresps21"]), atol=1e-6)
+    else:
+        assert "corresps" not in train
+        chex.assert_trees_all_close(train["res_a"], cat(sym["res11"], sym["res22"]), atol=1e-6)
+        chex.assert_trees_all_close(train["res_b"], cat(sym["res21"], sym["res12"]), atol=1e-6)
+
+
+# Measured on the micro fixture pair (48x64, official BatchNorm mode, 2-core CPU): official precision moves
+# the finest flow by a median 0.04-0.05 px (p90 0.08-0.10, max 0.32), bfloat16 by 0.08-0.09 px (p90 0.16-0.19,
+# max 0.49); descriptor cosine >= 0.985 everywhere, mean >= 0.9997. Bounds: ~3x those, and a lower bound
+# that proves the policy changed the computation.
+BOUNDS = {"official": (0.15, 0.3, 0.9995), "bfloat16": (0.3, 0.6, 0.999)}
+
+
+@pytest.mark.parametrize("precision", ["official", "bfloat16"])
+def test_precision_deviation_is_bounded(micro_model, precision):
+    micro_model.set_bn_mode("official")
+    img0, img1 = _fixture_pair()
+    h, w = img0.shape[1:3]
+    set_precision(micro_model, "float32")
+    ref = jax.device_get(_sym(micro_model, img0, img1))
+    set_precision(micro_model, precision)
+    try:
+        out = jax.device_get(_sym(micro_model, img0, img1))
+        assert all(v.dtype == jnp.float32 for v in jax.tree.leaves(nnx.state(micro_model, nnx.Param)))
+    finally:
+        set_precision(micro_model, "float32")
+    median_px, p90_px, min_cos = BOUNDS[precision]
+    for c in ("corresps12", "corresps21"):
+        chex.assert_type([out[c][1]["flow"], out[c][1]["certainty"]], jnp.float32)
+        err = np.linalg.norm((out[c][1]["flow"] - ref[c][1]["flow"]) * np.array([w / 2, h / 2]), axis=-1)
+        assert 1e-3 < np.median(err) < median_px and np.percentile(err, 90) < p90_px, (c, np.median(err))
+        cert = np.abs(jax.nn.sigmoid(out[c][1]["certainty"]) - jax.nn.sigmoid(ref[c][1]["certainty"]))
+        assert cert.mean() < 0.03
+    for r in ("res11", "res21", "res22", "res12"):
+        chex.assert_type(out[r]["desc"], jnp.float32)
+        assert np.mean(np.sum(out[r]["desc"] * ref[r]["desc"], -1)) > min_cos
+    again = jax.device_get(_sym(micro_model, img0, img1))  # float32 again: bit for bit the reference
+    chex.assert_trees_all_equal(again["corresps12"][1], ref["corresps12"][1])
+
+
+def test_policy_names_are_checked(micro_model):
+    with pytest.raises(ValueError, match="unknown precision 'fp16'"):
+        set_precision(micro_model, "fp16")
+    with pytest.raises(ValueError, match="unknown remat policy"):
+        check(remat="all")
+    with pytest.raises(ValueError, match="unknown precision"):
+        TrainConfig(head="warp", model=TINY_MODEL, data=DataConfig(sources=()), eval_source=None, precision="x")
+
+
+def test_dot_product_attention_is_the_einsum_attention():
+    """The GPU path (``jax.nn.dot_product_attention``) computes the same function as the CPU einsum."""
+    q, k, v = (jax.random.normal(jax.random.key(i), (2, 12, 4, 16)) for i in range(3))
+    np.testing.assert_allclose(jax.nn.dot_product_attention(q, k, v), _einsum_attention(q, k, v), atol=2e-6)
+
+
+def _tiny_cfg(remat: str) -> tuple[TrainConfig, dict]:
+    source = SourceConfig("synthetic", length=1, render_hw=(48, 64))
+    data = DataConfig(sources=(source,), batch_size=1, resolutions=((64, 48),))
+    cfg = TrainConfig(head="warp", model=TINY_MODEL, data=data, eval_source=source, remat=remat)
+    return cfg, put_batch(fixed_batches(source, 1, (64, 48), 1)[0])
+
+
+def test_remat_keeps_gradients():
+    """The loss and gradients of the trained parameters, as the train step takes them, with and without
+    rematerialisation (``TrainConfig.remat`` reaches the model through ``init_state``); each remat unit is
+    one optimization barrier in the lowered program. XLA:CPU does not lower its memory plan with them, a
+    TPU compile does (measured by ``python -m spider_jax.aot``: the released VGG trunk's backward at 4 x
+    384x512, 3.8 -> 1.5 GB of temporaries on v5e), so memory is not asserted here."""
+    grads, barriers = {}, {}
+    for remat in ("none", "heads", "full"):
+        cfg, batch = _tiny_cfg(remat)
+        model = build_model(cfg)
+        graphdef, _, state = S.init_state(model, cfg, make_optimizer(cfg.optim, cfg.steps))
+        assert model.warp_head.refiners["s1"].remat == (remat != "none")
+        assert model.cnn1.remat == (remat == "full")
+
+        def loss(params, batch_stats, frozen, batch, graphdef=graphdef):
+            m = nnx.merge(graphdef, *jax.tree.map(jnp.asarray, (params, batch_stats, frozen)))
+            return S.warp_loss(m, batch)[0]
+
+        args = (state["params"], state["batch_stats"], state["frozen"], batch)
+        lowered = jax.jit(jax.value_and_grad(loss)).lower(*args)
+        barriers[remat] = lowered.as_text().count("optimization_barrier")
+        if remat != "heads":
+            grads[remat] = lowered.compile()(*args)
+    assert barriers["none"] == 0 < barriers["heads"] < barriers["full"], barriers
+    chex.assert_trees_all_close(grads["full"], grads["none"], rtol=1e-4, atol=1e-6)
