@@ -1,10 +1,11 @@
 """Convert a PyTorch SPIDER_two / MASt3R / torchvision VGG19-BN checkpoint into a spider_jax checkpoint.
 
-    python convert_weights.py ckpt.pth --out DIR [--kind KIND] [--dtype float32|bfloat16]
+    python convert_weights.py ckpt.pth [--out DIR] [--kind KIND] [--dtype float32|bfloat16]
         [--allow-unmapped] [--allow-missing] [--vgg-into cnn1,cnn2] [--config CONFIG.json]
         [--backbone-from MAST3R.pth] [--overwrite]
 
-Load the result with ``spider_jax.checkpoint.load(DIR)``.
+Without ``--out`` the checkpoint is written next to the ``.pth``, as ``<name>_spider_jax/``. Load the result
+with ``spider_jax.checkpoint.load(DIR)``.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from spider_jax.convert.pth import PthError
 def parse_args(argv=None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("checkpoint", help="the .pth file (torch>=1.6 zip format)")
-    ap.add_argument("--out", required=True, help="output checkpoint directory (must not exist)")
+    ap.add_argument("--out", help="output checkpoint directory (must not exist; default: next to the .pth)")
     ap.add_argument("--kind", choices=KINDS, help="source kind (default: detected from keys and args.model)")
     ap.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32", help="stored weight dtype")
     ap.add_argument("--allow-unmapped", action="store_true", help="skip (and report) keys without a mapping rule")
@@ -37,6 +38,9 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    if args.out is None:
+        src = Path(args.checkpoint)
+        args.out = str(src.with_name(f"{src.stem}_spider_jax"))
     try:
         config = SpiderConfig.from_json(Path(args.config).read_text()) if args.config else None
         result = convert(
@@ -48,6 +52,7 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(summary(result))
+    print(f"wrote {args.out}")
     return 0
 
 

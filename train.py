@@ -32,12 +32,22 @@ def main(argv: list[str] | None = None) -> int:
     distributed.initialize_from_args(args)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     overrides = args.overrides + ([f"steps={args.steps}"] if args.steps is not None else [])
-    cfg = apply_overrides(load_config(args.config), overrides)
+    try:
+        cfg = apply_overrides(load_config(args.config), overrides)
+    except (FileNotFoundError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     try:
         train(cfg, args.workdir, mesh=args.mesh, shard_backbone=args.shard_backbone)
     except NonFiniteError as err:
         print(f"training stopped: {err}", file=sys.stderr)
         return 1
+    except FileNotFoundError as err:  # a dataset file: say which override points at the data
+        sources = enumerate(cfg.data.sources)
+        roots = ", ".join(f"data.sources.{i}.root=DIR" for i, s in sources if s.kind != "synthetic")
+        hint = f"set the dataset roots with {roots or 'data.sources.N.root=DIR'} (layouts: spider_jax/data/sources.py"
+        print(f"error: {err}\n  {hint}; the config's docstring has the full command)", file=sys.stderr)
+        return 2
     return 0
 
 

@@ -371,3 +371,15 @@ def test_converted_arrays_survive_page_release():
     conv._drop_pages(state[key])
     np.testing.assert_array_equal(state[key], before)
     assert jax.device_put(state[key]).shape == before.shape
+
+
+def test_cli_without_out_writes_next_to_the_checkpoint(tmp_path, capsys):
+    """``python convert_weights.py ckpt.pth`` (the design card's form): ``<name>_spider_jax/`` beside it."""
+    src = tmp_path / "spider_two.pth"
+    src.write_bytes(MICRO_PTH.read_bytes())
+    assert convert_weights.main([str(src)]) == 0
+    out = tmp_path / "spider_two_spider_jax"
+    assert f"wrote {out}" in capsys.readouterr().out
+    assert checkpoint.load(out).cfg.enc_depth == 2
+    assert convert_weights.main([str(src)]) == 2  # never over an existing conversion without --overwrite
+    assert "exist" in capsys.readouterr().err

@@ -196,6 +196,14 @@ def _env() -> dict[str, str]:
     return env
 
 
+def test_smaller_mesh_uses_the_first_devices():
+    """``train.py --mesh 1x1`` (or 2x1) on a host with 4 devices uses the first ones instead of refusing."""
+    code = "from spider_jax.train import sharding as sh; print([sh.make_mesh(s).devices.size for s in ('1x1', '2x1')])"
+    env = {**_env(), "XLA_FLAGS": "--xla_force_host_platform_device_count=4", "JAX_PLATFORMS": "cpu"}
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and proc.stdout.strip() == "[1, 2]", proc.stderr[-2000:]
+
+
 def _worker(mode: str, out: Path, *args, timeout: int = 300) -> None:
     cmd = [sys.executable, str(WORKER), mode, str(out), *map(str, args)]
     try:

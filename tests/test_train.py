@@ -144,3 +144,23 @@ def test_feature_head_trains_and_evaluates(tmp_path):
     eval_rows = [r for r in result.rows if r["split"] == "eval"]
     assert [r["step"] for r in train_rows] == [1, 2, 3] and [r["step"] for r in eval_rows] == [0, 3]
     assert all(np.isfinite(r["loss"]) and 0 <= r["match_acc"] <= 1 for r in train_rows + eval_rows)
+
+
+def test_cli_without_data_names_the_override(tmp_path, capsys):
+    """``python train.py --config warp_head`` with no dataset: one clear line and exit 2, no traceback."""
+    import train
+
+    assert train.main(["--config", "warp_head", "--workdir", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err
+    assert "all_metadata.npz not found" in err and "data.sources.0.root=DIR, data.sources.1.root=DIR" in err
+    assert train.main(["--config", "no_such_config", "--workdir", str(tmp_path / "run")]) == 2
+    assert "no config 'no_such_config'" in capsys.readouterr().err
+
+
+def test_config_json_of_an_older_run_loads():
+    """Workdirs written before the precision policies carry ``compute_dtype``: it becomes ``precision``."""
+    d = json.loads(to_json(load_config("warp_head_tiny")))
+    d.pop("precision"), d.pop("remat")
+    d["compute_dtype"] = "bfloat16"
+    cfg = from_json(json.dumps(d))
+    assert (cfg.precision, cfg.remat) == ("bfloat16", "none")

@@ -104,9 +104,15 @@ class MeshSpec:
 
 
 def make_mesh(spec: MeshSpec | str = "auto", devices: Sequence[jax.Device] | None = None) -> Mesh:
-    """A ``('data', 'fsdp')`` mesh with automatic axis types over ``devices`` (default: all, every process)."""
+    """A ``('data', 'fsdp')`` mesh with automatic axis types over ``devices`` (default: all, every process).
+
+    Without explicit ``devices``, a single process whose mesh needs fewer devices than it has (``1x1``
+    on an 8-GPU host) uses the first ones it needs; several processes must fill the mesh exactly."""
     spec = MeshSpec.parse(spec)
+    explicit = devices is not None
     devices = list(jax.devices() if devices is None else devices)
+    if not explicit and spec.data != -1 and spec.data * spec.fsdp < len(devices) and jax.process_count() == 1:
+        devices = devices[: spec.data * spec.fsdp]
     shape = spec.resolve(len(devices))
     return jax.make_mesh(shape, AXES, axis_types=(AxisType.Auto,) * len(AXES), devices=devices)
 
