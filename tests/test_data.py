@@ -15,7 +15,7 @@ from spider_jax.data import transforms as T
 from spider_jax.data.pipeline import DataConfig, SourceConfig, describe, index_stream, make_dataset
 from spider_jax.data.sources import GenericPairs, MegaDepthPairs, SampleError
 from spider_jax.data.synthetic import make_pair
-from spider_jax.train.losses import get_gt_warp
+from spider_jax.geometry.gt import get_gt_warp
 
 H, W = 48, 64
 

@@ -1,5 +1,6 @@
-"""Parity of spider_jax.train.losses with the official PyTorch outputs (tests/data/functions.npz), plus
-closed-form, gradient and edge-case checks. The fixture's maps are NCHW; ours are NHWC."""
+"""Parity of spider_jax.train.losses and spider_jax.geometry.gt with the official PyTorch outputs
+(tests/data/functions.npz), plus closed-form, gradient and edge-case checks. The fixture's maps are NCHW; ours
+are NHWC."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import numpy as np
 import pytest
 
 from spider_jax.data.synthetic import make_pair
+from spider_jax.geometry import gt as G
 from spider_jax.geometry.coords import to_pixel_coordinates
 from spider_jax.train import losses as L
 
@@ -125,7 +127,7 @@ def test_regression_loss_parity(fx, config_name, scale):
 def test_gt_warp_parity(fx, scale):
     """Float32 against the reference's float64: ~3e-7 normalized (1e-5 px here); identical masks."""
     H, W = fx["gt_warp/in/depth1"].shape[1:]
-    x2, prob = L.get_gt_warp(*_gt_inputs(fx), H // scale, W // scale)
+    x2, prob = G.get_gt_warp(*_gt_inputs(fx), H // scale, W // scale)
     np.testing.assert_allclose(np.asarray(x2, np.float64), fx[f"gt_warp/s{scale}/warp"], rtol=0, atol=1e-6)
     np.testing.assert_array_equal(prob, fx[f"gt_warp/s{scale}/prob"])
 
@@ -258,10 +260,10 @@ def pair():
 def test_gt_correspondences_follow_the_gt_warp(pair):
     H, W = pair["depth1"].shape
     args = [pair[k] for k in ("depth1", "depth2", "cam2world1", "cam2world2", "K1", "K2")]
-    c1, c2, valid = L.gt_correspondences(*args, rng=np.random.default_rng(0), n=1024, nneg=0.5)
+    c1, c2, valid = G.gt_correspondences(*args, rng=np.random.default_rng(0), n=1024, nneg=0.5)
     assert c1.shape == c2.shape == (1024, 2) and c1.dtype == np.int32 and valid.dtype == bool
     assert valid.sum() == 512 and np.all(valid[:512])
-    x2, prob = L.get_gt_warp(*[a[None] for a in args], H, W)
+    x2, prob = G.get_gt_warp(*[a[None] for a in args], H, W)
     # GT warp is in centres-at-i+0.5 pixels; corres are OpenCV integer pixels (centre at i).
     x2_cv = np.asarray(to_pixel_coordinates(x2[0], H, W)) - 0.5
     p1, p2 = c1[valid], c2[valid]
@@ -270,11 +272,11 @@ def test_gt_correspondences_follow_the_gt_warp(pair):
     assert np.abs(x2_cv[p1[:, 1], p1[:, 0]] - p2)[ok].max() <= 0.5 + 1e-3
     # Negatives are non-reciprocal pixels: none of them is a positive of the same image.
     assert not set(map(tuple, c1[~valid])) & set(map(tuple, p1))
-    again = L.gt_correspondences(*args, rng=np.random.default_rng(0), n=1024, nneg=0.5)
+    again = G.gt_correspondences(*args, rng=np.random.default_rng(0), n=1024, nneg=0.5)
     np.testing.assert_array_equal(again[0], c1)
 
 
 def test_gt_correspondences_fill_with_positives_when_negatives_run_out(pair):
     args = [pair[k] for k in ("depth1", "depth2", "cam2world1", "cam2world2", "K1", "K2")]
-    c1, _, valid = L.gt_correspondences(*args, rng=np.random.default_rng(0), n=64, nneg=0.0)
+    c1, _, valid = G.gt_correspondences(*args, rng=np.random.default_rng(0), n=64, nneg=0.0)
     assert len(c1) == 64 and valid.all()

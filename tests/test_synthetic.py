@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from spider_jax.data import synthetic as S
-from spider_jax.geometry.coords import normalized_grid, to_pixel_coordinates
+from spider_jax.geometry import gt as G
+from spider_jax.geometry.coords import normalized_grid, opencv_to_colmap_intrinsics, to_pixel_coordinates
 from spider_jax.ops.sampling import grid_sample
-from spider_jax.train import losses as L
 
 H, W = 96, 128
 GEOM = ("depth1", "depth2", "cam2world1", "cam2world2", "K1", "K2")
@@ -53,7 +53,7 @@ def test_pair_types_and_conventions(pair):
 
 def test_gt_warp_reproduces_colours(pair):
     """Image 2 sampled at the GT warp of image 1 matches image 1 where covisible (flat albedo)."""
-    x2, prob = L.get_gt_warp(*_batched(pair), H, W)
+    x2, prob = G.get_gt_warp(*_batched(pair), H, W)
     warped = np.asarray(grid_sample(jnp.asarray(pair["image2"][None], jnp.float32), x2))[0]
     covisible = np.asarray(prob[0]) > 0
     assert covisible.mean() > 0.5
@@ -66,10 +66,10 @@ def test_gt_warp_reproduces_colours(pair):
 
 def test_gt_warp_round_trip(pair):
     """Warping 1 -> 2 -> 1 with the two depth maps returns to the start (< 0.5 px on 99 % of pixels)."""
-    x2, prob = L.get_gt_warp(*_batched(pair), H, W)
-    R_2to1, t_2to1 = L.relative_pose(*map(jnp.asarray, _batched(pair, ("cam2world2", "cam2world1"))))
-    K1c, K2c = (L.opencv_to_colmap_intrinsics(jnp.asarray(pair[k][None])) for k in ("K1", "K2"))
-    x1_back, valid_back = L.warp_points(
+    x2, prob = G.get_gt_warp(*_batched(pair), H, W)
+    R_2to1, t_2to1 = G.relative_pose(*map(jnp.asarray, _batched(pair, ("cam2world2", "cam2world1"))))
+    K1c, K2c = (opencv_to_colmap_intrinsics(jnp.asarray(pair[k][None])) for k in ("K1", "K2"))
+    x1_back, valid_back = G.warp_points(
         x2.reshape(1, -1, 2),
         jnp.asarray(pair["depth2"][None]),
         jnp.asarray(pair["depth1"][None]),

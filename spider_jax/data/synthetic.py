@@ -7,7 +7,7 @@ rays above the walls hit nothing and get depth 0, which exercises the "invalid d
 Conventions:
   * World and camera frames follow OpenCV: x right, y **down**, z forward. Poses are 4x4 camera-to-world.
   * ``K`` is 3x3 in the **OpenCV** convention: the centre of pixel ``(i, j)`` is at coordinate ``(i, j)``.
-    :func:`spider_jax.train.losses.get_gt_warp` shifts it by +0.5 to its centres-at-i+0.5 convention, so
+    :func:`spider_jax.geometry.gt.get_gt_warp` shifts it by +0.5 to its centres-at-i+0.5 convention, so
     both place the same ray through each pixel centre.
   * ``depth`` is the z-depth in scene units at each pixel centre (float32, 0 where the ray misses).
 
@@ -23,7 +23,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from spider_jax.train.losses import get_gt_warp
+from spider_jax.geometry.gt import get_gt_warp
 
 _DOWN = np.array([0.0, 1.0, 0.0])  # world "down" (OpenCV y axis)
 _FLOOR_Y = 1.5

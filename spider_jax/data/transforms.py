@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 from PIL import Image
 
-from spider_jax.train.losses import gt_correspondences
+from spider_jax.geometry.gt import gt_correspondences
 
 # The camera-frame rotation of one counter-clockwise image rotation: (x', y', z') = (y, -x, z).
 _ROT90_CAM = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])

@@ -37,3 +37,8 @@ def to_normalized_coordinates(coords_px, h: int, w: int):
     """Pixels (centres at ``i + 0.5``) ``(..., 2)`` → normalized ``(x, y)``."""
     scale = np.array([2 / w, 2 / h], dtype=np.float32)
     return coords_px * scale - 1
+
+
+def opencv_to_colmap_intrinsics(K):
+    """Principal point +0.5 px, ``[..., 3, 3]``: OpenCV (centre of pixel 0 at 0) -> COLMAP (at 0.5)."""
+    return K.at[..., 0, 2].add(0.5).at[..., 1, 2].add(0.5)

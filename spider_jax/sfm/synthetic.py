@@ -4,7 +4,7 @@ The scene is :func:`spider_jax.data.synthetic.make_scene` (a textured room with 
 cameras stand on an arc around a point between the boxes and look at it, so every view overlaps every
 other one. :func:`write_scene` writes the images and the true model in COLMAP's text format (what
 ``calibrate.py --gt`` reads); :class:`OracleMatcher` gives, for any pair, dense matches computed from the
-depth maps and poses with :func:`spider_jax.train.losses.get_gt_warp` -- the interface of the SPIDER
+depth maps and poses with :func:`spider_jax.geometry.gt.get_gt_warp` -- the interface of the SPIDER
 matcher (:class:`spider_jax.api.Matches`, pixels with centres at ``i + 0.5``), without a network.
 """
 
@@ -17,7 +17,7 @@ import numpy as np
 
 from spider_jax.api import Matches
 from spider_jax.data.synthetic import look_at, make_scene, render
-from spider_jax.train.losses import get_gt_warp
+from spider_jax.geometry.gt import get_gt_warp
 
 
 class MultiViewScene(NamedTuple):

@@ -29,10 +29,11 @@ import jax.numpy as jnp
 import optax
 from flax import nnx
 
+from spider_jax.geometry.gt import get_gt_warp
 from spider_jax.models.layers import set_bn_mode
 from spider_jax.models.policy import apply_policy
 from spider_jax.train.config import TrainConfig
-from spider_jax.train.losses import conf_matching_loss, get_gt_warp, robust_losses
+from spider_jax.train.losses import conf_matching_loss, robust_losses
 from spider_jax.train.metrics import matching_accuracy, warp_metrics
 from spider_jax.train.optim import schedule
 
