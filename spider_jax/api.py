@@ -42,12 +42,12 @@ from flax import nnx
 from jax.sharding import NamedSharding, PartitionSpec
 
 from spider_jax.config import SpiderConfig
-from spider_jax.convert.load import model_from_pure_dict
 from spider_jax.geometry import coords
 from spider_jax.matching.crops import cut, select_crop_pairs
 from spider_jax.matching.dense import match_single, sample_threshold_balanced
 from spider_jax.matching.ensemble import ENSEMBLES, EnsembleMatches
 from spider_jax.matching.reciprocal import extract_correspondences, fast_reciprocal_nns
+from spider_jax.models.params import model_from_pure_dict
 from spider_jax.models.policy import set_precision
 from spider_jax.models.spider import SPIDER
 from spider_jax.preprocess import load_image, resize_image_with_intrinsics
@@ -248,7 +248,7 @@ class SpiderMatcher:
     @classmethod
     def from_config(cls, cfg: SpiderConfig | None = None, seed: int = 0, **kwargs) -> SpiderMatcher:
         """Random initialisation of ``cfg`` (default: the released architecture): flax's default
-        initialisers drawn with numpy (``convert.load.init_leaves``), which needs no XLA compilation."""
+        initialisers drawn with numpy (``models.params.init_leaves``), which needs no XLA compilation."""
         return cls(model_from_pure_dict(cfg or SpiderConfig(), {}, seed=seed), **kwargs)
 
     @classmethod

@@ -29,7 +29,7 @@ import orbax.checkpoint as ocp
 from flax import nnx
 
 from spider_jax.config import SpiderConfig
-from spider_jax.convert.load import DTYPES, flatten, merge, nest, shape_table, storage_dtype
+from spider_jax.models.params import DTYPES, flatten, merge, nest, shape_table, storage_dtype
 
 FORMAT = "spider_jax-checkpoint"
 FORMAT_VERSION = 1

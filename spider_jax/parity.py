@@ -53,10 +53,11 @@ import numpy as np
 from flax import nnx
 
 from spider_jax.config import config_from_shapes
-from spider_jax.convert.load import model_from_pure_dict, torch_to_pure_dict
+from spider_jax.convert.load import torch_to_pure_dict
 from spider_jax.convert.rule import rule_state_dict
 from spider_jax.matching.dense import match_single
 from spider_jax.matching.reciprocal import extract_correspondences, fast_reciprocal_nns
+from spider_jax.models.params import model_from_pure_dict
 
 FLOOR = 1e-4  # the smallest tolerance (relative to max|reference|) of any float array
 K = 3.0  # tolerance = K x the measured noise (module docstring)

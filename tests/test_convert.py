@@ -22,18 +22,11 @@ import convert_weights
 from spider_jax import checkpoint, parity
 from spider_jax.config import SpiderConfig, config_from_shapes
 from spider_jax.convert import convert as conv
-from spider_jax.convert.load import (
-    MappingError,
-    abstract_model,
-    flatten,
-    init_leaves,
-    nest,
-    shape_table,
-    torch_to_pure_dict,
-)
-from spider_jax.convert.mapping import Target, is_stacked, map_key, torch_key
+from spider_jax.convert.load import MappingError, torch_to_pure_dict
+from spider_jax.convert.mapping import Target, map_key, torch_key
 from spider_jax.convert.pth import load_pth, save_pth
 from spider_jax.convert.rule import rule_state_dict
+from spider_jax.models.params import abstract_model, flatten, init_leaves, is_stacked, nest, shape_table
 from spider_jax.models.spider import SPIDER
 
 from .conftest import DATA, shared_fixture

@@ -242,7 +242,7 @@ def test_released_configuration_shapes_without_allocation():
     """The full model (663 M parameters) built with eval_shape: counts match the released checkpoint."""
     import json
 
-    from spider_jax.convert.load import abstract_model
+    from spider_jax.models.params import abstract_model
 
     manifest = json.loads(shared_fixture("manifest_spider_two_full.json").read_text())
     shapes = {k: v[0] for k, v in manifest.items()}

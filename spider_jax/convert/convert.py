@@ -38,14 +38,11 @@ from spider_jax.convert.load import (
     LoadReport,
     MappingError,
     check_shapes,
-    flatten,
-    init_leaves,
-    nest,
-    shape_table,
     torch_to_pure_dict,
 )
 from spider_jax.convert.mapping import ignored_reason
 from spider_jax.convert.pth import load_pth
+from spider_jax.models.params import flatten, init_leaves, nest, shape_table
 
 KINDS = ("spider_two", "mast3r", "vgg19_bn")
 BACKBONE_KEYS = re.compile(r"(patch_embed|enc_blocks|enc_norm|decoder_embed|dec_blocks2?|dec_norm)\..*|mask_token")

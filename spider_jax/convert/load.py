@@ -5,25 +5,17 @@ mapped or explicitly ignored, every target parameter is filled (or, where the ca
 initialised), and any shape mismatch names the key and both shapes. :func:`check_shapes` runs the
 same checks on ``key -> shape`` alone, so a full-size manifest is verified without allocating it.
 
-The abstract model is built with :class:`_KeyCounter` instead of ``nnx.Rngs``: with flax 0.12.8 every
-``nnx.Rngs`` draw under a trace probes ``tracer.sharding``, whose error message walks the whole jaxpr
-so far, which makes ``nnx.eval_shape(SPIDER)`` quadratic (about 60 s for the released model on
-2 cores, 2.5 s with the counter). Only shapes come out of it, so the keys do not matter.
+The model's shapes, dtypes and fresh initialisation come from :mod:`spider_jax.models.params`.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
-import types
-import zlib
 from collections.abc import Callable, Collection, Iterable, Mapping
 
 import jax
-import ml_dtypes
 import numpy as np
-from flax import nnx
 
 from spider_jax.config import SpiderConfig
 from spider_jax.convert.mapping import (
@@ -31,15 +23,13 @@ from spider_jax.convert.mapping import (
     convert_leaf,
     flax_shape,
     ignored_reason,
-    is_stacked,
     map_key,
     torch_key,
     torch_shape,
 )
-from spider_jax.models.spider import SPIDER
+from spider_jax.models.params import is_stacked, nest, path_name, shape_table, storage_dtype
 
 MODULES = ("backbone", "cnn1", "cnn2", "warp_head", "head1", "head2")
-DTYPES = {"float32": np.dtype(np.float32), "bfloat16": np.dtype(ml_dtypes.bfloat16)}
 
 
 class MappingError(KeyError):
@@ -47,10 +37,6 @@ class MappingError(KeyError):
 
     def __str__(self):  # KeyError quotes its message; show it as written
         return str(self.args[0])
-
-
-def _name(path: tuple) -> str:
-    return "/".join(map(str, path))
 
 
 @dataclasses.dataclass
@@ -80,63 +66,6 @@ class LoadReport:
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
-
-
-class _KeyCounter:
-    """Stand-in for ``nnx.Rngs`` while building the *abstract* model: the i-th ``params()`` draw is
-    ``fold_in(key(0), i)`` with a Python counter, so no Variable is updated under the trace. SPIDER's
-    layers only ever call ``rngs.params()``; anything else fails loudly here (AttributeError)."""
-
-    def __init__(self):
-        self._count, self._key = 0, None
-
-    def params(self) -> jax.Array:
-        if self._key is None:  # created inside the trace that uses it
-            self._key = jax.random.key(0)
-        self._count += 1
-        return jax.random.fold_in(self._key, self._count)
-
-
-def abstract_model(cfg: SpiderConfig):
-    """``(graphdef, abstract_state)`` of SPIDER(cfg) without allocating any parameter (a fresh State)."""
-    return nnx.split(nnx.eval_shape(lambda: SPIDER(cfg, rngs=_KeyCounter())))
-
-
-def flatten(tree: Mapping, prefix: tuple = ()):
-    """Yield ``(path, leaf)`` of a nested pure dict."""
-    for k, v in tree.items():
-        if isinstance(v, dict):
-            yield from flatten(v, prefix + (k,))
-        else:
-            yield prefix + (k,), v
-
-
-def nest(flat: Mapping[tuple, object]) -> dict:
-    """The nested pure dict of ``path -> leaf`` (inverse of :func:`flatten`)."""
-    tree: dict = {}
-    for path, value in flat.items():
-        node = tree
-        for k in path[:-1]:
-            node = node.setdefault(k, {})
-        node[path[-1]] = value
-    return tree
-
-
-@functools.lru_cache(maxsize=8)
-def _structure(cfg: SpiderConfig) -> tuple[nnx.GraphDef, Mapping[tuple, jax.ShapeDtypeStruct]]:
-    """Cached immutable parts of the abstract model: its graphdef and a read-only shape table."""
-    graphdef, abstract = abstract_model(cfg)
-    return graphdef, types.MappingProxyType(dict(flatten(nnx.to_pure_dict(abstract))))
-
-
-def shape_table(cfg: SpiderConfig) -> Mapping[tuple, jax.ShapeDtypeStruct]:
-    """Read-only ``pure-dict path -> ShapeDtypeStruct`` of every SPIDER(cfg) parameter (cached per cfg)."""
-    return _structure(cfg)[1]
-
-
-def merge(cfg: SpiderConfig, pure: dict) -> SPIDER:
-    """SPIDER(cfg) made of the arrays of a complete pure dict (no copy; the graphdef knows each Variable type)."""
-    return nnx.merge(_structure(cfg)[0], pure)
 
 
 class _Plan:
@@ -170,7 +99,7 @@ class _Plan:
 
     def _check_shape(self, key: str, shape: tuple, tgt: Target) -> None:
         if tgt.path not in self.table:
-            raise MappingError(f"checkpoint key {key!r} maps to {_name(tgt.path)}, which this configuration lacks")
+            raise MappingError(f"checkpoint key {key!r} maps to {path_name(tgt.path)}, which this configuration lacks")
         want = self.table[tgt.path].shape
         if tgt.index is not None:
             if tgt.index >= want[0]:
@@ -178,7 +107,7 @@ class _Plan:
             want = want[1:]
         if flax_shape(shape) != tuple(want):
             raise MappingError(f"checkpoint key {key!r} has shape {shape} but the model expects {torch_shape(want)} "
-                               f"(Flax {_name(tgt.path)}: {tuple(want)})")  # fmt: skip
+                               f"(Flax {path_name(tgt.path)}: {tuple(want)})")  # fmt: skip
 
     def _record(self, key: str, tgt: Target) -> None:
         if tgt.index is None:
@@ -186,7 +115,7 @@ class _Plan:
         else:
             earlier = self.blocks.setdefault(tgt.path, {}).setdefault(tgt.index, key)
         if earlier != key:
-            raise MappingError(f"checkpoint keys {earlier!r} and {key!r} both fill {_name(tgt.path)}")
+            raise MappingError(f"checkpoint keys {earlier!r} and {key!r} both fill {path_name(tgt.path)}")
 
     def complete(self, path: tuple) -> bool:
         """Whether every block of stacked parameter ``path`` has arrived."""
@@ -198,7 +127,7 @@ class _Plan:
             missing = [i for i in range(self.table[path].shape[0]) if i not in got]
             if missing:  # a stacked array is one parameter: it cannot be half loaded, half initialised
                 keys = ", ".join(repr(torch_key(path, i)) for i in missing[:4]) + (", ..." if len(missing) > 4 else "")
-                raise MappingError(f"{_name(path)}: blocks {missing} are missing from the checkpoint ({keys})")
+                raise MappingError(f"{path_name(path)}: blocks {missing} are missing from the checkpoint ({keys})")
         absent = [p for p in self.table if p not in self.source and p not in self.blocks]
         refused = [p for p in absent if not allow_missing and p[0] not in may_initialise]
         if refused:
@@ -206,14 +135,14 @@ class _Plan:
                                + "; ".join(self._expected(p) for p in refused[:6])
                                + (" ..." if len(refused) > 6 else "")
                                + " (pass allow_missing / --allow-missing to initialise them)")  # fmt: skip
-        self.report.initialised = [_name(p) for p in absent]
+        self.report.initialised = [path_name(p) for p in absent]
         self.report.modules = _module_totals(self.table, set(absent))
 
     def _expected(self, path: tuple) -> str:
         shape = self.table[path].shape
         if is_stacked(path):  # name the first block's key
-            return f"{torch_key(path, 0)!r}... with shape {torch_shape(shape[1:])} (for {_name(path)})"
-        return f"{torch_key(path)!r} with shape {torch_shape(shape)} (for {_name(path)})"
+            return f"{torch_key(path, 0)!r}... with shape {torch_shape(shape[1:])} (for {path_name(path)})"
+        return f"{torch_key(path)!r} with shape {torch_shape(shape)} (for {path_name(path)})"
 
 
 def _module_totals(table: Mapping[tuple, jax.ShapeDtypeStruct], initialised: set) -> dict:
@@ -249,13 +178,6 @@ def check_shapes(
         plan.route(key, tuple(shape))
     plan.finish(may_initialise, allow_missing)
     return plan.report
-
-
-def storage_dtype(model_dtype: np.dtype, dtype: str | None) -> np.dtype:
-    """Floating parameters take the requested storage dtype; the model's own dtype otherwise."""
-    if dtype is None or not np.issubdtype(model_dtype, np.floating):
-        return np.dtype(model_dtype)
-    return DTYPES[dtype]
 
 
 def torch_to_pure_dict(
@@ -299,48 +221,3 @@ def torch_to_pure_dict(
                 emit(tgt.path, buffers.pop(tgt.path))
     plan.finish(may_initialise, allow_missing)
     return nest(done), plan.report
-
-
-def _lecun_normal(rng: np.random.Generator, shape: tuple, stacked: bool) -> np.ndarray:
-    """flax's default kernel init (``variance_scaling(1, 'fan_in', 'truncated_normal')``) in numpy."""
-    per_block = shape[1:] if stacked else shape
-    fan_in = math.prod(per_block[:-1])  # HWIO / (in, out): every axis but the output one
-    x = rng.standard_normal(shape)
-    while (out := np.abs(x) > 2).any():  # truncate at two standard deviations by redrawing
-        x[out] = rng.standard_normal(int(out.sum()))
-    return x * (math.sqrt(1.0 / fan_in) / 0.87962566103423978)
-
-
-_INIT = {  # leaf name -> initial value: the defaults of nnx.Linear / nnx.Conv / nnx.LayerNorm / BatchNorm
-    "kernel": _lecun_normal,
-    "bias": lambda rng, shape, stacked: np.zeros(shape),
-    "scale": lambda rng, shape, stacked: np.ones(shape),
-    "mean": lambda rng, shape, stacked: np.zeros(shape),
-    "var": lambda rng, shape, stacked: np.ones(shape),
-}
-
-
-def init_leaves(cfg: SpiderConfig, paths: Iterable[tuple], *, seed: int = 0, dtype: str | None = None) -> dict:
-    """A fresh initialisation of the parameters ``paths`` of SPIDER(cfg), as a nested dict of numpy arrays.
-
-    Draws flax's default initialisers with numpy, one generator per parameter (seeded by ``seed`` and
-    the path), so no XLA compilation is needed: ``SPIDER(cfg, rngs=nnx.Rngs(seed))`` compiles a
-    truncated-normal kernel per distinct shape, 40-60 s on 2 cores even for the micro model.
-    """
-    table, out = shape_table(cfg), {}
-    for path in paths:
-        want = table[path]
-        if path[-1] not in _INIT:
-            raise ValueError(f"no initialiser for {_name(path)}: the model has a parameter kind this loader lacks")
-        rng = np.random.default_rng([seed, zlib.crc32(_name(path).encode())])
-        value = _INIT[path[-1]](rng, want.shape, is_stacked(path))
-        out[path] = value.astype(storage_dtype(want.dtype, dtype))
-    return nest(out)
-
-
-def model_from_pure_dict(cfg: SpiderConfig, pure: dict, *, seed: int = 0) -> SPIDER:
-    """A concrete SPIDER(cfg) whose parameters come from ``pure``; missing ones get :func:`init_leaves`."""
-    have = dict(flatten(pure))
-    missing = [p for p in shape_table(cfg) if p not in have]
-    leaves = {**have, **dict(flatten(init_leaves(cfg, missing, seed=seed)))}
-    return merge(cfg, jax.device_put(nest(leaves)))

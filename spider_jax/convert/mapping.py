@@ -203,11 +203,6 @@ def _reverse(path: tuple) -> tuple[Rule, dict]:
     raise KeyError(f"no rule in spider_jax/convert/mapping.py produces {'/'.join(map(str, path))}")
 
 
-def is_stacked(path: tuple) -> bool:
-    """Whether Flax ``path`` is a stacked parameter (its leading axis is the PyTorch block index)."""
-    return "{i}" in _reverse(path)[0].torch
-
-
 def torch_key(path: tuple, index: int | None = None) -> str:
     """The PyTorch key that :func:`map_key` sends to Flax ``path`` (block ``index`` of a stacked one)."""
     rule, groups = _reverse(path)
