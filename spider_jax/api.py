@@ -254,11 +254,11 @@ class SpiderMatcher:
     @classmethod
     def from_fixture_rule(cls, meta: dict | str | Path, **kwargs) -> SpiderMatcher:
         """The deterministic weights of a reference fixture; ``meta`` is its JSON (dict or path)."""
-        from spider_jax.parity import build_model
+        from spider_jax.fixtures import fixture_model
 
         if not isinstance(meta, dict):
             meta = json.loads(Path(meta).read_text())
-        return cls(build_model(meta), **kwargs)
+        return cls(fixture_model(meta), **kwargs)
 
     # -- dense matching ---------------------------------------------------------------------------
     def match(self, image0, image1, K0=None, K1=None, res: str = "low") -> MatchResult:

@@ -52,12 +52,9 @@ import jax
 import numpy as np
 from flax import nnx
 
-from spider_jax.config import config_from_shapes
-from spider_jax.convert.load import torch_to_pure_dict
-from spider_jax.convert.rule import rule_state_dict
+from spider_jax.fixtures import fixture_config, fixture_model
 from spider_jax.matching.dense import match_single
 from spider_jax.matching.reciprocal import extract_correspondences, fast_reciprocal_nns
-from spider_jax.models.params import model_from_pure_dict
 
 FLOOR = 1e-4  # the smallest tolerance (relative to max|reference|) of any float array
 K = 3.0  # tolerance = K x the measured noise (module docstring)
@@ -111,19 +108,16 @@ def tolerance(name: str, noise: dict | None = None) -> float:
     return RTOL_FINE if _FINE.search(name) else FLOOR
 
 
-def build_model(meta: dict, weights: str | None = None, x64: bool = False):
-    cfg = config_from_shapes({k: v[0] for k, v in meta["manifest"].items()}, meta["config"])
+def _model(meta: dict, weights: str | None = None, x64: bool = False):
+    """The fixture's model: a converted checkpoint (``--weights``) or the fixture rule's weights."""
     if weights:
         from spider_jax import checkpoint
 
-        model = checkpoint.load(weights, expect_config=cfg)
+        model = checkpoint.load(weights, expect_config=fixture_config(meta))
         if x64:
             raise ValueError("--x64 works with the fixture weight rule only")
         return model
-    pure, _ = torch_to_pure_dict(cfg, rule_state_dict(meta["manifest"], meta["kinds"]))
-    if x64:
-        pure = jax.tree.map(lambda a: a.astype(np.float64) if a.dtype == np.float32 else a, pure)
-    return model_from_pure_dict(cfg, pure)
+    return fixture_model(meta, x64=x64)
 
 
 def _nchw(x):
@@ -270,13 +264,13 @@ def measure_noise(fixture: str | Path, modes=MODES, table_path: Path = NOISE_TAB
     pass of the same weights) and store them in ``table_path`` under the fixture's SHA-256."""
     arrays, meta = load_fixture(fixture)
     f32 = {}
-    model = build_model(meta)
+    model = fixture_model(meta)
     for mode in modes:
         f32.update({f"{mode}/{k}": v for k, v in run_mode(model, arrays, mode).items()})
     del model
     jax.config.update("jax_enable_x64", True)
     try:
-        model = build_model(meta, x64=True)
+        model = fixture_model(meta, x64=True)
         f64 = {}
         for mode in modes:
             f64.update({f"{mode}/{k}": v for k, v in run_mode(model, arrays, mode, np.float64).items()})
@@ -332,7 +326,7 @@ def main(argv=None) -> int:
         jax.config.update("jax_enable_x64", True)
     try:
         arrays, meta = load_fixture(args.fixture)
-        model = build_model(meta, args.weights, args.x64)
+        model = _model(meta, args.weights, args.x64)
         noise = fixture_noise(args.fixture)
     except (FileNotFoundError, ValueError, KeyError) as e:
         print(f"error: {e}", file=sys.stderr)

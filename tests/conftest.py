@@ -26,6 +26,6 @@ def micro_meta():
 
 @pytest.fixture(scope="session")
 def micro_model(micro_meta):
-    from spider_jax.parity import build_model
+    from spider_jax.fixtures import fixture_model
 
-    return build_model(micro_meta)
+    return fixture_model(micro_meta)

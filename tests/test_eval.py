@@ -108,7 +108,7 @@ def test_pose_protocol_known_answer(roots):
     """Ground-truth correspondences through the official pose protocol give AUC@20 ~ 100 on both layouts."""
     md = megadepth.load_pairs(roots / "md")
     sn = scannet.load_pairs(roots / "sn")
-    scenes = S.MEGADEPTH1500_SCENES  # pair j of scene s is synthetic pair s + 5 j (round robin)
+    scenes = megadepth.SCENES  # pair j of scene s is synthetic pair s + 5 j (round robin)
     gt = {p.name: S.make_pair(scenes.index(p.name.split("/")[0]) + 5 * int(p.name.split("/")[1]), H, W) for p in md}
     gt |= {p.name: S.make_pair(i, H, W, same_intrinsics=True) for i, p in enumerate(sn)}
     for pairs in (md, sn):

@@ -51,7 +51,7 @@ def loftr_scene_info(zip_path) -> dict:
 def to_loftr_layout(root: Path) -> None:
     """Rewrite every scene file of a synthetic MegaDepth-1500 layout as LoFTR distributes it (numpy 1.x
     protocol-4 pickles of a dict), under ``megadepth_test_1500_scene_info/``."""
-    for scene in S.MEGADEPTH1500_SCENES:
+    for scene in megadepth.SCENES:
         info = loftr_scene_info(root / f"{scene}.npz")
         os.remove(root / f"{scene}.npz")
         save_pickled_dict(root / "megadepth_test_1500_scene_info" / f"{scene}.npz", info)
@@ -228,7 +228,7 @@ def _assets() -> Path:
 
 def test_real_loftr_files(tmp_path):
     base = _assets()
-    for scene in S.MEGADEPTH1500_SCENES:
+    for scene in megadepth.SCENES:
         path = base / "megadepth_test_1500_scene_info" / f"{scene}.npz"
         assert b"numpy.core.multiarray" in path.read_bytes()[:256]
         info_bytes = path.read_bytes()

@@ -49,14 +49,14 @@ def test_parity_noise_table_covers_the_bundled_fixture():
 
 def _inject(monkeypatch, mutate):
     """Make the parity tool build the micro model and then apply ``mutate(model)`` to it."""
-    build = parity.build_model
+    build = parity.fixture_model
 
     def build_and_mutate(*args, **kwargs):
         model = build(*args, **kwargs)
         mutate(model)
         return model
 
-    monkeypatch.setattr(parity, "build_model", build_and_mutate)
+    monkeypatch.setattr(parity, "fixture_model", build_and_mutate)
 
 
 def _failed(out: str) -> set[str]:

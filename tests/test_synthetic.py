@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from spider_jax.data import synthetic as S
+from spider_jax.eval import megadepth
 from spider_jax.geometry import gt as G
 from spider_jax.geometry.coords import normalized_grid, opencv_to_colmap_intrinsics, to_pixel_coordinates
 from spider_jax.ops.sampling import grid_sample
@@ -98,7 +99,7 @@ def _read_depth(path):
 
 def test_megadepth1500_layout(tmp_path):
     paths = S.write_megadepth1500_layout(str(tmp_path), n_pairs=2, H=24, W=32)
-    assert [os.path.basename(p) for p in paths] == [f"{s}.npz" for s in S.MEGADEPTH1500_SCENES]
+    assert [os.path.basename(p) for p in paths] == [f"{s}.npz" for s in megadepth.SCENES]
     scene = np.load(tmp_path / "0015_0.1_0.3.npz", allow_pickle=True)
     assert {"image_paths", "depth_paths", "intrinsics", "poses", "pair_infos"} <= set(scene.files)
     assert len(np.load(tmp_path / "0022_0.5_0.7.npz", allow_pickle=True)["pair_infos"]) == 0  # round-robin

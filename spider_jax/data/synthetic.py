@@ -241,8 +241,6 @@ def make_pair(index, H=384, W=512, seed=0, same_intrinsics=False, supersample=3)
 # Benchmark layouts
 # ----------------------------------------------------------------------------------------------------------
 
-MEGADEPTH1500_SCENES = ("0015_0.1_0.3", "0015_0.3_0.5", "0022_0.1_0.3", "0022_0.3_0.5", "0022_0.5_0.7")
-
 
 def _write_jpg(path, image_rgb):
     os.makedirs(os.path.dirname(path), exist_ok=True)
@@ -286,7 +284,7 @@ def _object_array(items):
     return out
 
 
-def write_megadepth1500_layout(root, n_pairs, H=384, W=512, seed=0, scenes=MEGADEPTH1500_SCENES):
+def write_megadepth1500_layout(root, n_pairs, H=384, W=512, seed=0, scenes=None):
     """Write ``n_pairs`` synthetic pairs, spread round-robin over the five MegaDepth-1500 scene-info files.
 
     Layout (spec 8.2; the benchmark loads ``{root}/{scene}.npz`` and ``{root}/{image_paths[i]}``):
@@ -300,6 +298,9 @@ def write_megadepth1500_layout(root, n_pairs, H=384, W=512, seed=0, scenes=MEGAD
     Returns:
       the list of npz paths written.
     """
+    if scenes is None:  # the benchmark's five scene-info files
+        from spider_jax.eval.megadepth import SCENES as scenes
+
     written = []
     for k, scene in enumerate(scenes):
         scene_id = scene.split("_")[0]

@@ -6,10 +6,11 @@ import os
 
 import numpy as np
 
-from spider_jax.data.synthetic import MEGADEPTH1500_SCENES
 from spider_jax.eval.common import PosePair, check_images, dataset_error, load_npz, matrix
 from spider_jax.geometry.pose import compute_relative_pose
 
+SCENES = ("0015_0.1_0.3", "0015_0.3_0.5", "0022_0.1_0.3", "0022_0.3_0.5", "0022_0.5_0.7")
+"""LoFTR's five MegaDepth-1500 scene-info files (scene id, overlap range)."""
 LAYOUT = """\
   {root}/{scene}.npz for scene in 0015_0.1_0.3, 0015_0.3_0.5, 0022_0.1_0.3, 0022_0.3_0.5, 0022_0.5_0.7
       (LoFTR's assets/megadepth_test_1500_scene_info; also accepted under
@@ -46,6 +47,6 @@ def _scene_pairs(root, scene: str) -> list[PosePair]:
 
 def load_pairs(root, max_pairs: int | None = None) -> list[PosePair]:
     """All pairs of the five scenes in the official order (scene by scene), or the first ``max_pairs``."""
-    pairs = [p for scene in MEGADEPTH1500_SCENES for p in _scene_pairs(root, scene)][:max_pairs]
+    pairs = [p for scene in SCENES for p in _scene_pairs(root, scene)][:max_pairs]
     check_images(pairs, LAYOUT)
     return pairs

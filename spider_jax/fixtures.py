@@ -1,0 +1,30 @@
+"""Models of the reference fixtures: SPIDER built from a fixture's JSON (the official constructor string and
+the ``key -> shape`` manifest, so unseen depths and widths work) and filled with the fixture's deterministic
+weight rule (:mod:`spider_jax.convert.rule`). The parity tool, ``SpiderMatcher.from_fixture_rule`` and the
+tests build their fixture models here.
+"""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+
+from spider_jax.config import SpiderConfig, config_from_shapes
+from spider_jax.convert.load import torch_to_pure_dict
+from spider_jax.convert.rule import rule_state_dict
+from spider_jax.models.params import model_from_pure_dict
+from spider_jax.models.spider import SPIDER
+
+
+def fixture_config(meta: dict) -> SpiderConfig:
+    """The :class:`SpiderConfig` of a fixture's JSON ``meta`` (its ``config`` and ``manifest``)."""
+    return config_from_shapes({k: v[0] for k, v in meta["manifest"].items()}, meta["config"])
+
+
+def fixture_model(meta: dict, x64: bool = False) -> SPIDER:
+    """SPIDER of a fixture's JSON ``meta`` with the fixture rule's weights (``x64``: float64 parameters)."""
+    cfg = fixture_config(meta)
+    pure, _ = torch_to_pure_dict(cfg, rule_state_dict(meta["manifest"], meta["kinds"]))
+    if x64:
+        pure = jax.tree.map(lambda a: a.astype(np.float64) if a.dtype == np.float32 else a, pure)
+    return model_from_pure_dict(cfg, pure)
