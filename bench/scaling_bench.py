@@ -14,8 +14,8 @@ and the collectives in the optimised HLO (``all-gather``, ``reduce-scatter``, ``
 ``collective-permute``, ``all-to-all``) with the bytes they produce. Counts are static: a collective inside
 a ``while`` (the scanned ViT blocks) is counted once but runs once per block.
 
-The step is the real warp-head ``train_step`` (``spider_jax.train.step``, tiny config, synthetic pairs)
-when it imports, else the stand-in of ``tests/sharding_worker.py`` (``--model standin`` forces it).
+The step is the real warp-head ``train_step`` (``spider_jax.train.step``, tiny config, synthetic pairs;
+``--model auto`` or ``real``) or the stand-in of :mod:`spider_jax.train.workloads` (``--model standin``).
 """
 
 from __future__ import annotations
@@ -43,18 +43,13 @@ def _setup(fake_devices: int) -> None:
 
 def _workload(model: str, pairs: int, size: int):
     """``(name, train_step, state, numpy batch of `pairs` pairs)``."""
-    from tests import sharding_worker as w
+    from spider_jax.train import workloads as w
 
     if model in ("auto", "real"):
-        try:
-            train_step, state, batches = w.build_real(batch_size=pairs, size_wh=(size, size), steps=1)
-            return "warp_head (tiny config)", train_step, state, batches[0]
-        except ImportError as err:
-            if model == "real":
-                raise
-            print(f"real train step not importable ({err}); using the stand-in", file=sys.stderr)
-    graphdef, tx, state = w.build()
-    return "stand-in", w.make_train_step(graphdef, tx), state, w.make_batch(0, n=pairs, hw=size)
+        train_step, state, batches = w.build_real(batch_size=pairs, size_wh=(size, size), steps=1)
+        return "warp_head (tiny config)", train_step, state, batches[0]
+    graphdef, tx, state = w.build_standin()
+    return "stand-in", w.standin_train_step(graphdef, tx), state, w.standin_batch(0, n=pairs, hw=size)
 
 
 def measure(train_step, state, batch, mesh_spec: str, devices, *, steps: int, shard_frozen: bool, min_bytes: int):

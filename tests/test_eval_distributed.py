@@ -20,7 +20,7 @@ import pytest
 from spider_jax.data import synthetic as S
 
 from .conftest import DATA
-from .processes import free_port, run_processes
+from .workers.processes import free_port, run_processes
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -33,7 +33,7 @@ def _env(devices: int) -> dict[str, str]:
 @pytest.mark.slow
 def test_matcher_data_mesh_matches_one_device(tmp_path):
     out = tmp_path / "mesh.npz"
-    cmd = [sys.executable, str(ROOT / "tests" / "eval_worker.py"), "mesh", str(out)]
+    cmd = [sys.executable, str(ROOT / "tests" / "workers" / "eval_worker.py"), "mesh", str(out)]
     proc = subprocess.run(cmd, cwd=ROOT, env=_env(4), capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-4000:]
     got = dict(np.load(out))

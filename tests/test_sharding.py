@@ -1,7 +1,7 @@
 """Sharding layer and multi-process start-up.
 
 Rules and parsing are checked here in-process. Everything that needs several devices runs
-``tests/sharding_worker.py`` in a fresh interpreter with fake CPU devices (``XLA_FLAGS`` must be set
+``tests/workers/sharding_worker.py`` in a fresh interpreter with fake CPU devices (``XLA_FLAGS`` must be set
 before JAX starts) under a timeout, and the comparisons are made here on the ``.npz`` files it writes.
 Tolerances are float32: the sharded runs reduce in a different order than one device does.
 """
@@ -24,10 +24,10 @@ from jax.sharding import PartitionSpec as P
 from spider_jax import distributed
 from spider_jax.train import sharding as sh
 
-from .processes import free_port, run_processes
+from .workers.processes import free_port, run_processes
 
 ROOT = Path(__file__).resolve().parents[1]
-WORKER = ROOT / "tests" / "sharding_worker.py"
+WORKER = ROOT / "tests" / "workers" / "sharding_worker.py"
 RTOL, ATOL = 1e-5, 1e-6
 
 

@@ -23,6 +23,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 from flax import nnx
 
+from spider_jax import checkpoint
 from spider_jax.data.pipeline import describe, fixed_batches, make_dataset, put_batch
 from spider_jax.models.spider import SPIDER
 from spider_jax.train import sharding as sh
@@ -95,10 +96,6 @@ def record_run(cfg: TrainConfig, workdir: str) -> None:
 
 def _copy_submodules(model: SPIDER, path: str, names: tuple[str, ...]) -> None:
     """Overwrite ``model.<name>`` for each name with the same submodule of a converted checkpoint."""
-    try:
-        from spider_jax import checkpoint
-    except ImportError as err:
-        raise RuntimeError(f"cannot initialise {names} from {path}: spider_jax.checkpoint is unavailable") from err
     source = checkpoint.load(path)
     for name in names:
         want, have = nnx.state(getattr(model, name)), nnx.state(getattr(source, name))

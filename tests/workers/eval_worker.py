@@ -1,6 +1,6 @@
 """Subprocess worker of tests/test_eval_distributed.py (it needs fake CPU devices, set before JAX starts).
 
-python tests/eval_worker.py mesh OUT.npz   # 4 fake devices: match_batch with and without a data mesh
+python tests/workers/eval_worker.py mesh OUT.npz   # 4 fake devices: match_batch with and without a data mesh
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import numpy as np
 from spider_jax.api import SpiderMatcher, data_mesh
 from spider_jax.data.synthetic import make_pair
 
-DATA = Path(__file__).parent / "data"
+DATA = Path(__file__).parents[1] / "data"
 FIELDS = ("warp12", "certainty12", "warp21", "certainty21", "desc0", "desc_conf1")
 
 

@@ -1,19 +1,16 @@
-"""Stand-in model and the subprocess side of ``tests/test_sharding.py`` (and of ``bench/scaling_bench.py``).
+"""The subprocess side of ``tests/test_sharding.py``, on the stand-in of :mod:`spider_jax.train.workloads`.
 
 The fake CPU devices (``--xla_force_host_platform_device_count``) must be configured before JAX starts,
 so every multi-device check runs this file in a fresh interpreter::
 
-    python tests/sharding_worker.py equivalence OUT_DIR     # 1 device vs meshes 8x1, 4x2, 1x8
-    python tests/sharding_worker.py checkpoint OUT_DIR      # save on 4x2, restore on 2x4 and 1 device
-    python tests/sharding_worker.py multiprocess OUT_DIR PID PORT   # one of 2 gloo processes (4 devices each)
-    python tests/sharding_worker.py reference OUT_DIR       # 1 process, 1 device, the global batch
-    python tests/sharding_worker.py restore_multiprocess OUT_DIR    # the 2-process checkpoint on 2x4 / 1 device
-    python tests/sharding_worker.py real_step OUT_DIR       # spider_jax.train.step on 4x2 vs 1 device
+    python tests/workers/sharding_worker.py equivalence OUT_DIR     # 1 device vs meshes 8x1, 4x2, 1x8
+    python tests/workers/sharding_worker.py checkpoint OUT_DIR      # save on 4x2, restore on 2x4 and 1 device
+    python tests/workers/sharding_worker.py multiprocess OUT_DIR PID PORT   # one of 2 gloo processes (4 devices each)
+    python tests/workers/sharding_worker.py reference OUT_DIR       # 1 process, 1 device, the global batch
+    python tests/workers/sharding_worker.py restore_multiprocess OUT_DIR    # the 2-process checkpoint on 2x4 / 1 device
+    python tests/workers/sharding_worker.py real_step OUT_DIR       # spider_jax.train.step on 4x2 vs 1 device
 
-Results go to ``OUT_DIR/<mode>*.npz`` and the test compares them. The stand-in has the trainer's shape:
-a state pytree (trainable ``params``, a ``frozen`` backbone subtree that gets no gradient, BatchNorm
-``batch_stats``, AdamW ``opt_state``, ``step``, ``rng``) and a pure ``train_step(state, batch) ->
-(state, metrics)``, with convs, SPIDER's BatchNorm in train mode, dropout and gradient clipping.
+Results go to ``OUT_DIR/<mode>*.npz`` and the test compares them.
 """
 
 from __future__ import annotations
@@ -24,9 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
+from spider_jax.train.workloads import build_real, build_standin, standin_batch, standin_train_step
+
 STEPS = 3
-BATCH = 16  # global batch: divisible by 8 devices
-HW = 8
 
 
 def _setup(num_devices: int, extra_flags: str = "") -> None:
@@ -35,94 +32,6 @@ def _setup(num_devices: int, extra_flags: str = "") -> None:
     flags = f"{os.environ.get('XLA_FLAGS', '')} {extra_flags} --xla_force_host_platform_device_count={num_devices}"
     os.environ["XLA_FLAGS"] = flags
     os.environ["JAX_PLATFORMS"] = "cpu"
-
-
-# -- stand-in model -----------------------------------------------------------------------------------
-def build(seed: int = 0):
-    """``(graphdef, tx, state)`` of the stand-in; ``state`` is the full train-state pytree."""
-    import jax
-    import jax.numpy as jnp
-    import optax
-    from flax import nnx
-
-    from spider_jax.models.layers import BatchNorm
-
-    class Backbone(nnx.Module):  # frozen: a stride-2 conv stem
-        def __init__(self, rngs):
-            self.conv = nnx.Conv(3, 16, (3, 3), strides=2, padding="SAME", rngs=rngs)
-
-        def __call__(self, x):
-            return jax.nn.gelu(self.conv(x))
-
-    class Head(nnx.Module):  # trainable: conv-BN-gelu-dropout-conv on both views' features
-        def __init__(self, rngs):
-            self.conv1 = nnx.Conv(32, 64, (3, 3), padding="SAME", use_bias=False, rngs=rngs)
-            self.bn = BatchNorm(64)
-            self.bn.mode = "train"
-            self.drop = nnx.Dropout(0.2)
-            self.conv2 = nnx.Conv(64, 2, (3, 3), padding="SAME", rngs=rngs)
-
-        def __call__(self, f0, f1, key):
-            h = jax.nn.gelu(self.bn(self.conv1(jnp.concatenate([f0, f1], axis=-1))))
-            return self.conv2(self.drop(h, rngs=nnx.Rngs(dropout=key)))
-
-    class StandIn(nnx.Module):
-        def __init__(self, rngs):
-            self.backbone = Backbone(rngs)
-            self.head = Head(rngs)
-
-    model = StandIn(nnx.Rngs(seed))
-    frozen_filter = nnx.All(nnx.Param, nnx.PathContains("backbone"))
-    graphdef, frozen, params, stats = nnx.split(model, frozen_filter, nnx.Param, nnx.BatchStat)
-    tx = optax.chain(optax.clip_by_global_norm(1.0), optax.adamw(3e-3, weight_decay=0.05))
-    state = {
-        "params": params,
-        "frozen": frozen,
-        "batch_stats": stats,
-        "opt_state": tx.init(params),
-        "step": jnp.zeros((), jnp.int32),
-        "rng": jax.random.key(seed + 1),
-    }
-    return graphdef, tx, state
-
-
-def make_train_step(graphdef, tx):
-    import jax
-    import jax.numpy as jnp
-    import optax
-    from flax import nnx
-
-    def train_step(state, batch):
-        rng, key = jax.random.split(state["rng"])
-
-        def loss_fn(params):
-            model = nnx.merge(graphdef, state["frozen"], params, state["batch_stats"], copy=True)
-            f0 = jax.lax.stop_gradient(model.backbone(batch["image0"]))
-            f1 = jax.lax.stop_gradient(model.backbone(batch["image1"]))
-            flow = model.head(f0, f1, key)
-            loss = jnp.mean(optax.huber_loss(flow, batch["flow"]))
-            return loss, nnx.state(model, nnx.BatchStat)
-
-        (loss, stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(state["params"])
-        updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
-        params = optax.apply_updates(state["params"], updates)
-        new = {**state, "params": params, "batch_stats": stats, "opt_state": opt_state, "rng": rng}
-        new["step"] = state["step"] + 1
-        return new, {"loss": loss, "grad_norm": optax.global_norm(grads)}
-
-    return train_step
-
-
-def make_batch(i: int, n: int = BATCH, hw: int = HW) -> dict[str, np.ndarray]:
-    """Global batch ``i``; samples differ in mean and scale so that per-shard BatchNorm stats would differ."""
-    r = np.random.default_rng(1000 + i)
-    offset = np.linspace(-2, 2, n, dtype=np.float32)[:, None, None, None]
-    scale = np.linspace(0.5, 2, n, dtype=np.float32)[:, None, None, None]
-    return {
-        "image0": (r.standard_normal((n, hw, hw, 3), np.float32) * scale + offset).astype(np.float32),
-        "image1": r.standard_normal((n, hw, hw, 3), np.float32),
-        "flow": r.uniform(-1, 1, (n, hw // 2, hw // 2, 2)).astype(np.float32),
-    }
 
 
 def local_slice(batch: dict, pid: int, nproc: int) -> dict:
@@ -140,20 +49,20 @@ def run(mesh_spec: str, devices, steps: int = STEPS, state=None, first: int = 0,
 
     from spider_jax.train import sharding as sh
 
-    graphdef, tx, init = build()
+    graphdef, tx, init = build_standin()
     mesh = sh.make_mesh(mesh_spec, devices)
     # min_bytes=1 KiB so that the stand-in's kernels are actually FSDP-sharded
     shardings = sh.state_shardings(jax.eval_shape(lambda: init), mesh, shard_frozen=shard_frozen, min_bytes=1024)
     if state is None:  # the same path on 1 and on N processes: each leaf is created in its sharding
-        state = sh.init_sharded(lambda: build()[2], shardings)
+        state = sh.init_sharded(lambda: build_standin()[2], shardings)
     else:
         state = sh.shard_state(state, shardings)
-    step = sh.jit_step(make_train_step(graphdef, tx), shardings, sh.batch_sharding(mesh))
+    step = sh.jit_step(standin_train_step(graphdef, tx), shardings, sh.batch_sharding(mesh))
     pid, nproc = jax.process_index(), jax.process_count()
     losses = []
     with jax.transfer_guard("disallow"):  # any implicit host<->device copy inside the loop raises
         for i in range(first, first + steps):
-            batch = sh.global_batch(local_slice(make_batch(i), pid, nproc), mesh)
+            batch = sh.global_batch(local_slice(standin_batch(i), pid, nproc), mesh)
             state, metrics = step(state, batch)
             losses.append(jax.device_get(metrics["loss"]))
     return np.array(losses), sh.to_host(state, mesh), state, shardings
@@ -185,16 +94,16 @@ def equivalence(out: Path) -> None:
         n_sharded = sum("fsdp" in s for s in specs.values())
         save(out, f"equivalence_{spec}", losses, host, n_sharded=n_sharded, bytes=sh.per_device_bytes(dev_state))
     # shard_state + a donated step must leave the caller's arrays alive (replicated device_put aliases).
-    graphdef, tx, init = build()
+    graphdef, tx, init = build_standin()
     mesh = sh.make_mesh("8x1", devices)
     shardings = sh.state_shardings(jax.eval_shape(lambda: init), mesh)
-    step = sh.jit_step(make_train_step(graphdef, tx), shardings, sh.batch_sharding(mesh))
-    step(sh.shard_state(init, shardings), sh.global_batch(make_batch(0), mesh))
+    step = sh.jit_step(standin_train_step(graphdef, tx), shardings, sh.batch_sharding(mesh))
+    step(sh.shard_state(init, shardings), sh.global_batch(standin_batch(0), mesh))
     alive = not any(x.is_deleted() for x in jax.tree.leaves(init))
     np.save(out / "equivalence_caller_state_alive.npy", np.array(alive))
     # What per-shard BatchNorm statistics would look like: the stats of the first 2 of 16 examples.
     model = nnx.merge(graphdef, init["frozen"], init["params"], init["batch_stats"])
-    b = make_batch(0)
+    b = standin_batch(0)
     f0, f1 = (model.backbone(jnp.asarray(b[k][:2])) for k in ("image0", "image1"))
     model.head.bn(model.head.conv1(jnp.concatenate([f0, f1], -1)))
     np.save(out / "equivalence_local_bn_mean.npy", np.asarray(model.head.bn.mean[...]))
@@ -215,7 +124,7 @@ def restore_checkpoint(path: Path, mesh_spec: str, devices):
 
     from spider_jax.train import sharding as sh
 
-    _, _, init = build()
+    _, _, init = build_standin()
     abstract = jax.eval_shape(lambda: init)
     shardings = sh.state_shardings(abstract, sh.make_mesh(mesh_spec, devices), min_bytes=1024)
     restored = ocp.StandardCheckpointer().restore(path.absolute(), sh.with_shardings(abstract, shardings))
@@ -277,26 +186,6 @@ def restore_multiprocess(out: Path) -> None:
         save(out, f"restored_{spec}", losses, host, placed=placed)
 
 
-def build_real(batch_size: int = 8, size_wh=(64, 64), steps: int = 2):
-    """The real warp-head train step on the ``TINY_MODEL`` config: ``(train_step, state, batches)``."""
-    from flax import nnx
-
-    from spider_jax.data.pipeline import DataConfig, SourceConfig, fixed_batches
-    from spider_jax.models.spider import SPIDER
-    from spider_jax.train.config import TINY_MODEL, OptimConfig, TrainConfig
-    from spider_jax.train.optim import make_optimizer
-    from spider_jax.train.step import init_state, make_train_step
-
-    source = SourceConfig("synthetic", length=batch_size * steps, render_hw=size_wh[::-1])
-    data = DataConfig(sources=(source,), batch_size=batch_size, resolutions=(size_wh,))
-    cfg = TrainConfig(head="warp", model=TINY_MODEL, data=data, eval_source=source, steps=100,
-                      optim=OptimConfig(lr=1e-3, warmup_steps=1))  # fmt: skip
-    tx = make_optimizer(cfg.optim, cfg.steps)
-    graphdef, _, state = init_state(SPIDER(TINY_MODEL, rngs=nnx.Rngs(0)), cfg, tx)
-    batches = fixed_batches(source, batch_size * steps, size_wh, batch_size)
-    return make_train_step(graphdef, tx, cfg), state, batches
-
-
 def run_real(mesh_spec: str, devices, train_step, state, batches, *, shard_frozen: bool = False):
     import jax
 
@@ -328,7 +217,7 @@ def real_step(out: Path) -> None:
 
 
 if __name__ == "__main__":
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
     mode, out_dir, *rest = sys.argv[1:]
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
