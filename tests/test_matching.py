@@ -11,7 +11,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from spider_jax.matching.dense import kde, match_single, matches_to_pixels, sample_threshold_balanced
+from spider_jax.api import SpiderMatcher
+from spider_jax.matching.dense import kde, match_single, sample_threshold_balanced
 from spider_jax.matching.reciprocal import extract_correspondences, fast_reciprocal_nns, grid_seeds
 
 DATA = pathlib.Path(__file__).parent / "data"
@@ -113,7 +114,7 @@ def test_sample_threshold_balanced(micro):
     other, _ = sample_threshold_balanced(jax.random.key(1), *args, num=700)
     np.testing.assert_array_equal(matches, again)
     assert not np.array_equal(np.asarray(matches), np.asarray(other))
-    kpts1, kpts2 = matches_to_pixels(matches, 48, 64, 48, 64)
+    kpts1, kpts2 = SpiderMatcher.to_pixel_coordinates(matches, 48, 64, 48, 64)
     assert (kpts1 >= 0).all() and (kpts1[:, 0] <= 64).all() and (kpts2[:, 1] <= 48).all()
 
 

@@ -11,7 +11,7 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
-from spider_jax.geometry.coords import normalized_grid, to_pixel_coordinates
+from spider_jax.geometry.coords import normalized_grid
 from spider_jax.ops.sampling import resize_bilinear
 
 _HIGHEST = jax.lax.Precision.HIGHEST
@@ -113,8 +113,3 @@ def sample_threshold_balanced(key, warp12, cert12, warp21_inverse, cert21, num: 
     p = jnp.where(density < 10, 1e-7, 1 / (density + 1))
     balanced = _sample_without_replacement(key_balanced, p, min(num, good.shape[0]))
     return good_matches[balanced], good_cert[balanced]
-
-
-def matches_to_pixels(matches, h1: int, w1: int, h2: int, w2: int):
-    """``[N, 4]`` normalized matches -> ``(kpts1 [N, 2], kpts2 [N, 2])`` pixels, centres at ``i + 0.5``."""
-    return to_pixel_coordinates(matches[:, :2], h1, w1), to_pixel_coordinates(matches[:, 2:], h2, w2)

@@ -24,7 +24,7 @@ dimension of a parameter leaf is the ``'fsdp'`` one). Typical use, with the trai
 ``train_step(state, batch) -> (state, metrics)``::
 
     mesh = make_mesh(MeshSpec.parse(args.mesh))
-    shardings = state_shardings(jax.eval_shape(init_state), mesh, shard_frozen=cfg.shard_backbone)
+    shardings = state_shardings(jax.eval_shape(init_state), mesh, shard_frozen=shard_backbone)  # train.py flag
     state = shard_state(init_state(), shardings)          # or orbax restore into with_shardings(...)
     step = jit_step(train_step, shardings, batch_sharding(mesh))
     for local_batch in loader:                            # each process loads its own slice
