@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from spider_jax.api import Matches, MatchResult, SpiderMatcher
-from spider_jax.eval import load_config
+from spider_jax.eval import load_model_config
 from spider_jax.ops.sampling import grid_sample
 from spider_jax.preprocess import load_image
 
@@ -76,7 +76,7 @@ def _matcher(args) -> SpiderMatcher:
         return SpiderMatcher.from_pretrained(args.weights)
     if not args.random_weights:
         raise ValueError("--weights DIR is required (random weights draw noise); --random-weights forces them")
-    return SpiderMatcher.from_config(load_config(args.config) if args.config else None)
+    return SpiderMatcher.from_config(load_model_config(args.config) if args.config else None)
 
 
 def main(argv=None) -> int:

@@ -211,7 +211,7 @@ def test_regression_loss_gradient_matches_finite_differences():
 
 
 # One compiled value-and-grad of the whole warp loss, shared by the two tests below (same shapes).
-_warp_value_and_grad = jax.jit(jax.value_and_grad(L.warp_loss, has_aux=True))
+_warp_value_and_grad = jax.jit(jax.value_and_grad(L.warp_loss_from_gt, has_aux=True))
 
 
 def test_warp_loss_is_differentiable_end_to_end():

@@ -23,7 +23,7 @@ BENCHMARKS = {
 }
 
 
-def load_config(path) -> SpiderConfig:
+def load_model_config(path) -> SpiderConfig:
     """A :class:`SpiderConfig` from its JSON (``SpiderConfig.to_json``) or from a fixture JSON (manifest)."""
     meta = json.loads(Path(path).read_text())
     if "manifest" in meta:
@@ -58,7 +58,7 @@ def make_matcher(name="spider", weights=None, random_weights=False, config=None,
     if weights:
         matcher = SpiderMatcher.from_pretrained(weights, **spider_kw)
     else:
-        matcher = SpiderMatcher.from_config(load_config(config) if config else None, seed=0, **spider_kw)
+        matcher = SpiderMatcher.from_config(load_model_config(config) if config else None, seed=0, **spider_kw)
     return SpiderPairMatcher(matcher, res=res, num=num, ensemble=ensemble)
 
 

@@ -7,7 +7,7 @@ import os
 
 import numpy as np
 
-from spider_jax.eval.common import PosePair, check_images, dataset_error, load_npz, matrix, require_file
+from spider_jax.eval.common import PosePair, check_image_files, dataset_error, load_npz, matrix, require_file
 from spider_jax.geometry.pose import compute_relative_pose
 
 INDEX = "aerial_megadepth_test_scenes0015_0022.npz"
@@ -42,5 +42,5 @@ def load_pairs(root, max_pairs: int | None = None) -> list[PosePair]:
         pairs.append(
             PosePair(f"{scene}/{names[0]}-{names[1]}", stems[0] + ".jpg", stems[1] + ".jpg", K0, K1, np.c_[R, t])
         )
-    check_images(pairs, LAYOUT)
+    check_image_files(pairs, LAYOUT)
     return pairs

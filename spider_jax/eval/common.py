@@ -83,7 +83,7 @@ def load_npz(path, keys, layout: str) -> dict:
     return {k: data[k] for k in keys}
 
 
-def check_images(pairs, layout: str) -> None:
+def check_image_files(pairs, layout: str) -> None:
     """Fail early, naming the first missing image and how many are missing."""
     missing = [p for pair in pairs for p in (pair.image0, pair.image1) if not os.path.isfile(p)]
     if missing:
@@ -175,7 +175,7 @@ class SiftPairMatcher:
 
 
 # ---------------------------------------------------------------------------------------------- running
-class Progress:
+class PairProgress:
     """A dependency-free progress bar on stderr (one redrawn line on a terminal, ~20 lines otherwise)."""
 
     def __init__(self, total: int, label: str, stream=sys.stderr):
@@ -215,7 +215,7 @@ def evaluate(pairs, matcher, score, *, seed: int = 42, batch: int = 1, label: st
     """
     key, rank, count = jax.random.key(seed), jax.process_index(), jax.process_count()
     mine = list(range(rank, len(pairs), count))
-    bar = Progress(len(mine), label if count == 1 else f"{label} [process 0 of {count}]")
+    bar = PairProgress(len(mine), label if count == 1 else f"{label} [process 0 of {count}]")
     rows: dict[int, dict] = {}
     for _, idx in chunks(mine, batch):
         t0 = time.perf_counter()

@@ -6,7 +6,7 @@ import os
 
 import numpy as np
 
-from spider_jax.eval.common import PosePair, check_images, dataset_error, load_npz, matrix
+from spider_jax.eval.common import PosePair, check_image_files, dataset_error, load_npz, matrix
 from spider_jax.geometry.pose import compute_relative_pose
 
 SCENES = ("0015_0.1_0.3", "0015_0.3_0.5", "0022_0.1_0.3", "0022_0.3_0.5", "0022_0.5_0.7")
@@ -48,5 +48,5 @@ def _scene_pairs(root, scene: str) -> list[PosePair]:
 def load_pairs(root, max_pairs: int | None = None) -> list[PosePair]:
     """All pairs of the five scenes in the official order (scene by scene), or the first ``max_pairs``."""
     pairs = [p for scene in SCENES for p in _scene_pairs(root, scene)][:max_pairs]
-    check_images(pairs, LAYOUT)
+    check_image_files(pairs, LAYOUT)
     return pairs

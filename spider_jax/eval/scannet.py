@@ -11,7 +11,7 @@ import os
 
 import numpy as np
 
-from spider_jax.eval.common import PosePair, check_images, dataset_error, load_npz, matrix, require_file
+from spider_jax.eval.common import PosePair, check_image_files, dataset_error, load_npz, matrix, require_file
 
 LAYOUT = """\
   {root}/test.npz  (LoFTR's assets/scannet_test_1500/test.npz):
@@ -61,5 +61,5 @@ def load_pairs(root, max_pairs: int | None = None) -> list[PosePair]:
                 f"scene0{int(scene_id)}_00/{int(frame0)}-{int(frame1)}", image0, image1, K, K, rel[k].reshape(3, 4)
             )
         )
-    check_images(pairs, LAYOUT)
+    check_image_files(pairs, LAYOUT)
     return pairs

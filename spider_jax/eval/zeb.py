@@ -27,7 +27,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from spider_jax.eval.common import POSE_THRESHOLDS, PosePair, _pose_summary, check_images, dataset_error, pose_rows
+from spider_jax.eval.common import POSE_THRESHOLDS, PosePair, _pose_summary, check_image_files, dataset_error, pose_rows
 
 
 class ZebDataset(NamedTuple):
@@ -135,7 +135,7 @@ def load_pairs(root, max_pairs=None, datasets=None, max_pairs_per_dataset=None) 
     pairs = [p for d in wanted for p in dataset_pairs(root, d, max_pairs_per_dataset)][:max_pairs]
     if not pairs:
         raise dataset_error(root, "the dataset folders hold no pair .txt", LAYOUT)
-    check_images(pairs, LAYOUT)
+    check_image_files(pairs, LAYOUT)
     return pairs
 
 

@@ -47,9 +47,9 @@ def default_cell(matcher_name: str, width: int, height: int) -> float:
 def _progress(enabled: bool):
     if not enabled:
         return None
-    from spider_jax.eval.common import Progress
+    from spider_jax.eval.common import PairProgress
 
-    return Progress
+    return PairProgress
 
 
 def calibrate(image_dir, out_dir, matcher, *, pairs="exhaustive", mapper="incremental", camera_model="SIMPLE_RADIAL",

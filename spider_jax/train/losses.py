@@ -112,7 +112,7 @@ def _epe(flow, x2):
     return jnp.linalg.norm(jax.lax.stop_gradient(flow) - x2, axis=-1)
 
 
-def warp_loss(corresps, gt, config=ROMA_CONFIG):
+def warp_loss_from_gt(corresps, gt, config=ROMA_CONFIG):
     """``RobustLosses.forward`` given the GT warps, coarse to fine.
 
     Args:
@@ -147,17 +147,17 @@ def warp_loss(corresps, gt, config=ROMA_CONFIG):
 
 
 def robust_losses(corresps, depth1, depth2, T1_c2w, T2_c2w, K1, K2, config=ROMA_CONFIG, portrait2=None):
-    """Full warp-head loss: GT warp per scale (:func:`get_gt_warp`) then :func:`warp_loss`.
+    """Full warp-head loss: GT warp per scale (:func:`get_gt_warp`) then :func:`warp_loss_from_gt`.
 
     Args:
-      corresps: model outputs, see :func:`warp_loss`.
+      corresps: model outputs, see :func:`warp_loss_from_gt`.
       depth1, depth2, T1_c2w, T2_c2w, K1, K2: as in :func:`get_gt_warp` (OpenCV intrinsics).
       config: :class:`WarpLossConfig`.
       portrait2: optional ``[B]`` bool; where view 2 is portrait the predicted flow is in its real
         orientation, so x and y of the GT warp are swapped (spec 3.10).
 
     Returns:
-      ``(total, details)`` as :func:`warp_loss`.
+      ``(total, details)`` as :func:`warp_loss_from_gt`.
     """
     gt = {}
     for s, out in corresps.items():
@@ -166,7 +166,7 @@ def robust_losses(corresps, depth1, depth2, T1_c2w, T2_c2w, K1, K2, config=ROMA_
         if portrait2 is not None:
             x2 = jnp.where(portrait2[:, None, None, None], x2[..., ::-1], x2)
         gt[s] = (x2, prob)
-    return warp_loss(corresps, gt, config)
+    return warp_loss_from_gt(corresps, gt, config)
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -49,7 +49,7 @@ class TrainResult(NamedTuple):
 # ----------------------------------------------------------------------------------------------------------
 
 
-def versions() -> dict:
+def run_environment() -> dict:
     """Software and hardware a run used (``versions.json``)."""
     import flax
     import grain
@@ -86,7 +86,7 @@ def record_run(cfg: TrainConfig, workdir: str) -> None:
     with open(path, "w") as f:
         f.write(to_json(cfg))
     with open(os.path.join(workdir, "versions.json"), "w") as f:
-        json.dump(versions(), f, indent=1)
+        json.dump(run_environment(), f, indent=1)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -219,7 +219,7 @@ def held_out_batches(cfg: TrainConfig, n_local_devices: int = 1) -> list:
     return fixed_batches(cfg.eval_source, pairs, cfg.eval_size, batch, cfg.data.n_corres)
 
 
-def evaluate(eval_step, state, batches, to_device=put_batch) -> dict:
+def held_out_metrics(eval_step, state, batches, to_device=put_batch) -> dict:
     """Mean of the eval metrics over the fixed held-out batches."""
     return mean_metrics([jax.device_get(eval_step(state, to_device(b))) for b in batches])
 
@@ -280,7 +280,7 @@ def train(
     _truncate_log(workdir, start)
     progress = Progress(os.path.basename(os.path.normpath(workdir)), cfg.steps, start)
     if eval_sets and start == 0:
-        progress.line(0, metrics_log.write(0, "eval", evaluate(eval_step, state, eval_sets, to_device)), "eval")
+        progress.line(0, metrics_log.write(0, "eval", held_out_metrics(eval_step, state, eval_sets, to_device)), "eval")
 
     # ---- Train loop
     pending, window, last_saved = [], [], mgr.latest_step()
@@ -299,7 +299,7 @@ def train(
                 progress.line(step, metrics_log.write(step, "train", mean_metrics(window)))
                 window = []
         if do_eval:
-            row = metrics_log.write(step, "eval", evaluate(eval_step, state, eval_sets, to_device))
+            row = metrics_log.write(step, "eval", held_out_metrics(eval_step, state, eval_sets, to_device))
             progress.line(step, row, "eval")
         if do_save:
             save(mgr, state, {"iterator": data_iter.get_state(), "pipeline": pipeline})
