@@ -1,5 +1,7 @@
 """`train.py --mesh`: the same tiny run on a 4x2 mesh of fake CPU devices and on one device, with the
-config's default held-out evaluation on (16 pairs in batches of 4: on 8 devices they become batches of 8)."""
+config's default held-out evaluation on: 16 pairs in batches of 4, which the 8-device run sizes up to
+batches of 8 (the one-device run is given batches of 8: a warp loss is a ratio of sums over a batch, so
+only equal groupings give equal means)."""
 
 from __future__ import annotations
 
@@ -15,10 +17,10 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _run(workdir: Path, *mesh_args: str) -> dict[str, list[float]]:
+def _run(workdir: Path, *args: str) -> dict[str, list[float]]:
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=8", "PYTHONPATH": str(REPO)}
     cmd = [sys.executable, str(REPO / "train.py"), "--config", "warp_head_tiny", "--workdir", str(workdir),
-           "--steps", "2", *mesh_args, "data.batch_size=8", "log_every=1"]  # fmt: skip
+           "--steps", "2", *args, "data.batch_size=8", "log_every=1"]  # fmt: skip
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
     rows = [json.loads(r) for r in (workdir / "metrics.jsonl").read_text().splitlines()]
@@ -27,7 +29,7 @@ def _run(workdir: Path, *mesh_args: str) -> dict[str, list[float]]:
 
 @pytest.mark.slow
 def test_mesh_4x2_matches_one_device(tmp_path):
-    one = _run(tmp_path / "one")
+    one = _run(tmp_path / "one", "eval_batch=8")
     sharded = _run(tmp_path / "mesh", "--mesh", "4x2", "--shard-backbone")
     assert len(one["train"]) == len(sharded["train"]) == 2
     assert len(one["eval"]) == len(sharded["eval"]) == 2  # step 0 and the last step
