@@ -8,8 +8,11 @@ Command::
         data.sources.0.root=/data/megadepth_processed data.sources.1.root=/data/aerial_megadepth_processed
 
 Paper: 50 epochs x 400 K pairs, AdamW 1e-4 with warm-up + cosine, 4 x H200, batch not stated. Here: batch
-32 (per process), 625 K steps = 20 M pairs, warm-up 5 %, the VGG trunk at lr / 20. Expected time: not
-measured (no accelerator was available). Expected result: the released checkpoint's descriptor matching.
+32 (per process), 625 K steps = 20 M pairs, warm-up 5 %, the VGG trunk at lr / 20; bfloat16 matmuls and
+convolutions, the heads' blocks rematerialised. Memory (``python -m spider_jax.aot --config feature_head
+--batch 32 --target tpu:v5e:2x4``): 14.45 GiB per v5e chip, fits a v5e-8 slice with 9.7 % headroom.
+Expected time: not measured (no accelerator was available). Expected result: the released checkpoint's
+descriptor matching.
 """
 
 from spider_jax.config import SpiderConfig
@@ -40,6 +43,7 @@ def get_config() -> TrainConfig:
         steps=STEPS,
         train_fine_encoder=True,
         precision="bfloat16",
+        remat="heads",
         log_every=100,
         ckpt_every=5000,
         eval_every=5000,

@@ -8,7 +8,12 @@ Command (converted weights from ``convert_weights.py``; dataset roots in dust3r'
 
 Paper: 160 epochs x 40 K pairs, AdamW 1e-4, linear warm-up then cosine, max side 512, 4 x H200; the batch
 size is not stated. Here: batch 32 (per process), 200 K steps = 6.4 M pairs, warm-up 5 % (croco's 40 of
-800 epochs); the VGG trunk at lr / 20 (RoMa); the frozen backbone in bfloat16, the head in float32.
+800 epochs); the VGG trunk at lr / 20 (RoMa); every matmul / convolution in bfloat16, the warp head's
+blocks rematerialised (``remat='heads'``).
+Memory (``python -m spider_jax.aot --config warp_head --batch 32 --target tpu:v5e:2x4``, docs/SCALING.md):
+this is the lightest measured policy, and still 21.5 GiB per chip at 4 pairs per v5e chip (3.3 arguments
++ 18.2 temporaries): batch 32 does **not** fit a v5e-8 slice, and is 1 % over on v5e-16 (2 pairs per
+chip, 16.1 GiB). Run it on >= 32 v5e chips (1 pair per chip), or lower ``data.batch_size``.
 Expected time: not measured (no accelerator was available); on a CPU one step at batch 1 takes seconds to
 minutes (``bench/train_bench.py``). Expected result: the released checkpoint's warp quality (spec 8).
 """
@@ -40,6 +45,7 @@ def get_config() -> TrainConfig:
         steps=STEPS,
         train_fine_encoder=True,
         precision="bfloat16",
+        remat="heads",
         log_every=100,
         ckpt_every=5000,
         eval_every=5000,
