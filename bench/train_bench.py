@@ -108,7 +108,7 @@ def bench_stages(cfg, batch, runs: int, common: dict) -> None:
         proj = {sc: head.project(sc, f) for sc, f in zip(FINE_SCALES, feats)}
         pa, pb = {**proj, 16: head.project(16, fa16)}, {**swap_halves(proj), 16: head.project(16, fb16)}
         (da, db), (ta, tb), (ka, kb) = geo
-        return robust_losses(head.decode(pa, pb), da, db, ta, tb, ka, kb)[0]
+        return robust_losses(head.decode(pa, pb), da, db, ta, tb, ka, kb, cfg.warp_loss)[0]
 
     report("warp_head_fwd_bwd", timed(jax.grad(head_loss), (wh, feats, fa16, fb16), runs))
 

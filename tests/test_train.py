@@ -6,15 +6,21 @@ from __future__ import annotations
 
 import json
 import os
+from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
 from flax import nnx
 
+from spider_jax.models.params import abstract_model
 from spider_jax.train import trainer
 from spider_jax.train.config import apply_overrides, from_json, load_config, to_json
-from spider_jax.train.step import CHECKPOINTED
+from spider_jax.train.losses import ROMA_CONFIG, WarpLossConfig
+from spider_jax.train.optim import make_optimizer
+from spider_jax.train.step import CHECKPOINTED, init_state, loss_function
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
 STEPS, CKPT, KILL = 24, 12, 15
 OVERRIDES = [
@@ -164,3 +170,28 @@ def test_config_json_of_an_older_run_loads():
     d["compute_dtype"] = "bfloat16"
     cfg = from_json(json.dumps(d))
     assert (cfg.precision, cfg.remat) == ("bfloat16", "none")
+
+
+def test_warp_loss_settings_are_part_of_the_config():
+    """``TrainConfig.warp_loss`` reaches the step's loss, survives config.json and overrides; a config.json
+    written before it existed gets RoMa's settings (what the step always used then)."""
+    cfg = _cfg(["warp_loss.alpha=1.0", "warp_loss.c=1e-3", "warp_loss.local_dist=((1, 4.0), (2, 4.0))"])
+    assert cfg.warp_loss == WarpLossConfig(alpha=1.0, c=1e-3, local_dist=((1, 4.0), (2, 4.0)))
+    assert from_json(to_json(cfg)) == cfg
+    assert loss_function(cfg).keywords == {"config": cfg.warp_loss}
+    d = json.loads(to_json(cfg))
+    d.pop("warp_loss")
+    assert from_json(json.dumps(d)).warp_loss == ROMA_CONFIG
+
+
+@pytest.mark.parametrize("name", sorted(p.stem for p in CONFIGS.glob("*.py")))
+def test_every_config_builds_its_train_state(name):
+    """``jax.eval_shape`` of the fresh train state (model, optimizer state) of every ``configs/`` file."""
+    cfg = load_config(name)
+    graphdef, abstract = abstract_model(cfg.model)
+    tx = make_optimizer(cfg.optim, cfg.steps)
+    state = jax.eval_shape(lambda s: init_state(nnx.merge(graphdef, s), cfg, tx)[2], abstract)
+    assert set(state) == {"step", "params", "opt_state", "batch_stats", "frozen"}
+    n_params = sum(x.size for x in jax.tree.leaves(state["params"]))
+    n_all = sum(x.size for x in jax.tree.leaves(abstract))
+    assert 0 < n_params < n_all  # the frozen backbone is not trained

@@ -17,6 +17,7 @@ from typing import Any
 from spider_jax.config import SpiderConfig
 from spider_jax.data.pipeline import DataConfig, SourceConfig
 from spider_jax.models import policy
+from spider_jax.train.losses import ROMA_CONFIG, WarpLossConfig
 
 HEADS = ("warp", "feature")
 
@@ -54,13 +55,15 @@ class TrainConfig:
     backbone, ``init_vgg`` one for the VGG trunks ('' = random init). ``precision``: ``'float32'``,
     ``'official'`` (heads in bfloat16) or ``'bfloat16'`` (every matmul and convolution), and ``remat``:
     ``'none'``, ``'heads'`` or ``'full'`` (:mod:`spider_jax.models.policy`). ``eval_bn_mode``: BatchNorm mode
-    of periodic evaluation (``'official'`` = released inference)."""
+    of periodic evaluation (``'official'`` = released inference). ``warp_loss``: the warp head's
+    ``RobustLosses`` settings (default RoMa's training config, :data:`spider_jax.train.losses.ROMA_CONFIG`)."""
 
     head: str
     model: SpiderConfig
     data: DataConfig
     eval_source: SourceConfig
     optim: OptimConfig = OptimConfig()
+    warp_loss: WarpLossConfig = ROMA_CONFIG
     steps: int = 1000
     train_fine_encoder: bool = True
     init: str = ""
@@ -110,6 +113,8 @@ def from_json(text: str) -> TrainConfig:
             "data": build(DataConfig, data),
             "eval_source": build(SourceConfig, d["eval_source"]),
             "optim": build(OptimConfig, d["optim"]),
+            # workdirs written before the loss settings were part of the config used the defaults
+            "warp_loss": build(WarpLossConfig, d["warp_loss"]) if "warp_loss" in d else ROMA_CONFIG,
         },
     )
 

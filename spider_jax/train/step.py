@@ -24,6 +24,8 @@ the trainer then stops.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import optax
@@ -33,7 +35,7 @@ from spider_jax.geometry.gt import get_gt_warp
 from spider_jax.models.layers import set_bn_mode
 from spider_jax.models.policy import apply_policy
 from spider_jax.train.config import TrainConfig
-from spider_jax.train.losses import conf_matching_loss, robust_losses
+from spider_jax.train.losses import ROMA_CONFIG, WarpLossConfig, conf_matching_loss, robust_losses
 from spider_jax.train.metrics import matching_accuracy, warp_metrics
 from spider_jax.train.optim import schedule
 
@@ -103,19 +105,20 @@ def forward(model, batch, head: str) -> dict:
     return model.both_orders(batch["img0"], batch["img1"], heads=(FORWARD_HEADS[head],))
 
 
-def warp_loss(model, batch):
-    """``RobustLosses`` of the symmetrised batch → ``(loss, metrics)`` (per-scale terms, EPE, PCK)."""
+def warp_loss(model, batch, config: WarpLossConfig = ROMA_CONFIG):
+    """``RobustLosses`` (``config``: ``TrainConfig.warp_loss``) of the symmetrised batch → ``(loss, metrics)``
+    (per-scale terms, EPE, PCK)."""
     corresps = forward(model, batch, "warp")["corresps"]
     geometry = [_orders(batch, f"{k}0", f"{k}1") for k in ("depth", "cam2world", "K")]
     (da, db), (ta, tb), (ka, kb) = geometry
-    loss, details = robust_losses(corresps, da, db, ta, tb, ka, kb)
+    loss, details = robust_losses(corresps, da, db, ta, tb, ka, kb, config)
     h, w = batch["img0"].shape[1:3]
-    x2, prob = get_gt_warp(da, db, ta, tb, ka, kb, h, w)
+    x2, prob = get_gt_warp(da, db, ta, tb, ka, kb, h, w, config.rel_depth_thresh)
     return loss, {**details, **warp_metrics(corresps[1]["flow"], x2, prob)}
 
 
 def feature_loss(model, batch):
-    """Confidence-weighted InfoNCE of the symmetrised batch → ``(loss, metrics)`` (spec 5.3)."""
+    """Confidence-weighted InfoNCE of the symmetrised batch → ``(loss, metrics)`` (MASt3R ``ConfMatchingLoss``)."""
     out = forward(model, batch, "feature")
     res_a, res_b = out["res_a"], out["res_b"]
     ca, cb = _orders(batch, "corres0", "corres1")
@@ -133,6 +136,11 @@ def feature_loss(model, batch):
 LOSSES = {"warp": warp_loss, "feature": feature_loss}
 
 
+def loss_function(cfg: TrainConfig):
+    """``loss(model, batch) -> (loss, metrics)`` of ``cfg.head``, with ``cfg.warp_loss`` for the warp head."""
+    return functools.partial(warp_loss, config=cfg.warp_loss) if cfg.head == "warp" else LOSSES[cfg.head]
+
+
 # ----------------------------------------------------------------------------------------------------------
 # Steps
 # ----------------------------------------------------------------------------------------------------------
@@ -140,7 +148,7 @@ LOSSES = {"warp": warp_loss, "feature": feature_loss}
 
 def step_fields(cfg: TrainConfig) -> tuple:
     """The :class:`TrainConfig` fields the steps depend on (two configs equal here share compiled steps)."""
-    return cfg.head, cfg.optim, cfg.steps  # precision and remat travel in the graphdef
+    return cfg.head, cfg.optim, cfg.steps, cfg.warp_loss  # precision and remat travel in the graphdef
 
 
 def make_train_step(graphdef, tx: optax.GradientTransformation, cfg: TrainConfig):
@@ -149,7 +157,7 @@ def make_train_step(graphdef, tx: optax.GradientTransformation, cfg: TrainConfig
     ``tx`` is ``make_optimizer(cfg.optim, cfg.steps)``; ``cfg`` also gives the head, the compute dtype and
     the logged learning-rate schedule.
     """
-    loss_fn, lr = LOSSES[cfg.head], schedule(cfg.optim, cfg.steps)
+    loss_fn, lr = loss_function(cfg), schedule(cfg.optim, cfg.steps)
 
     def objective(params, batch_stats, frozen, batch):
         # Variables must be created at this trace level to be mutable here (BatchNorm's running stats).
@@ -180,7 +188,7 @@ def make_train_step(graphdef, tx: optax.GradientTransformation, cfg: TrainConfig
 
 def make_eval_step(eval_graphdef, cfg: TrainConfig):
     """``eval_step(state, batch) -> metrics`` with the evaluation BatchNorm mode (nothing is updated)."""
-    loss_fn = LOSSES[cfg.head]
+    loss_fn = loss_function(cfg)
 
     def eval_step(state, batch):
         model = nnx.merge(eval_graphdef, state["params"], state["batch_stats"], state["frozen"])
