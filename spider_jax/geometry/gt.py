@@ -19,7 +19,7 @@ from spider_jax.geometry.coords import normalized_grid, opencv_to_colmap_intrins
 from spider_jax.ops.sampling import grid_sample
 
 # ----------------------------------------------------------------------------------------------------------
-# Ground-truth warp from depth and poses (spec 5.1)
+# Ground-truth warp from depth and poses (RoMa ``romatch/utils/utils.py``: ``get_gt_warp``, ``warp_kpts``)
 # ----------------------------------------------------------------------------------------------------------
 
 
@@ -81,7 +81,7 @@ def warp_points(x1, depth1, depth2, R_1to2, t_1to2, K1_colmap, K2_colmap, rel_de
 # its ~100 primitives costs seconds on first use.
 @functools.partial(jax.jit, static_argnames=("h", "w", "rel_depth_thresh"))
 def get_gt_warp(depth1, depth2, T1_c2w, T2_c2w, K1, K2, h, w, rel_depth_thresh=0.05):
-    """Dense GT warp of the ``h x w`` pixel-centre grid of image 1 into image 2 (spec 5.1), float32.
+    """Dense GT warp of the ``h x w`` pixel-centre grid of image 1 into image 2 (RoMa ``get_gt_warp``), float32.
 
     Args:
       depth1, depth2: ``[B, H, W]`` full-resolution z-depth (0 = invalid), stored (landscape) frame.

@@ -20,7 +20,7 @@ from spider_jax.geometry.gt import get_gt_warp
 from spider_jax.ops.sampling import resize_nearest_exact
 
 # ----------------------------------------------------------------------------------------------------------
-# Warp-head loss (spec 5.2)
+# Warp-head loss (RoMa ``romatch/losses/robust_loss.py``: ``RobustLosses``)
 # ----------------------------------------------------------------------------------------------------------
 
 
@@ -170,7 +170,7 @@ def robust_losses(corresps, depth1, depth2, T1_c2w, T2_c2w, K1, K2, config=ROMA_
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Descriptor-head loss (spec 5.3)
+# Descriptor-head loss (MASt3R ``mast3r/losses.py``: ``InfoNCE``, ``MatchingLoss``, ``ConfMatchingLoss``)
 # ----------------------------------------------------------------------------------------------------------
 
 
