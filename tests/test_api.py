@@ -12,7 +12,7 @@ import pytest
 from flax import nnx
 from PIL import Image
 
-from spider_jax.api import SpiderMatcher
+from spider_jax.api import Matches, SpiderMatcher
 from spider_jax.data.synthetic import make_pair
 from spider_jax.geometry.coords import normalized_grid
 from spider_jax.matching import ensemble as E
@@ -186,8 +186,31 @@ def test_demo_drawings(matcher, low, pair):
     from spider_jax import demo
 
     m = matcher.match_keypoints(low, jax.random.key(0), num=100)
-    canvas = demo.draw_matches(pair["image1"], pair["image2"], m, max_lines=50)
+    canvas = demo.draw_matches(pair["image1"], pair["image2"], m, max_draw=50)
     assert canvas.shape == (96, 256, 3) and canvas.dtype == np.uint8
     assert (canvas != demo.side_by_side(pair["image1"], pair["image2"])).any()
     assert demo.draw_warp(pair["image1"], pair["image2"], low).shape == (48, 128, 3)
     assert demo.main(["--synthetic"]) == 2  # refuses random weights unless asked
+
+
+def test_demo_draws_a_spread_subset_and_writes_every_match(tmp_path, capsys):
+    from spider_jax import demo
+
+    rng = np.random.default_rng(0)
+    n = 2000
+    kpts0 = np.c_[rng.uniform(0, 128, n), rng.uniform(0, 96, n)].astype(np.float32)
+    kpts0[: n // 2] *= 0.1  # half the matches in one corner
+    conf, source = rng.random(n).astype(np.float32), (np.arange(n) % 2).astype(np.int8)
+    m = Matches(kpts0, kpts0, kpts0, kpts0, conf, source, None, None)
+    pick = demo.spread_subset(m.kpts0, demo.confidence_percentile(m), 100, (96, 128))
+    assert len(set(pick.tolist())) == 100 and (pick < n // 2).mean() < 0.1  # not drawn from the cluster
+    for colour_by in ("conf", "head"):
+        assert demo.draw_matches(np.zeros((96, 128, 3), np.uint8), np.zeros((96, 128, 3), np.uint8), m, 100,
+                                 colour_by=colour_by).shape == (96, 256, 3)  # fmt: skip
+    out = tmp_path / "m.png"
+    args = ["--synthetic", "--random-weights", "--config", str(DATA / "micro.json"), "--out", str(out)]
+    assert demo.main([*args, "--max-draw", "50"]) == 0
+    printed = capsys.readouterr().out
+    saved = np.load(tmp_path / "m_matches.npz")
+    assert str(tmp_path / "m_matches.npz") in printed and "drew 50" in printed
+    assert len(saved["kpts0"]) == len(saved["conf"]) > 50 and out.is_file()
