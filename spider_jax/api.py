@@ -357,7 +357,7 @@ class SpiderMatcher:
     # -- sparse matches ---------------------------------------------------------------------------
     @staticmethod
     def sample(result: MatchResult, key, num: int = 5000):
-        """Balanced warp samples of both directions (spec §7.3, ``threshold_balanced``, thr 0.05).
+        """Balanced warp samples of both directions (``threshold_balanced``, thr 0.05).
 
         Returns:
           matches ``[num, 4]`` normalized ``[x0, y0, x1, y1]`` and their thresholded certainty ``[num]``.

@@ -1,4 +1,4 @@
-"""Image loading and the inference resize of SPIDER (spec §1.2, ``spider/utils/image.py``).
+"""Image loading and the inference resize of SPIDER (``spider/utils/image.py``).
 
 Pixels are resized with Pillow's BICUBIC filter, exactly as the official code does (its ``Image.resize``
 default for RGB images). Pillow antialiases when it shrinks (the filter support grows with the scale

@@ -1,4 +1,4 @@
-"""Relative-pose estimation and metrics of the official benchmarks (spec §8.1, ``spider/utils/utils.py``,
+"""Relative-pose estimation and metrics of the official benchmarks (``spider/utils/utils.py``,
 ``spider/benchmarks.py``).
 
 Conventions: poses are world->camera ``(R, t)``; ``T_0to1`` is ``[3, 4]`` (or ``[4, 4]``) and maps camera-0

@@ -1,4 +1,4 @@
-"""Crop pairs of the high-resolution descriptor path (spec §7.6.3; MASt3R ``coarse_to_fine``).
+"""Crop pairs of the high-resolution descriptor path (MASt3R ``coarse_to_fine``).
 
 At ``res='high'`` the descriptor heads are not run on the 1600 images as a whole: coarse matches (512
 pass, seed stride 8, scaled to 1600) choose pairs of native-resolution windows, one in each image, the

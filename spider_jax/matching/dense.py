@@ -1,4 +1,4 @@
-"""Warp -> dense match field -> balanced sparse matches (spec §7.2-7.3, ``spider/utils/utils.py``).
+"""Warp -> dense match field -> balanced sparse matches (``spider/utils/utils.py``).
 
 Coordinates are normalized (``[-1, 1]``, pixel centres at ``-1 + (2 i + 1) / N``, ``(x, y)`` order, see
 :mod:`spider_jax.geometry.coords`). A dense warp has the column order ``[xA, yA, xB, yB]``.

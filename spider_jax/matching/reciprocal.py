@@ -1,4 +1,4 @@
-"""Reciprocal nearest-neighbour descriptor matching (spec §7.4; MASt3R ``fast_nn.fast_reciprocal_NNs`` and
+"""Reciprocal nearest-neighbour descriptor matching (MASt3R ``fast_nn.fast_reciprocal_NNs`` and
 ``sparse_ga.extract_correspondences``).
 
 Outputs are integer pixel indices ``(x, y)`` (column, row), **not** ``+0.5``-centred.
@@ -147,7 +147,7 @@ def fast_reciprocal_nns(desc1, desc2, subsample: int = 8, max_iter: int = 10, di
 def extract_correspondences(
     desc11, desc21, desc12, desc22, conf11, conf21, conf12, conf22, subsample: int = 8, max_iter: int = 10
 ):
-    """Symmetric descriptor matches of a pair (MASt3R ``sparse_ga.extract_correspondences``, spec §7.4).
+    """Symmetric descriptor matches of a pair (MASt3R ``sparse_ga.extract_correspondences``).
 
     Naming as in the symmetric inference: ``res11`` = head1(img1 | order 12), ``res21`` = head2(img2 | 12),
     ``res22`` = head1(img2 | 21), ``res12`` = head2(img1 | 21). The pairs (11, 21) and (12, 22) are
