@@ -49,8 +49,6 @@ from collections.abc import Sequence
 from typing import Any
 
 PROGRAMS = ("train", "infer", "infer-high", "infer-crops")
-PRECISIONS = ("float32", "official", "bfloat16")
-REMATS = ("none", "heads", "full")
 INSTALL_TPU = 'pip install -e ".[tpu]"'
 
 GiB = 1 << 30
@@ -236,21 +234,13 @@ def target_devices(target: str, n: int | None = None) -> list:
 # ----------------------------------------------------------------------------------------------------------
 
 
-def _has_policy(cfg) -> bool:
-    return hasattr(cfg, "precision") and hasattr(cfg, "remat")
+def _check_policy(precision: str, remat: str) -> None:
+    from spider_jax.models import policy
 
-
-def _check_policy_available(precision: str, remat: str, available: bool) -> None:
-    if precision not in PRECISIONS:
-        raise AotError(f"--precision {precision!r}: expected one of {PRECISIONS}")
-    if remat not in REMATS:
-        raise AotError(f"--remat {remat!r}: expected one of {REMATS}")
-    if not available and (precision, remat) != ("float32", "none"):
-        raise AotError(
-            f"--precision {precision} --remat {remat} needs the precision / rematerialisation policy "
-            "(TrainConfig.precision / .remat, spider_jax.models.policy), which this checkout does not have "
-            "yet: only --precision float32 --remat none can be compiled"
-        )
+    try:
+        policy.check(precision, remat)
+    except ValueError as err:
+        raise AotError(f"--precision / --remat: {err}") from None
 
 
 def train_config(config: str, precision: str | None, remat: str | None, overrides: Sequence[str] = ()):
@@ -260,15 +250,9 @@ def train_config(config: str, precision: str | None, remat: str | None, override
 
     cfg = apply_overrides(load_config(config), list(overrides))
     cfg = dataclasses.replace(cfg, init="", init_vgg="")
-    policy = _has_policy(cfg)
-    precision = precision or (cfg.precision if policy else "float32")
-    remat = remat or (cfg.remat if policy else "none")
-    _check_policy_available(precision, remat, policy)
-    if policy:
-        cfg = dataclasses.replace(cfg, precision=precision, remat=remat)
-    elif hasattr(cfg, "compute_dtype"):
-        cfg = dataclasses.replace(cfg, compute_dtype="float32")
-    return cfg, precision, remat
+    precision, remat = precision or cfg.precision, remat or cfg.remat
+    _check_policy(precision, remat)
+    return dataclasses.replace(cfg, precision=precision, remat=remat), precision, remat
 
 
 def abstract_batch(cfg, batch: int, size: tuple[int, int], sharding) -> dict:
@@ -339,18 +323,14 @@ def lower_infer(cfg, devices, mesh_spec: str, batch: int, size, *, precision: st
         raise AotError(f"--mesh {mesh_spec}: inference is data parallel only (weights replicated): use Nx1 or auto")
     data, _ = spec.resolve(len(devices))
     mesh = data_mesh(devices[:data])
-    try:
-        from spider_jax.models import policy
-    except ImportError:
-        policy = None
-    _check_policy_available(precision, remat, policy is not None)
+    _check_policy(precision, remat)
 
     def build():
+        from spider_jax.models.policy import apply_policy
+
         model = SPIDER(cfg.model, rngs=nnx.Rngs(0))
         set_bn_mode(model, "official")
-        if policy is not None:
-            model = policy.apply_policy(model, precision=precision, remat=remat) or model
-        return model
+        return apply_policy(model, precision=precision, remat=remat)
 
     model = nnx.eval_shape(build)
     graphdef, state = nnx.split(model)
@@ -483,6 +463,8 @@ def compile_program(
 
 
 def parser() -> argparse.ArgumentParser:
+    from spider_jax.models.policy import PRECISIONS, REMATS
+
     p = argparse.ArgumentParser(
         prog="python -m spider_jax.aot", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )

@@ -94,9 +94,9 @@ def test_bad_settings_are_clear_errors(monkeypatch):
         aot.parse_size("384")
     with pytest.raises(aot.AotError, match="multiples of 16"):
         aot.parse_size("380x512")
-    with pytest.raises(aot.AotError, match="only --precision float32 --remat none"):
-        aot._check_policy_available("bfloat16", "full", available=False)
-    aot._check_policy_available("float32", "none", available=False)
+    with pytest.raises(aot.AotError, match="unknown remat policy 'all'"):
+        aot._check_policy("bfloat16", "all")
+    aot._check_policy("bfloat16", "full")
     monkeypatch.setattr(aot, "has_libtpu", lambda: False)
     with pytest.raises(aot.AotError, match=r'pip install -e "\.\[tpu\]"'):
         aot.target_devices("tpu:v5e:2x2")
