@@ -302,7 +302,6 @@ def test_real_warp_train_step_4x2_matches_one_device(tmp_path):
     (Adam first moment < 1e-7 on one device) are excluded from the parameter comparison. ~3 min on an
     idle 2-core machine (two compiles of the whole model).
     """
-    pytest.importorskip("spider_jax.train.step", reason="the trainer's train step is not importable yet")
     _worker("real_step", tmp_path, timeout=1200)
     ref, got = _load(tmp_path / "real_step_1x1.npz"), _load(tmp_path / "real_step_4x2.npz")
     assert int(got["n_sharded"]) > 0
