@@ -404,6 +404,8 @@ def compile_program(
     n = len(devs) if program == "train" else sh.MeshSpec.parse(mesh).resolve(len(devs))[0]
     if batch < 1 or batch % n:
         raise AotError(f"--batch {batch}: the global batch must be a positive multiple of the {n} devices")
+    if program == "train" and batch % (n * cfg.grad_accum):
+        raise AotError(f"--batch {batch} in grad_accum={cfg.grad_accum} micro-batches does not split over {n} devices")
     t0 = time.perf_counter()
     if program == "train":
         min_bytes = sh.MIN_SHARD_BYTES if min_shard_bytes is None else min_shard_bytes
@@ -441,6 +443,8 @@ def compile_program(
         "size": f"{hw[0]}x{hw[1]}",
         "precision": precision,
         "remat": remat,
+        "grad_accum": cfg.grad_accum if program == "train" else None,
+        "overrides": list(overrides),
         "shard_backbone": shard_backbone,
         "per_device_bytes": per_device,
         "hbm_bytes": hbm,

@@ -146,6 +146,7 @@ def test_cpu_memory_grows_with_batch_and_fsdp_shrinks_the_state():
         {"program": "train", "batch": 8, "mesh": "8x1", "min_shard_bytes": 4096},
         {"program": "train", "batch": 16, "mesh": "8x1", "min_shard_bytes": 4096},
         {"program": "train", "batch": 8, "mesh": "1x8", "min_shard_bytes": 4096, "shard_backbone": True},
+        {"program": "train", "batch": 16, "mesh": "8x1", "min_shard_bytes": 4096, "overrides": ["grad_accum=2"]},
         {"program": "infer", "batch": 8},
         {"program": "infer", "batch": 16},
     ]
@@ -153,7 +154,7 @@ def test_cpu_memory_grows_with_batch_and_fsdp_shrinks_the_state():
     cmd = [sys.executable, "-c", _WORKER, json.dumps(runs)]
     r = subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-4000:]
-    dp8, dp16, fsdp8, inf8, inf16 = [json.loads(line) for line in r.stdout.strip().splitlines()]
+    dp8, dp16, fsdp8, accum16, inf8, inf16 = [json.loads(line) for line in r.stdout.strip().splitlines()]
     for rep in (dp8, fsdp8, inf8):
         _check_report(rep)
     assert (dp8["mesh"], fsdp8["mesh"], inf8["mesh"]) == ("8x1", "1x8", "8")
@@ -163,6 +164,12 @@ def test_cpu_memory_grows_with_batch_and_fsdp_shrinks_the_state():
     # FSDP over 8 (backbone too): each device holds a fraction of the state, gathered when used.
     assert fsdp8["per_device_bytes"]["argument"] < 0.7 * dp8["per_device_bytes"]["argument"]
     assert fsdp8["collectives"]["all-gather"] > 0
+    # Gradient accumulation: 16 pairs as 2 micro-batches of 8 hold one micro-batch's activations (measured
+    # 16.0 vs 29.4 MB), and splitting the batch moves no rows between devices (no new collective).
+    assert accum16["grad_accum"] == 2 and accum16["per_device_bytes"]["temp"] < 0.7 * dp16["per_device_bytes"]["temp"]
+    assert {k: accum16["collectives"][k] for k in ("all-gather", "all-to-all", "collective-permute")} == {
+        k: dp16["collectives"][k] for k in ("all-gather", "all-to-all", "collective-permute")
+    }
     # Inference: replicated weights (never gathered; a few collectives move the swapped halves of the
     # both-orders batch), pairs split: activations grow with the pairs.
     assert inf16["per_device_bytes"]["temp"] > inf8["per_device_bytes"]["temp"]

@@ -195,3 +195,39 @@ def test_every_config_builds_its_train_state(name):
     n_params = sum(x.size for x in jax.tree.leaves(state["params"]))
     n_all = sum(x.size for x in jax.tree.leaves(abstract))
     assert 0 < n_params < n_all  # the frozen backbone is not trained
+
+
+def test_grad_accum_is_the_mean_of_its_micro_batches():
+    """``grad_accum=2`` on 4 pairs = the mean of two plain steps on micro-batches 0 and 1 (rows 0, 2 and 1, 3),
+    the second starting from the first one's BatchNorm statistics: with SGD at learning rate 1 the new
+    parameters are the mean of the two steps' parameters, the loss the mean of their losses."""
+    import dataclasses
+
+    import jax.numpy as jnp
+    import optax
+
+    from spider_jax.data.pipeline import make_dataset
+    from spider_jax.train.step import make_train_step, micro_batches
+
+    cfg = apply_overrides(load_config("feature_head_tiny"), ["data.batch_size=4", "data.sources.0.length=4"])
+    batch = jax.tree.map(jnp.asarray, next(iter(make_dataset(cfg.data))))
+    tx = optax.sgd(1.0)
+    graphdef, _, state = init_state(trainer.build_model(cfg), cfg, tx)
+    plain = jax.jit(make_train_step(graphdef, tx, cfg))
+    accum = jax.jit(make_train_step(graphdef, tx, dataclasses.replace(cfg, grad_accum=2)))
+    m0, m1 = (jax.tree.map(lambda x, k=k: x[k], micro_batches(batch, 2)) for k in (0, 1))
+    np.testing.assert_array_equal(m1["img0"], batch["img0"][1::2])
+    s0, out0 = plain(state, m0)
+    s1, out1 = plain({**state, "batch_stats": s0["batch_stats"]}, m1)
+    s2, out2 = accum(state, batch)
+    expected = jax.tree.map(lambda a, b: (a + b) / 2, s0["params"], s1["params"])
+    moved = max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(*map(jax.tree.leaves, (state["params"], s2["params"]))))
+    assert moved > 0.1  # the step moved the parameters, so the comparison below means something
+    for want, got in zip(jax.tree.leaves(expected), jax.tree.leaves(s2["params"]), strict=True):
+        np.testing.assert_allclose(got, want, atol=1e-4 * moved)  # measured 3e-6 x moved
+    for want, got in zip(jax.tree.leaves(s1["batch_stats"]), jax.tree.leaves(s2["batch_stats"]), strict=True):
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(out2["loss"], (out0["loss"] + out1["loss"]) / 2, rtol=1e-5)
+    assert int(s2["step"]) == 1
+    with pytest.raises(ValueError, match="grad_accum=3 must be >= 1 and divide data.batch_size=4"):
+        dataclasses.replace(cfg, grad_accum=3)

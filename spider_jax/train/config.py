@@ -54,7 +54,9 @@ class TrainConfig:
     on ``cnn2``). ``init``: a converted checkpoint (``spider_jax.checkpoint.load``) for the frozen
     backbone, ``init_vgg`` one for the VGG trunks ('' = random init). ``precision``: ``'float32'``,
     ``'official'`` (heads in bfloat16) or ``'bfloat16'`` (every matmul and convolution), and ``remat``:
-    ``'none'``, ``'heads'`` or ``'full'`` (:mod:`spider_jax.models.policy`). ``eval_bn_mode``: BatchNorm mode
+    ``'none'``, ``'heads'`` or ``'full'`` (:mod:`spider_jax.models.policy`). ``grad_accum``: run each batch
+    of ``data.batch_size`` pairs as that many micro-batches, one optimizer update per batch (the batch must
+    split into micro-batches that are a multiple of the devices). ``eval_bn_mode``: BatchNorm mode
     of periodic evaluation (``'official'`` = released inference). ``warp_loss``: the warp head's
     ``RobustLosses`` settings (default RoMa's training config, :data:`spider_jax.train.losses.ROMA_CONFIG`)."""
 
@@ -70,6 +72,7 @@ class TrainConfig:
     init_vgg: str = ""
     precision: str = "float32"
     remat: str = "none"
+    grad_accum: int = 1
     seed: int = 0
     log_every: int = 50
     ckpt_every: int = 1000
@@ -84,6 +87,10 @@ class TrainConfig:
         if self.head not in HEADS:
             raise ValueError(f"head must be one of {HEADS}, got {self.head!r}")
         policy.check(self.precision, self.remat)
+        if self.grad_accum < 1 or self.data.batch_size % self.grad_accum:
+            raise ValueError(
+                f"grad_accum={self.grad_accum} must be >= 1 and divide data.batch_size={self.data.batch_size}"
+            )
         if self.head == "feature" and self.data.n_corres <= 0:
             raise ValueError("the feature head needs data.n_corres > 0 correspondences per pair")
 

@@ -148,14 +148,30 @@ def loss_function(cfg: TrainConfig):
 
 def step_fields(cfg: TrainConfig) -> tuple:
     """The :class:`TrainConfig` fields the steps depend on (two configs equal here share compiled steps)."""
-    return cfg.head, cfg.optim, cfg.steps, cfg.warp_loss  # precision and remat travel in the graphdef
+    return cfg.head, cfg.optim, cfg.steps, cfg.warp_loss, cfg.grad_accum  # precision and remat travel in the graphdef
+
+
+def micro_batches(batch, n: int):
+    """``batch`` (leading axis ``B``) as ``n`` micro-batches stacked on a new leading axis: micro-batch ``k``
+    holds rows ``k, k + n, k + 2n, ...``. With the rows split over ``D`` devices in ``D`` contiguous blocks
+    (``sharding.batch_sharding``) and ``B`` a multiple of ``n * D``, every device keeps its own rows: the split
+    moves no data between devices."""
+
+    def split(x):
+        if x.shape[0] % n:
+            raise ValueError(f"a batch of {x.shape[0]} pairs cannot be split into {n} equal micro-batches")
+        return jnp.swapaxes(x.reshape(x.shape[0] // n, n, *x.shape[1:]), 0, 1)
+
+    return jax.tree.map(split, batch)
 
 
 def make_train_step(graphdef, tx: optax.GradientTransformation, cfg: TrainConfig):
     """The pure ``train_step(state, batch) -> (state, metrics)`` (module docstring); jit it with donation.
 
-    ``tx`` is ``make_optimizer(cfg.optim, cfg.steps)``; ``cfg`` also gives the head, the compute dtype and
-    the logged learning-rate schedule.
+    ``tx`` is ``make_optimizer(cfg.optim, cfg.steps)``; ``cfg`` also gives the head, the loss settings, the
+    logged learning-rate schedule and ``grad_accum``: with ``n > 1`` the batch is run as ``n`` micro-batches
+    (:func:`micro_batches`) in a ``lax.scan``, their gradients, losses and metrics averaged in float32 before
+    the one optimizer update, so a step holds the activations of one micro-batch only (docs/SCALING.md).
     """
     loss_fn, lr = loss_function(cfg), schedule(cfg.optim, cfg.steps)
 
@@ -165,9 +181,35 @@ def make_train_step(graphdef, tx: optax.GradientTransformation, cfg: TrainConfig
         loss, metrics = loss_fn(model, batch)
         return loss, (metrics, nnx.state(model, nnx.BatchStat))
 
+    grad_fn = jax.value_and_grad(objective, has_aux=True)
+    n_micro = cfg.grad_accum
+
+    def gradients(state, batch):
+        """``(loss, metrics, batch_stats, grads)`` of the whole batch: one pass, or the mean over
+        ``cfg.grad_accum`` micro-batches run one after the other (BatchNorm statistics flow through them)."""
+        params, frozen = state["params"], state["frozen"]
+        if n_micro == 1:
+            (loss, (metrics, batch_stats)), grads = grad_fn(params, state["batch_stats"], frozen, batch)
+            return loss, metrics, batch_stats, grads
+        micro = micro_batches(batch, n_micro)
+
+        def body(carry, mb):
+            acc, batch_stats = carry
+            (loss, (metrics, batch_stats)), grads = grad_fn(params, batch_stats, frozen, mb)
+            acc = jax.tree.map(lambda a, x: a + x.astype(a.dtype) / n_micro, acc, (loss, metrics, grads))
+            return (acc, batch_stats), None
+
+        first = jax.tree.map(lambda x: x[0], micro)
+        shapes = jax.eval_shape(grad_fn, params, state["batch_stats"], frozen, first)
+        (loss_s, (metrics_s, _)), grads_s = shapes
+        zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, jnp.promote_types(s.dtype, jnp.float32)),
+                             (loss_s, metrics_s, grads_s))  # fmt: skip
+        ((loss, metrics, grads), batch_stats), _ = jax.lax.scan(body, (zeros, state["batch_stats"]), micro)
+        grads = jax.tree.map(lambda g, p: g.astype(p.dtype), grads, params)
+        return loss, metrics, batch_stats, grads
+
     def train_step(state, batch):
-        grad_fn = jax.value_and_grad(objective, has_aux=True)
-        (loss, (metrics, batch_stats)), grads = grad_fn(state["params"], state["batch_stats"], state["frozen"], batch)
+        loss, metrics, batch_stats, grads = gradients(state, batch)
         updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
         grad_norm, update_norm = optax.tree.norm(grads), optax.tree.norm(updates)
         finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm) & jnp.isfinite(update_norm)

@@ -253,6 +253,13 @@ def train(
         to_device = put_batch
     else:
         grid = sh.make_mesh(mesh)
+        per_device = cfg.data.batch_size / (cfg.grad_accum * len(grid.local_devices))
+        if per_device != int(per_device):
+            raise ValueError(
+                f"data.batch_size={cfg.data.batch_size} per process in grad_accum={cfg.grad_accum} micro-batches "
+                f"does not split over the {len(grid.local_devices)} devices of this process: make it a multiple "
+                f"of {cfg.grad_accum * len(grid.local_devices)}"
+            )
         shardings = sh.state_shardings(jax.eval_shape(lambda: state), grid, shard_frozen=shard_backbone)
         state = sh.shard_state(state, shardings)  # restore below reads these shardings from the live state
         train_step = sh.jit_step(make_train_step(graphdef, tx, cfg), shardings, sh.batch_sharding(grid))
