@@ -180,20 +180,40 @@ def test_symmetric_shapes_mixed_sizes(micro_model, sym_fn):
     np.testing.assert_allclose(jnp.linalg.norm(out["res11"]["desc"], axis=-1), 1.0, atol=1e-5)
 
 
-@pytest.mark.parametrize("mode, tol", [("eval", 1e-4), ("official", 1e-3)])
-def test_batched_pairs_equal_single_pairs(micro_model, sym_fn, mode, tol):
-    """Every pair of a batch gets what it gets alone, in both BatchNorm modes (official: per-pair stats).
+def _assert_close_to_scale(got, want, tol: float):
+    """Every leaf within ``tol x max|want|`` (the parity tool's measure: float32 rounding errors scale with
+    an array's magnitude, not with each element's)."""
+    for (path, g), w in zip(jax.tree_util.tree_flatten_with_path(got)[0], jax.tree.leaves(want), strict=True):
+        err, scale = float(jnp.max(jnp.abs(g - w))), float(jnp.max(jnp.abs(w)))
+        assert err <= tol * scale, f"{jax.tree_util.keystr(path)}: max error {err:.3g} > {tol} x {scale:.3g}"
 
-    Up to float rounding, which per-call BatchNorm statistics amplify at the finest scale (the same
-    1e-3 as the parity tool's tolerance there)."""
+
+@pytest.mark.parametrize("mode", ["eval", "official"])
+def test_batched_pairs_equal_single_pairs(micro_model, sym_fn, mode):
+    """Every pair of a batch gets what it gets alone, in both BatchNorm modes (official: per-pair stats),
+    up to float rounding: measured at most 1.7e-5 x max|x| per array (the refiners' deltas), 1e-4 allowed."""
     micro_model.set_bn_mode(mode)
     a, b = _images(3, 48, 64, 2), _images(3, 48, 64, 3)
     batched = sym_fn(micro_model, a, b)
     single = sym_fn(micro_model, a[1:2], b[1:2])
     pick = lambda t: jax.tree.map(lambda x: x[1:2], t)  # noqa: E731
-    for key in ("corresps12", "corresps21"):
-        chex.assert_trees_all_close(pick(batched[key][1]), single[key][1], atol=tol, rtol=tol)
-    chex.assert_trees_all_close(pick(batched["res22"]), single["res22"], atol=tol, rtol=tol)
+    for key in ("corresps12", "corresps21", "res22"):
+        out, alone = (batched[key], single[key]) if key == "res22" else (batched[key][1], single[key][1])
+        _assert_close_to_scale(pick(out), alone, 1e-4)
+
+
+@pytest.mark.parametrize("mode", ["eval", "official"])
+def test_heads_image_by_image_equal_the_batched_heads(micro_model, sym_fn, mode):
+    """Outside training the descriptor heads run one image at a time (``lax.map``, to hold one image's
+    full-resolution maps): the same descriptors as the batched heads the parity tool runs (``collect``)."""
+    micro_model.set_bn_mode(mode)
+    a, b = _images(2, 48, 64, 8), _images(2, 48, 64, 9)
+    mapped = sym_fn(micro_model, a, b)
+    batched = nnx.jit(lambda m, x, y: m.symmetric(x, y, collect=True))(micro_model, a, b)
+    for key in ("res11", "res21", "res22", "res12"):
+        assert set(mapped[key]) == {"desc", "desc_conf"} and "fuse2_1/y" in batched[key]
+        for field in ("desc", "desc_conf"):
+            chex.assert_trees_all_close(mapped[key][field], batched[key][field], atol=1e-5, rtol=1e-5)
 
 
 def test_forward_equals_first_order_of_symmetric(micro_model, sym_fn):
@@ -258,3 +278,27 @@ def test_released_configuration_shapes_without_allocation():
 def test_parity_tool_reports_bad_fixture(tmp_path, capsys):
     assert parity.main([str(tmp_path / "missing.npz")]) == 2
     assert "not found" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "size_in, size_out", [((5, 7), (10, 14)), ((1, 4), (2, 8)), ((6, 8), (9, 20)), ((12, 16), (6, 8))]
+)
+def test_resize_bilinear_is_torchs_align_corners_false(size_in, size_out):
+    """Against torch's formula written out in numpy (source ``max((o + 0.5) n / m - 0.5, 0)``, two taps),
+    for the 2x upsampling (shifted copies) and the general path (gathers)."""
+    from spider_jax.ops.sampling import resize_bilinear
+
+    def axis_matrix(n, m):
+        mat = np.zeros((m, n))
+        for o in range(m):
+            src = max((o + 0.5) * n / m - 0.5, 0.0)
+            i0 = min(int(np.floor(src)), n - 1)
+            i1 = min(i0 + 1, n - 1)
+            mat[o, i0] += 1 - (src - i0)
+            mat[o, i1] += src - i0
+        return mat
+
+    x = np.random.default_rng(0).normal(size=(2, *size_in, 3)).astype(np.float32)
+    want = np.einsum("ah,bw,nhwc->nabc", axis_matrix(size_in[0], size_out[0]), axis_matrix(size_in[1], size_out[1]), x)
+    got = jax.jit(resize_bilinear, static_argnums=1)(jnp.asarray(x), size_out)
+    np.testing.assert_allclose(got, want, atol=1e-6)

@@ -18,7 +18,7 @@ from flax import nnx
 from spider_jax.config import SpiderConfig
 from spider_jax.models.backbone import Backbone, features16
 from spider_jax.models.desc_head import DescriptorHead
-from spider_jax.models.layers import set_bn_mode
+from spider_jax.models.layers import BatchNorm, set_bn_mode
 from spider_jax.models.vgg import VGG19BN
 from spider_jax.models.warp_head import WarpHead
 
@@ -53,6 +53,28 @@ def _swap(x):
 def _half(x, i: int):
     """Half ``i`` of ``[x_a; x_b]`` along the batch axis (pytree-wise)."""
     return jax.tree.map(lambda v: jnp.split(v, 2)[i], x)
+
+
+def _run_head(head: DescriptorHead, pyramid: dict, collect: bool) -> dict:
+    """``head(pyramid)``; outside training, one image at a time (``lax.map``) with only ``desc`` and
+    ``desc_conf`` kept, unless ``collect`` asks for every stage's map.
+
+    The head's full-resolution stages dominate inference memory (0.66 GB of temporaries per 384x512
+    image): run image by image, the both-orders pass holds one image's instead of four. Outside
+    ``'train'`` BatchNorm the result is the same (``'eval'`` uses running statistics, ``'official'``
+    statistics per image); training batches keep batch statistics and run batched.
+    """
+    n = jax.tree.leaves(pyramid)[0].shape[0]
+    training = any(isinstance(m, BatchNorm) and m.mode == "train" for _, m in nnx.iter_graph(head))
+    if collect or training or n == 1:
+        return head(pyramid)
+    graphdef, state = nnx.split(head)
+
+    def one(p):
+        res = nnx.merge(graphdef, state)(jax.tree.map(lambda x: x[None], p))
+        return {k: res[k][0] for k in ("desc", "desc_conf")}
+
+    return jax.lax.map(one, pyramid)
 
 
 class SPIDER(nnx.Module):
@@ -118,8 +140,8 @@ class SPIDER(nnx.Module):
             pb = {**eb["warp_proj"], 16: self.warp_head.project(16, fb16)}
             out.update(corresps=self.warp_head.decode(pa, pb), warp_proj=(pa, pb))
         if "desc" in heads:
-            out["res_a"] = self.head1({**dict(zip(FINE_SCALES, ea["vgg_desc"])), 16: fa16})
-            out["res_b"] = self.head2({**dict(zip(FINE_SCALES, eb["vgg_desc"])), 16: fb16})
+            out["res_a"] = _run_head(self.head1, {**dict(zip(FINE_SCALES, ea["vgg_desc"])), 16: fa16}, collect)
+            out["res_b"] = _run_head(self.head2, {**dict(zip(FINE_SCALES, eb["vgg_desc"])), 16: fb16}, collect)
         return out
 
     def __call__(self, img0, img1, *, collect: bool = False) -> dict:

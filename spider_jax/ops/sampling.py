@@ -7,6 +7,7 @@ align_corners=False)`` (no anti-aliasing, half-pixel centres, negative source in
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 
@@ -72,11 +73,50 @@ def resize_bilinear(x, size):
     _, h, w, _ = x.shape
     if (h, w) == (h_out, w_out):
         return x
-    i0, i1, l0, l1 = _resize_axis_taps(h, h_out)
-    dt = x.dtype
-    x = x[:, i0] * l0.astype(dt)[None, :, None, None] + x[:, i1] * l1.astype(dt)[None, :, None, None]
-    j0, j1, m0, m1 = _resize_axis_taps(w, w_out)
-    return x[:, :, j0] * m0.astype(dt)[None, None, :, None] + x[:, :, j1] * m1.astype(dt)[None, None, :, None]
+    x = _resize_axis(x, 1, h_out)
+    return _resize_axis(x, 2, w_out)
+
+
+def _resize_axis(x, axis: int, n_out: int):
+    """``x`` resized along ``axis`` by torch's two taps: ``x[i0] * l0 + x[i1] * l1`` per output index."""
+    n = x.shape[axis]
+    if n_out == n:
+        return x
+    if n_out == 2 * n and n > 1:
+        return _upsample2_axis(x, axis)
+    i0, i1, l0, l1 = _resize_axis_taps(n, n_out)
+    shape = [1] * x.ndim
+    shape[axis] = n_out
+    l0, l1 = l0.astype(x.dtype).reshape(shape), l1.astype(x.dtype).reshape(shape)
+    return jnp.take(x, i0, axis=axis) * l0 + jnp.take(x, i1, axis=axis) * l1
+
+
+def _upsample2_axis(x, axis: int):
+    """:func:`_resize_axis` to twice the length, from shifted copies instead of gathers (the same taps and
+    weights; equal to the gathers within one rounding, 2.4e-7 on unit-normal inputs): XLA fuses it into
+    one pass, where the gathers of a 2x upsampling held three full-size copies at once (0.3 GB per
+    128-channel 384x512 map in the descriptor head).
+
+    Even outputs ``2i``: ``x[i - 1] * 0.25 + x[i] * 0.75`` (``2i = 0``: ``x[0] * 1 + x[1] * 0``); odd
+    outputs ``2i + 1``: ``x[i] * 0.75 + x[min(i + 1, n - 1)] * 0.25``.
+    """
+    n, dt = x.shape[axis], x.dtype
+
+    def sl(start, stop):
+        return jax.lax.slice_in_dim(x, start, stop, axis=axis)
+
+    def weights(first, rest):
+        shape = [1] * x.ndim
+        shape[axis] = n
+        return jnp.full((n,), rest, dt).at[0].set(first).reshape(shape)
+
+    prev = jnp.concatenate([sl(0, 1), sl(0, n - 1)], axis=axis)  # x[max(i - 1, 0)]
+    here = jnp.concatenate([sl(1, 2), sl(1, n)], axis=axis)  # x[max(i, 1)]
+    even = prev * weights(1.0, 0.25) + here * weights(0.0, 0.75)
+    nxt = jnp.concatenate([sl(1, n), sl(n - 1, n)], axis=axis)  # x[min(i + 1, n - 1)]
+    odd = x * jnp.asarray(0.75, dt) + nxt * jnp.asarray(0.25, dt)
+    out = jnp.stack([even, odd], axis=axis + 1)
+    return out.reshape(*x.shape[:axis], 2 * n, *x.shape[axis + 1 :])
 
 
 def resize_nearest_exact(x, size):
