@@ -1,4 +1,4 @@
-"""Multi-process start-up (``jax.distributed``) and "process 0 writes" helpers.
+"""Multi-process start-up (``jax.distributed``), :func:`is_main_process` and :func:`barrier`.
 
 One process per host (GPU: one per host driving all its GPUs; TPU: one per VM). Every process runs the
 same program; after :func:`maybe_initialize` ``jax.devices()`` lists the devices of *all* processes, a
@@ -21,16 +21,12 @@ On CPU the cross-process collectives use gloo (tests: several processes on 127.0
 
 from __future__ import annotations
 
-import functools
 import logging
 import os
-from collections.abc import Callable
-from typing import Any, TypeVar
 
 import jax
 import numpy as np
 
-T = TypeVar("T")
 log = logging.getLogger(__name__)
 
 
@@ -105,19 +101,6 @@ def is_main_process() -> bool:
     return jax.process_index() == 0
 
 
-def main_process_only(fn: Callable[..., T]) -> Callable[..., T | None]:
-    """Decorator: ``fn`` runs on process 0 only (log files, config dumps, plots); elsewhere returns ``None``.
-
-    Not for checkpoints: orbax saves sharded arrays collectively and must be called on every process.
-    """
-
-    @functools.wraps(fn)
-    def wrapper(*args: Any, **kwargs: Any) -> T | None:
-        return fn(*args, **kwargs) if is_main_process() else None
-
-    return wrapper
-
-
 def barrier() -> None:
     """Block until every process gets here (e.g. after process 0 wrote a file the others will read).
 
@@ -130,20 +113,3 @@ def barrier() -> None:
     ones = jax.make_array_from_process_local_data(sharding, np.ones(jax.local_device_count(), np.int32))
     total = jax.jit(lambda x: x.sum(), out_shardings=jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
     total(ones).block_until_ready()
-
-
-def configure_logging(level: int = logging.INFO) -> None:
-    """Root logging at ``level`` on process 0 and WARNING elsewhere, each line tagged with the process."""
-    logging.basicConfig(
-        level=level if is_main_process() else logging.WARNING,
-        format=f"%(asctime)s [p{jax.process_index()}] %(levelname)s %(name)s: %(message)s",
-        force=True,
-    )
-
-
-def process_slice(global_batch_size: int) -> tuple[int, int, int]:
-    """``(process_index, process_count, local_batch_size)`` for this process's share of a global batch."""
-    count = jax.process_count()
-    if global_batch_size % count:
-        raise ValueError(f"global batch {global_batch_size} does not split over {count} processes")
-    return jax.process_index(), count, global_batch_size // count

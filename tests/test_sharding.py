@@ -86,17 +86,23 @@ def _toy_state():
     }
 
 
+def _specs(shardings) -> dict[str, str]:
+    """``{'params/conv/kernel': "PartitionSpec(None, None, None, 'fsdp')", ...}``"""
+    flat = jax.tree_util.tree_flatten_with_path(shardings)[0]
+    return {jax.tree_util.keystr(p, simple=True, separator="/"): str(s.spec) for p, s in flat}
+
+
 def test_state_shardings_rules():
     mesh = AbstractMesh((2, 4), ("data", "fsdp"), axis_types=(AxisType.Auto,) * 2)
     abstract = jax.eval_shape(_toy_state)
-    specs = sh.tree_summary(sh.state_shardings(abstract, mesh, min_bytes=4096))
+    specs = _specs(sh.state_shardings(abstract, mesh, min_bytes=4096))
     sharded = str(P(None, None, None, "fsdp"))
     assert specs["params/conv/kernel"] == sharded
     assert specs["opt_state/0/mu/conv/kernel"] == sharded and specs["opt_state/0/nu/conv/kernel"] == sharded
     assert specs["opt_state/0/count"] == str(P())  # optax counter replicated
     for key in ("params/conv/bias", "batch_stats/mean", "step", "rng", "frozen/stem/kernel"):
         assert specs[key] == str(P()), key
-    frozen = sh.tree_summary(sh.state_shardings(abstract, mesh, min_bytes=4096, shard_frozen=True))
+    frozen = _specs(sh.state_shardings(abstract, mesh, min_bytes=4096, shard_frozen=True))
     assert frozen["frozen/stem/kernel"] == sharded
     assert set(frozen) == set(specs)
 
@@ -107,15 +113,14 @@ def test_with_shardings_and_single_device_roundtrip():
     shardings = sh.state_shardings(jax.eval_shape(lambda: state), mesh)
     placed = sh.shard_state(state, shardings)
     assert not jax.tree.leaves(state)[0].is_deleted()
+    assert all(x.sharding == s for x, s in zip(jax.tree.leaves(placed), jax.tree.leaves(shardings), strict=True))
     target = sh.with_shardings(jax.eval_shape(lambda: state), shardings)
     assert all(t.sharding == s for t, s in zip(jax.tree.leaves(target), jax.tree.leaves(shardings), strict=True))
-    host = sh.to_host(placed, mesh)
-    assert host["rng"].dtype == np.uint32 and host["params"]["conv"]["kernel"].shape == (3, 3, 64, 128)
     batch = sh.global_batch({"x": np.ones((4, 2), np.float32)}, mesh)
     assert batch["x"].sharding == sh.batch_sharding(mesh)
 
 
-def test_jit_step_and_jit_eval_single_device():
+def test_jit_step_single_device():
     mesh = sh.make_mesh("1x1", jax.devices()[:1])
     state = {"w": jnp.ones((4,)), "step": jnp.zeros((), jnp.int32)}
     shardings = sh.state_shardings(jax.eval_shape(lambda: state), mesh)
@@ -128,10 +133,9 @@ def test_jit_step_and_jit_eval_single_device():
     batch = sh.global_batch({"x": np.ones((2, 4), np.float32)}, mesh)
     with jax.transfer_guard("disallow"):
         new, metrics = step(placed, batch)
-        out = sh.jit_eval(lambda s, b: b["x"] * s["w"], shardings, sh.batch_sharding(mesh))(new, batch)
     assert placed["w"].is_deleted()  # donated
     assert jax.device_get(metrics["loss"]) == 4.0 and int(jax.device_get(new["step"])) == 1
-    assert out.sharding == sh.batch_sharding(mesh) and out.shape == (2, 4)
+    assert all(x.sharding == s for x, s in zip(jax.tree.leaves(new), jax.tree.leaves(shardings), strict=True))
 
 
 def test_global_batch_rejects_scalars():
@@ -160,8 +164,6 @@ def test_maybe_initialize_single_process_is_a_no_op(monkeypatch):
     assert distributed.maybe_initialize() is False
     assert distributed.maybe_initialize(num_processes=1) is False
     assert distributed.is_main_process()
-    assert distributed.main_process_only(lambda: 7)() == 7
-    assert distributed.process_slice(16) == (0, 1, 16)
     distributed.barrier()
 
 

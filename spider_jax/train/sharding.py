@@ -218,15 +218,6 @@ def _put_global(x: Any, sharding: NamedSharding) -> jax.Array:
     return jax.make_array_from_callback(host.shape, sharding, lambda index: host[index])
 
 
-def init_sharded(init_fn: Callable[[], Any], shardings: Any) -> Any:
-    """Run ``init_fn() -> state`` under ``jit`` so that every leaf is *created* in its sharding.
-
-    The way to build a large state: no device ever holds the whole of it, and with several processes
-    each one computes only its own shards (``init_fn`` must be deterministic, e.g. seeded).
-    """
-    return jax.jit(init_fn, out_shardings=shardings)()
-
-
 # -- batches -------------------------------------------------------------------------------------------
 def global_batch(local_batch: Mapping[str, Any], mesh: Mesh) -> dict[str, jax.Array]:
     """Assemble per-process numpy batches into global arrays sharded along :func:`batch_sharding`.
@@ -271,25 +262,6 @@ def jit_step(
     )
 
 
-def jit_eval(fn: Callable[[Any, Any], Any], state_shardings: Any, batch_sharding: NamedSharding) -> Callable:
-    """``jax.jit`` of a batched ``fn(state_or_params, batch) -> outputs``; outputs stay split by example."""
-    return jax.jit(fn, in_shardings=(state_shardings, batch_sharding), out_shardings=batch_sharding)
-
-
-def to_host(tree: Any, mesh: Mesh) -> Any:
-    """Numpy copy of a (possibly multi-process, sharded) pytree, identical on every process.
-
-    Collective: every process must call it. rng keys come back as their raw ``uint32`` data.
-    """
-
-    def raw(x):
-        return jax.random.key_data(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x
-
-    tree = jax.tree.map(raw, tree)
-    gathered = jax.jit(lambda t: t, out_shardings=replicated(mesh))(tree)
-    return jax.tree.map(lambda x: np.asarray(x.addressable_data(0)), gathered)
-
-
 def per_device_bytes(tree: Any) -> int:
     """Bytes one device holds of a (sharded) pytree of arrays — the max over this process's devices."""
     per_dev: dict[Any, int] = {}
@@ -297,9 +269,3 @@ def per_device_bytes(tree: Any) -> int:
         for shard in x.addressable_shards:
             per_dev[shard.device] = per_dev.get(shard.device, 0) + shard.data.nbytes
     return max(per_dev.values(), default=0)
-
-
-def tree_summary(shardings: Any) -> dict[str, str]:
-    """``{'params/c/kernel': "PartitionSpec(None, None, None, 'fsdp')", ...}`` for logs and tests."""
-    flat = jax.tree_util.tree_flatten_with_path(shardings)[0]
-    return {"/".join(n for n in _key_names(p) if n != "value"): str(s.spec) for p, s in flat}

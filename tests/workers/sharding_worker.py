@@ -53,10 +53,7 @@ def run(mesh_spec: str, devices, steps: int = STEPS, state=None, first: int = 0,
     mesh = sh.make_mesh(mesh_spec, devices)
     # min_bytes=1 KiB so that the stand-in's kernels are actually FSDP-sharded
     shardings = sh.state_shardings(jax.eval_shape(lambda: init), mesh, shard_frozen=shard_frozen, min_bytes=1024)
-    if state is None:  # the same path on 1 and on N processes: each leaf is created in its sharding
-        state = sh.init_sharded(lambda: build_standin()[2], shardings)
-    else:
-        state = sh.shard_state(state, shardings)
+    state = sh.shard_state(init if state is None else state, shardings)  # as the trainer places its state
     step = sh.jit_step(standin_train_step(graphdef, tx), shardings, sh.batch_sharding(mesh))
     pid, nproc = jax.process_index(), jax.process_count()
     losses = []
@@ -65,7 +62,26 @@ def run(mesh_spec: str, devices, steps: int = STEPS, state=None, first: int = 0,
             batch = sh.global_batch(local_slice(standin_batch(i), pid, nproc), mesh)
             state, metrics = step(state, batch)
             losses.append(jax.device_get(metrics["loss"]))
-    return np.array(losses), sh.to_host(state, mesh), state, shardings
+    return np.array(losses), host_copy(state, mesh), state, shardings
+
+
+def host_copy(tree, mesh):
+    """Numpy copy of a sharded pytree, the same on every process (collective); rng keys as ``uint32`` data."""
+    import jax
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    def raw(x):
+        return jax.random.key_data(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x
+
+    gathered = jax.jit(lambda t: t, out_shardings=NamedSharding(mesh, PartitionSpec()))(jax.tree.map(raw, tree))
+    return jax.tree.map(lambda x: np.asarray(x.addressable_data(0)), gathered)
+
+
+def n_fsdp_sharded(shardings) -> int:
+    """How many leaves of a sharding tree are split along ``'fsdp'``."""
+    import jax
+
+    return sum("fsdp" in str(s.spec) for s in jax.tree.leaves(shardings))
 
 
 def flat(tree) -> dict[str, np.ndarray]:
@@ -90,8 +106,7 @@ def equivalence(out: Path) -> None:
     devices = jax.devices()
     for spec, devs in (("1x1", devices[:1]), ("8x1", devices), ("4x2", devices), ("1x8", devices)):
         losses, host, dev_state, shardings = run(spec, devs, shard_frozen=spec == "1x8")
-        specs = sh.tree_summary(shardings)
-        n_sharded = sum("fsdp" in s for s in specs.values())
+        n_sharded = n_fsdp_sharded(shardings)
         save(out, f"equivalence_{spec}", losses, host, n_sharded=n_sharded, bytes=sh.per_device_bytes(dev_state))
     # shard_state + a donated step must leave the caller's arrays alive (replicated device_put aliases).
     graphdef, tx, init = build_standin()
@@ -201,7 +216,7 @@ def run_real(mesh_spec: str, devices, train_step, state, batches, *, shard_froze
             placed, metrics = step(placed, sh.global_batch(b, mesh))
             losses.append(jax.device_get(metrics["loss"]))
     kept = {k: v for k, v in placed.items() if k != "frozen"}
-    return np.array(losses), sh.to_host(kept, mesh), sum("fsdp" in v for v in sh.tree_summary(shardings).values())
+    return np.array(losses), host_copy(kept, mesh), n_fsdp_sharded(shardings)
 
 
 def real_step(out: Path) -> None:
