@@ -2,8 +2,9 @@
 
     python train.py --config NAME --workdir DIR [--steps N] [key=value ...]
 
-NAME is a file of ``configs/`` (``warp_head``, ``feature_head``, ``warp_head_tiny``, ``feature_head_tiny``)
-or a path to a ``.py`` with ``get_config()``. A run resumes by itself from the latest checkpoint in DIR.
+NAME is a config of the package, ``spider_jax/configs/`` (``warp_head``, ``feature_head``, ``warp_head_tiny``,
+``feature_head_tiny``), or a path to a ``.py`` with ``get_config()``. A run resumes by itself from the latest
+checkpoint in DIR.
 Overrides use dotted paths into the config: ``optim.lr=3e-4 data.batch_size=4 data.sources.0.root=/data``.
 Everything lives in :mod:`spider_jax.train` (``trainer.train``); this file only parses the command line.
 """
@@ -21,7 +22,7 @@ from spider_jax.train.trainer import NonFiniteError, train
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--config", required=True, help="config name in configs/ or a path to a .py file")
+    parser.add_argument("--config", required=True, help="config name in spider_jax/configs/ or a path to a .py file")
     parser.add_argument("--workdir", required=True, help="run directory (checkpoints, metrics.jsonl, config)")
     parser.add_argument("--steps", type=int, help="total number of steps (overrides the config's)")
     parser.add_argument("--mesh", help="shard over all devices: data x fsdp, e.g. 4x2, 8, auto (docs/SCALING.md)")

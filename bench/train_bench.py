@@ -3,7 +3,7 @@
     PYTHONPATH=. python bench/train_bench.py [--size 256x320] [--batch 1] [--runs 2] [--stages]
                                              [--precision float32|official|bfloat16] [--remat none|heads|full]
 
-Times the jitted, donated ``train_step`` of ``configs/warp_head.py`` (batch ``--batch`` pairs, symmetrised
+Times the jitted, donated ``train_step`` of ``spider_jax/configs/warp_head.py`` (batch ``--batch`` pairs, symmetrised
 to ``2 x batch`` ordered pairs) on synthetic pairs of ``--size`` (HxW): model build, compile, the median
 of ``--runs`` steps and the peak RSS. ``--stages`` first times, each jitted on its own, the frozen backbone
 (encoder + both decoders, forward only), the VGG trunk (forward + backward) and the warp head + loss

@@ -473,7 +473,7 @@ def parser() -> argparse.ArgumentParser:
         prog="python -m spider_jax.aot", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument("--program", choices=PROGRAMS, default="train")
-    p.add_argument("--config", required=True, help="config name in configs/ or a path to a .py file")
+    p.add_argument("--config", required=True, help="config name in spider_jax/configs/ or a path to a .py file")
     p.add_argument("--target", required=True, help="cpu, gpu, or tpu:<topology> (e.g. tpu:v5e:2x4)")
     p.add_argument("--size", default="384x512", help="image size HxW (multiples of 16)")
     p.add_argument("--batch", type=int, default=1, help="global batch in pairs (a multiple of the devices)")

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 from pathlib import Path
 
 import jax
@@ -15,12 +16,10 @@ from flax import nnx
 
 from spider_jax.models.params import abstract_model
 from spider_jax.train import trainer
-from spider_jax.train.config import apply_overrides, from_json, load_config, to_json
+from spider_jax.train.config import TrainConfig, apply_overrides, config_names, from_json, load_config, to_json
 from spider_jax.train.losses import ROMA_CONFIG, WarpLossConfig
 from spider_jax.train.optim import make_optimizer
 from spider_jax.train.step import CHECKPOINTED, init_state, loss_function
-
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
 STEPS, CKPT, KILL = 24, 12, 15
 OVERRIDES = [
@@ -184,9 +183,25 @@ def test_warp_loss_settings_are_part_of_the_config():
     assert from_json(json.dumps(d)).warp_loss == ROMA_CONFIG
 
 
-@pytest.mark.parametrize("name", sorted(p.stem for p in CONFIGS.glob("*.py")))
+def test_configs_load_by_name_from_the_package(tmp_path):
+    """Every config is a module of the installed package (``spider_jax.configs``), found by name through the
+    import system rather than a path next to a checkout; a ``.py`` path anywhere loads the same way."""
+    assert set(config_names()) == {"warp_head", "feature_head", "warp_head_tiny", "feature_head_tiny"}
+    for name in config_names():
+        assert isinstance(load_config(name), TrainConfig)
+        assert sys.modules[f"spider_jax.configs.{name}"].__name__ == f"spider_jax.configs.{name}"
+    copy = tmp_path / "my_run.py"
+    copy.write_text(Path(sys.modules["spider_jax.configs.warp_head_tiny"].__file__).read_text())
+    assert load_config(str(copy)) == load_config("warp_head_tiny")
+    with pytest.raises(FileNotFoundError, match="warp_head_tiny"):
+        load_config("warp_head_tiny_typo")
+    with pytest.raises(FileNotFoundError):
+        load_config(str(tmp_path / "missing.py"))
+
+
+@pytest.mark.parametrize("name", config_names())
 def test_every_config_builds_its_train_state(name):
-    """``jax.eval_shape`` of the fresh train state (model, optimizer state) of every ``configs/`` file."""
+    """``jax.eval_shape`` of the fresh train state (model, optimizer state) of every packaged config."""
     cfg = load_config(name)
     graphdef, abstract = abstract_model(cfg.model)
     tx = make_optimizer(cfg.optim, cfg.steps)

@@ -1,4 +1,4 @@
-"""Training configuration: frozen dataclasses, built by ``configs/<name>.py: get_config()``.
+"""Training configuration: frozen dataclasses, built by ``get_config()`` of a :mod:`spider_jax.configs` module.
 
 Command-line overrides are ``key=value`` strings with dotted paths into the nested dataclasses (tuple
 elements by index): ``steps=200``, ``optim.lr=3e-4``, ``data.batch_size=4``, ``data.sources.0.root=/data``.
@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import importlib
 import importlib.util
 import json
 import os
+import pkgutil
 from typing import Any
 
 from spider_jax.config import SpiderConfig
@@ -166,15 +168,24 @@ def apply_overrides(cfg: TrainConfig, overrides: list[str]) -> TrainConfig:
     return cfg
 
 
+def config_names() -> list[str]:
+    """The configs that ship with the package: the modules of :mod:`spider_jax.configs`."""
+    import spider_jax.configs
+
+    return sorted(m.name for m in pkgutil.iter_modules(spider_jax.configs.__path__) if not m.name.startswith("_"))
+
+
 def load_config(name: str) -> TrainConfig:
-    """``get_config()`` of ``configs/<name>.py`` (next to this repository's ``train.py``) or of a ``.py`` path."""
+    """``get_config()`` of the packaged config ``spider_jax.configs.<name>`` (:func:`config_names`) or of a
+    ``.py`` path."""
     if name.endswith(".py"):
-        path = name
+        if not os.path.isfile(name):
+            raise FileNotFoundError(f"no config file {name!r}")
+        spec = importlib.util.spec_from_file_location(f"spider_configs.{os.path.basename(name)[:-3]}", name)
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    elif name in config_names():
+        module = importlib.import_module(f"spider_jax.configs.{name}")
     else:
-        path = os.path.join(os.path.dirname(__file__), "..", "..", "configs", f"{name}.py")
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"no config {name!r} (looked for {os.path.normpath(path)})")
-    spec = importlib.util.spec_from_file_location(f"spider_configs.{os.path.basename(path)[:-3]}", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+        raise FileNotFoundError(f"no config {name!r}: give a path to a .py file or one of {', '.join(config_names())}")
     return module.get_config()
