@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import resource
 import statistics
 import sys
 import time
@@ -24,11 +23,11 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from spider_jax.bench import peak_rss_gb
 from spider_jax.bench import timed as bench_timed
 from spider_jax.data.pipeline import SourceConfig, fixed_batches, put_batch
 from spider_jax.models.policy import PRECISIONS, REMATS, apply_policy
-from spider_jax.models.spider import FINE_SCALES
-from spider_jax.models.spider import _swap as swap_halves
+from spider_jax.models.spider import FINE_SCALES, swap_halves
 from spider_jax.train import step as S
 from spider_jax.train.config import load_config
 from spider_jax.train.losses import robust_losses
@@ -36,15 +35,11 @@ from spider_jax.train.optim import make_optimizer
 from spider_jax.train.trainer import build_model
 
 
-def peak_rss_gb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
-
-
 def emit(**row) -> None:
     print(json.dumps(row), flush=True)
 
 
-def timed(fn, args, runs: int):
+def median_timed(fn, args, runs: int):
     """``(compile_s, first_run_s, median_run_s)``; ``fn`` is jitted here, every run blocks on its outputs,
     the first run is timed apart (it is slow on XLA:CPU; ``spider_jax.bench.timed``)."""
     compile_s, first_s, times = bench_timed(jax.jit(fn), *args, runs=runs)
@@ -93,13 +88,13 @@ def bench_stages(cfg, batch, runs: int, common: dict) -> None:
     def backbone(s, img0, img1):  # the model's pass without heads: encoder + both decoders
         return nnx.merge(gd, s).both_orders(img0, img1, heads=())["feat16"]
 
-    report("backbone_fwd", timed(backbone, (everything, img0, img1), runs))
+    report("backbone_fwd", median_timed(backbone, (everything, img0, img1), runs))
     fa16, fb16 = jax.jit(backbone)(everything, img0, img1)
 
     def vgg_loss(s, img):
         return sum(jnp.mean(f) for f in nnx.merge(gd_vgg, *jax.tree.map(jnp.asarray, (s,)))(img))
 
-    report("vgg_fwd_bwd", timed(jax.grad(vgg_loss), (vgg, img), runs))
+    report("vgg_fwd_bwd", median_timed(jax.grad(vgg_loss), (vgg, img), runs))
     feats = jax.jit(lambda s, img: nnx.merge(gd_vgg, *jax.tree.map(jnp.asarray, (s,)))(img))(vgg, img)
     geo = [S._orders(batch, f"{k}0", f"{k}1") for k in ("depth", "cam2world", "K")]
 
@@ -110,7 +105,7 @@ def bench_stages(cfg, batch, runs: int, common: dict) -> None:
         (da, db), (ta, tb), (ka, kb) = geo
         return robust_losses(head.decode(pa, pb), da, db, ta, tb, ka, kb, cfg.warp_loss)[0]
 
-    report("warp_head_fwd_bwd", timed(jax.grad(head_loss), (wh, feats, fa16, fb16), runs))
+    report("warp_head_fwd_bwd", median_timed(jax.grad(head_loss), (wh, feats, fa16, fb16), runs))
 
 
 def main(argv=None) -> int:

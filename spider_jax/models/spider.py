@@ -45,7 +45,7 @@ def check_images(img0, img1, patch: int = 16) -> None:
         raise ValueError(f"batch sizes differ: image0 has {img0.shape[0]}, image1 has {img1.shape[0]}")
 
 
-def _swap(x):
+def swap_halves(x):
     """``[x_a; x_b] -> [x_b; x_a]`` along the batch axis (pytree-wise)."""
     return jax.tree.map(lambda v: jnp.concatenate(jnp.split(v, 2)[::-1]), x)
 
@@ -163,7 +163,7 @@ class SPIDER(nnx.Module):
         if img0.shape != img1.shape:
             raise ValueError(f"both_orders needs same-size images, got {img0.shape} and {img1.shape}")
         e0, e1, both = self._encode_pair(img0, img1, collect, heads)
-        swapped = _swap({k: v for k, v in both.items() if k not in ("grid", "enc_blocks")})
+        swapped = swap_halves({k: v for k, v in both.items() if k not in ("grid", "enc_blocks")})
         swapped["grid"] = both["grid"]
         out = self._order(both, swapped, collect=collect, heads=heads)
         out["encodings"] = (e0, e1, both)
