@@ -2,8 +2,9 @@
 
 Shapes: images ``[B, H, W, 3]`` in ``[-1, 1]`` with ``H, W`` multiples of the patch size; tokens
 ``[B, N, C]`` in row-major order of the ``(H/16) x (W/16)`` grid; RoPE positions are ``(row, col)``
-integers starting at 0 for every image (spec §1.3–1.6). Parameter names mirror the PyTorch ones so
-the checkpoint table stays a list of renames (``spider_jax/convert/mapping.py``).
+integers starting at 0 for every image (dust3r's ``PatchEmbedDust3R``, croco's ``RoPE2D``, ``Block`` and
+``DecoderBlock``, ``SPIDER_two._encode_image`` / ``_decoder`` in ``spider/model.py``). Parameter names
+mirror the PyTorch ones so the checkpoint table stays a list of renames (``spider_jax/convert/mapping.py``).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Descriptor head: MultiscaleFeatureRefiner (MSFR), coarse-to-fine FusionGates (spec §4).
+"""Descriptor head: MultiscaleFeatureRefiner (MSFR), coarse-to-fine FusionGates (``spider/heads.py``).
 
 Input: one image's pyramid ``{1, 2, 4, 8: VGG maps, 16: feat16}`` as NHWC maps. Output:
 ``desc [B, H, W, desc_dim]`` (L2-normalised, no eps, as the official code) and

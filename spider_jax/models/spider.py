@@ -1,9 +1,9 @@
 """The assembled SPIDER model: backbone + two VGG19-BN trunks + warp head + two descriptor heads.
 
 ``model(img0, img1)`` runs one order; ``model.symmetric(img0, img1)`` is the official both-orders
-inference (spec §7.1) done with less work: each image is encoded once (ViT encoder, both VGG trunks,
-and the warp-head projections of the VGG levels), and when both images have the same size the two
-orders run as one batch through the decoders and heads.
+inference (``two_symmetric_inference``, ``spider/inference.py``) done with less work: each image is
+encoded once (ViT encoder, both VGG trunks, and the warp-head projections of the VGG levels), and when
+both images have the same size the two orders run as one batch through the decoders and heads.
 
 Images are ``[B, H, W, 3]`` float arrays in ``[-1, 1]`` (``(x / 255 - 0.5) / 0.5``), ``H`` and ``W``
 multiples of 16. Outputs are NHWC; flows are normalized ``(x, y)`` coordinates in the other image.
@@ -213,8 +213,9 @@ class SPIDER(nnx.Module):
         return out["res_a"], out["res_b"]
 
     def refine_highres(self, img0, img1, low12: dict, low21: dict) -> tuple[dict, dict]:
-        """High-resolution warp refinement (spec §3.8): ``cnn1`` on the large images, refiners 8→1
-        seeded by a low-resolution pass's scale-1 ``{'flow', 'certainty'}`` in each direction."""
+        """High-resolution warp refinement (the official ``two_symmetric_inference_upsample``): ``cnn1`` on the
+        large images, refiners 8→1 seeded by a low-resolution pass's scale-1 ``{'flow', 'certainty'}`` in each
+        direction."""
         check_images(img0, img1, self.cfg.patch_size)
         if img0.shape == img1.shape:
             feats = self.cnn1(jnp.concatenate([img0, img1]), 2)

@@ -1,7 +1,8 @@
 """VGG19-BN fine encoder (torchvision ``vgg19_bn().features[:40]``), tapped before each max-pool.
 
-``img [B, H, W, 3]`` (the same ``[-1, 1]`` tensor as the ViT, spec §1.2) → ``[s1, s2, s4, s8]`` maps
-``[B, H/s, W/s, C_s]`` with ``C = vgg_widths``. The final pool (index 39) is discarded, so it is not run.
+``img [B, H, W, 3]`` (the same ``[-1, 1]`` tensor as the ViT: ``ImgNorm`` of ``spider/utils/image.py``, no
+ImageNet mean/std) → ``[s1, s2, s4, s8]`` maps ``[B, H/s, W/s, C_s]`` with ``C = vgg_widths``. The final
+pool (index 39) is discarded, so it is not run.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Warp head: RoMa-style coarse-to-fine dense matcher (spec §3).
+"""Warp head: RoMa-style coarse-to-fine dense matcher (``spider/heads.py: WarpHead``, ``spider/roma.py``).
 
 At scale 16 a Gaussian-process match embedding + a transformer classify every pixel of A into one of
 ``cls_res^2`` anchors of B; conv refiners with local correlation then refine the warp at scales
@@ -158,7 +158,8 @@ class ConvRefiner(nnx.Module):
         b, h, w, _ = fa.shape
         flow = jax.lax.stop_gradient(flow)
         x_hat = grid_sample(jax.lax.stop_gradient(fb), flow)
-        # 40/32 is RoMa's displacement scaling; SPIDER always passes scale_factor = 1 (spec §9.12).
+        # 40/32 is RoMa's displacement scaling; SPIDER always passes scale_factor = 1
+        # (``SPIDER_two._downstream_headwarp`` leaves ``WarpHead.forward``'s default).
         emb = self.disp_emb(1.25 * (flow - normalized_grid(h, w)[None]))
         parts = [fa, x_hat, emb]
         if self.radius:
@@ -186,8 +187,9 @@ class WarpHead(nnx.Module):
     def decode(self, pa: dict, pb: dict, init: dict | None = None) -> dict:
         """Coarse-to-fine warp A→B from projected pyramids ``{s: [B, h_s, w_s, C]}``.
 
-        ``init`` (high-resolution mode, spec §3.8): ``{'flow': [B, h, w, 2], 'certainty': [B, h, w]}``
-        of a low-resolution pass, resized to scale 8; then only refiners 8, 4, 2, 1 run.
+        ``init`` (high-resolution mode, the official ``two_symmetric_inference_upsample``): a low-resolution
+        pass's ``{'flow': [B, h, w, 2], 'certainty': [B, h, w]}``, resized to scale 8; then only refiners 8, 4,
+        2, 1 run.
         Returns ``{s: {'flow', 'certainty', 'delta_flow', 'delta_certainty', 'refiner_input'}}`` plus
         ``'gm_cls' [B, h, w, res^2]``, ``'gm_certainty'``, ``'gp_posterior'`` at ``s = 16``.
         """
