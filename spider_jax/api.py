@@ -10,10 +10,10 @@ Conventions (see :mod:`spider_jax.geometry.coords`): normalized coordinates in `
 centres at ``-1 + (2 i + 1) / N``, ``(x, y)`` order; pixel coordinates with centres at ``i + 0.5``. A dense
 warp is ``[h, w, 4]`` ordered ``[x0, y0, x1, y1]`` (image 0 first in both directions).
 
-Resolutions (spec §1.2, §7.5-7.6): every image is resized as the official code does (long side to 512,
+Resolutions (``spider_two_match_path``): every image is resized as the official code does (long side to 512,
 each side floored to a multiple of 16, Pillow bicubic, anisotropic, K scaled per axis). ``res='high'``
 also resizes to 1600, runs the full 512 pass, then refines the warp at 1600 (``refine_highres``); the
-descriptor matches come from **crop pairs** (spec §7.6.3, MASt3R's coarse-to-fine): the 512 descriptor
+descriptor matches come from **crop pairs** (``spider/inference.py: coarse_to_fine``): the 512 descriptor
 matches (seed stride 8) scaled to 1600 choose native-resolution window pairs
 (:mod:`spider_jax.matching.crops`), the descriptor heads run on each pair in one order
 (:meth:`~spider_jax.models.spider.SPIDER.descriptors`), one reciprocal-NN pass per pair (stride 8, seeds in
@@ -329,7 +329,7 @@ class SpiderMatcher:
         return [jax.device_put(a, split) for a in padded]
 
     def _with_crop_matches(self, result: MatchResult, big0: np.ndarray, big1: np.ndarray) -> MatchResult:
-        """``result`` with the crop-pair descriptor matches of spec §7.6.3 (module docstring)."""
+        """``result`` with the crop-pair descriptor matches of ``coarse_to_fine`` (module docstring)."""
         xy0, xy1, _ = self.descriptor_matches(result, subsample=8)
         s0, s1 = _desc_to_warp_scales(result)  # the warp lives on the fine images at high resolution
         shapes, p = (big0.shape[:2], big1.shape[:2]), self.model.cfg.patch_size
@@ -367,7 +367,8 @@ class SpiderMatcher:
 
     @staticmethod
     def descriptor_matches(result: MatchResult, subsample: int | None = None):
-        """Reciprocal-NN descriptor matches of both orders (spec §7.4) at the 512 descriptor resolution.
+        """Reciprocal-NN descriptor matches of both orders (MASt3R ``extract_correspondences``) at the 512
+        descriptor resolution.
 
         Args:
           subsample: seed stride; default 16 at ``res='low'`` and 8 at ``'high'`` (the official values).

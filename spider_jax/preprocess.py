@@ -71,7 +71,7 @@ def resized_shape(h: int, w: int, size: int, patch_size: int = PATCH_SIZE) -> tu
 
 
 def resize_image_with_intrinsics(img_uint8, size: int, K=None) -> ResizedImage:
-    """Resize for inference and normalize, as ``resize_image_with_intrinsics`` (spec §1.2).
+    """Resize for inference and normalize, as ``spider/utils/image.py: resize_image_with_intrinsics``.
 
     The image is squashed anisotropically to :func:`resized_shape` (no crop) with Pillow BICUBIC, so it
     may be up-scaled (ScanNet 640x480 -> 1600x1200 at ``size=1600``). ``K`` (pixel units, OpenCV or

@@ -1,4 +1,4 @@
-"""spider_jax.matching.crops: the crop-pair geometry of the high-resolution descriptor path (spec §7.6.3),
+"""spider_jax.matching.crops: the crop-pair geometry of the high-resolution descriptor path (``coarse_to_fine``),
 closed-form cases; the API's crop path is tested in test_api.py."""
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""The "confidence ensemble" of descriptor (FM) matches and warp samples (spec §7.5-7.7, §9.13-9.14).
+"""The "confidence ensemble" of descriptor (FM) matches and warp samples (``spider_two_match_path``,
+``spider/benchmarks.py``).
 
 Both inputs are pixel keypoints in the same pair of images (the resolution the intrinsics refer to).
 
