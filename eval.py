@@ -1,4 +1,5 @@
-"""Evaluate a matcher on a two-view benchmark with the official protocol (spec §8; spider_jax.eval).
+"""Evaluate a matcher on a two-view benchmark with the official protocol (``spider/benchmarks.py``;
+spider_jax.eval).
 
     python eval.py --bench megadepth1500 --data-root data/megadepth_test_1500 --weights weights/spider
     python eval.py --bench scannet1500 --data-root data/scannet --weights weights/spider --res high

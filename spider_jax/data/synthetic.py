@@ -12,7 +12,8 @@ Conventions:
   * ``depth`` is the z-depth in scene units at each pixel centre (float32, 0 where the ray misses).
 
 :func:`write_megadepth1500_layout` and :func:`write_scannet1500_layout` write mini benchmarks in the file
-layouts of LoFTR's MegaDepth-1500 and ScanNet-1500 test sets (spec 8.2, 8.3), for end-to-end eval tests.
+layouts of LoFTR's MegaDepth-1500 and ScanNet-1500 test sets (as ``spider/benchmarks.py`` reads them), for
+end-to-end eval tests.
 """
 
 from __future__ import annotations
@@ -287,7 +288,7 @@ def _object_array(items):
 def write_megadepth1500_layout(root, n_pairs, H=384, W=512, seed=0, scenes=None):
     """Write ``n_pairs`` synthetic pairs, spread round-robin over the five MegaDepth-1500 scene-info files.
 
-    Layout (spec 8.2; the benchmark loads ``{root}/{scene}.npz`` and ``{root}/{image_paths[i]}``):
+    Layout (``MegaDepthPoseEstimationBenchmark`` loads ``{root}/{scene}.npz`` and ``{root}/{image_paths[i]}``):
       * ``{root}/{scene}.npz`` with object arrays ``image_paths``, ``depth_paths`` (relative to ``root``),
         ``intrinsics`` (3x3 OpenCV, at the stored image size), ``poses`` (4x4 **world->cam**) and
         ``pair_infos`` (``((idx1, idx2), overlap_score, central_matches)``; the score is the covisible
@@ -326,7 +327,8 @@ def write_megadepth1500_layout(root, n_pairs, H=384, W=512, seed=0, scenes=None)
 
 
 def write_scannet1500_layout(root, n_pairs, H=480, W=640, seed=0, first_scene=707):
-    """Write ``n_pairs`` synthetic pairs in ScanNet-1500's layout, one scene per pair (spec 8.3).
+    """Write ``n_pairs`` synthetic pairs in ScanNet-1500's layout, one scene per pair (as ``ScanNetBenchmark``
+    reads it).
 
     Layout: ``{root}/test.npz`` with ``name`` int64 ``[N, 4]`` = (scene id, 0, frame A, frame B) and
     ``rel_pose`` float64 ``[N, 12]`` = row-major 3x4 ``T_AtoB`` (world->cam_B @ cam_A->world); per scene

@@ -1,8 +1,8 @@
-"""Two-view benchmarks (spec §8): one module per benchmark (``megadepth``, ``scannet``, ``aerial``, ``zeb``,
-``homography``) with its file ``LAYOUT`` and ``load_pairs``; shared matchers, pose loop and outputs in
-``common``; safe readers of the distributed file formats in ``files``; robust estimators in
-``estimators``; the paper's results table in ``report``. The command line is ``eval.py`` at the
-repository root."""
+"""Two-view benchmarks (``spider/benchmarks.py``, ``eval_relpose.py``): one module per benchmark
+(``megadepth``, ``scannet``, ``aerial``, ``zeb``, ``homography``) with its file ``LAYOUT`` and ``load_pairs``;
+shared matchers, pose loop and outputs in ``common``; safe readers of the distributed file formats in
+``files``; robust estimators in ``estimators``; the paper's results table in ``report``. The command line
+is ``eval.py`` at the repository root."""
 
 from __future__ import annotations
 

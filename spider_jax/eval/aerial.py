@@ -1,5 +1,6 @@
-"""Aerial-MegaDepth test subset (spec §8.4): scenes 0015 and 0022, 3355 pairs. The official script scores
-only the first 300 (``range(300)``); all pairs are evaluated here unless ``--max-pairs 300`` is given."""
+"""Aerial-MegaDepth test subset (``AerialMegaDepthPoseEstimationBenchmark``, ``spider/benchmarks.py``): scenes
+0015 and 0022, 3355 pairs. The official script scores only the first 300 (``range(300)``); all pairs are
+evaluated here unless ``--max-pairs 300`` is given."""
 
 from __future__ import annotations
 

@@ -247,7 +247,8 @@ def all_gather_json(obj) -> list:
 
 
 def run_pose(pairs, matcher, seed: int = 42, batch: int = 1, estimator="opencv", label="pose"):
-    """The official pose protocol (spec §8.1) over ``pairs``: 5 shuffled RANSAC runs per pair, failures 90°.
+    """The official pose protocol (``benchmark_two`` of ``spider/benchmarks.py``) over ``pairs``: 5 shuffled
+    RANSAC runs per pair, failures 90°.
 
     ``estimator`` is a name or an :class:`~spider_jax.eval.estimators.Estimator` (default: the paper's
     OpenCV RANSAC); the summary records it under ``"estimator"``.

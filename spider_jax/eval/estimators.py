@@ -4,9 +4,10 @@ The estimator is part of the result: glue-factory reports, for the same SuperPoi
 on MegaDepth-1500, AUC@5 51.0 with OpenCV, 56.7 with pycolmap and 66.8 with PoseLib. So every results
 file records :meth:`Estimator.describe` (name, library version, threshold, confidence, iterations).
 
-* ``opencv`` (default): the paper's protocol (spec §8.1) — ``cv2.findEssentialMat`` RANSAC on
-  K-normalized points, threshold 0.5 px over the mean focal length, confidence 0.99999, OpenCV's 1000
-  iterations, ``recoverPose`` on every candidate (:func:`spider_jax.geometry.pose.estimate_pose`).
+* ``opencv`` (default): the paper's protocol (``spider/utils/utils.py: estimate_pose``) —
+  ``cv2.findEssentialMat`` RANSAC on K-normalized points, threshold 0.5 px over the mean focal length,
+  confidence 0.99999, OpenCV's 1000 iterations, ``recoverPose`` on every candidate
+  (:func:`spider_jax.geometry.pose.estimate_pose`).
   ``ransac`` is its old name. ``usac_magsac`` is the same call with ``cv2.USAC_MAGSAC`` (GIM's
   ``test.py`` default).
 * ``poselib``: ``poselib.estimate_relative_pose`` (LO-RANSAC on the essential matrix + non-linear

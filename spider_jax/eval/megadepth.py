@@ -1,4 +1,5 @@
-"""MegaDepth-1500 (spec §8.2): LoFTR's five scene-info files, 300 pairs each, all pairs evaluated."""
+"""MegaDepth-1500 (``MegaDepthPoseEstimationBenchmark``, ``spider/benchmarks.py``): LoFTR's five scene-info
+files, 300 pairs each, all pairs evaluated."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""ScanNet-1500 (spec §8.3): LoFTR's ``test.npz``, 1500 pairs, K from each scene's ``intrinsic_color.txt``.
+"""ScanNet-1500 (``ScanNetBenchmark``, ``spider/benchmarks.py``): LoFTR's ``test.npz``, 1500 pairs, K from
+each scene's ``intrinsic_color.txt``.
 
 Real files (LoFTR ``assets/scannet_test_1500``): ``test.npz`` is a zip archive with ``name`` uint16
 ``[1500, 4]`` and ``rel_pose`` float ``[1500, 12]``; ``intrinsics.npz`` a zip archive of one 3x3 K per

@@ -1,4 +1,5 @@
-"""ZEB, GIM's zero-shot evaluation benchmark (spec §8.5): twelve datasets, AUC per dataset and their mean.
+"""ZEB, GIM's zero-shot evaluation benchmark (``test.py``, ``tools/metrics.py`` of ``xuelunshen/gim``): twelve
+datasets, AUC per dataset and their mean.
 
 The layout is GIM's ``zeb/`` download (``xuelunshen/gim``, ``datasets/*/*.py``): one folder per dataset,
 named after GIM's benchmark key in lower case; in it one ``.txt`` per pair whose single line is
@@ -14,9 +15,9 @@ extension of ``name`` is dropped first. Scene ids with ``_`` (KITTI ``2011_09_30
 the other separator and extension rule are tried before reporting the file.
 
 Pairs are sorted as GIM sorts its lines (scene, then the tokens) and duplicate ``(scene, name0, name1)``
-ids are dropped (GIM's ``identifiers``). Every pair is scored with the SPIDER protocol (spec §8.1: five
-shuffled estimates, failures 90°, trapezoid AUC), not GIM's single-RANSAC recall; results are AUC@5/10/20
-per dataset and their unweighted mean (GIM's "Mean AUC@5°"), over the datasets present.
+ids are dropped (GIM's ``identifiers``). Every pair is scored with the SPIDER protocol (``benchmark_two``:
+five shuffled estimates, failures 90°, trapezoid AUC), not GIM's single-RANSAC recall; results are
+AUC@5/10/20 per dataset and their unweighted mean (GIM's "Mean AUC@5°"), over the datasets present.
 """
 
 from __future__ import annotations
