@@ -1,4 +1,4 @@
-"""Descriptor heads, paper settings (spec 5.3, 6.1-6.2): two MSFR heads + their VGG19-BN on a frozen
+"""Descriptor heads, paper settings: two MSFR heads + their VGG19-BN on a frozen
 Aerial-MASt3R, MASt3R's confidence-weighted InfoNCE on 8192 correspondences per pair (half negatives).
 
 Command::

@@ -1,4 +1,4 @@
-"""Warp head, paper settings (spec 6.1-6.2): RoMa-style warp head + its VGG19-BN on a frozen Aerial-MASt3R.
+"""Warp head, paper settings: RoMa-style warp head + its VGG19-BN on a frozen Aerial-MASt3R.
 
 Command (converted weights from ``convert_weights.py``; dataset roots in dust3r's preprocessed layout)::
 
@@ -15,7 +15,7 @@ this is the lightest measured policy, and still 21.5 GiB per chip at 4 pairs per
 + 18.2 temporaries): batch 32 does **not** fit a v5e-8 slice, and is 1 % over on v5e-16 (2 pairs per
 chip, 16.1 GiB). Run it on >= 32 v5e chips (1 pair per chip), or lower ``data.batch_size``.
 Expected time: not measured (no accelerator was available); on a CPU one step at batch 1 takes seconds to
-minutes (``bench/train_bench.py``). Expected result: the released checkpoint's warp quality (spec 8).
+minutes (``bench/train_bench.py``). Expected result: the released checkpoint's warp quality (``eval.py``'s benchmarks).
 """
 
 from spider_jax.config import SpiderConfig

@@ -30,7 +30,7 @@ from spider_jax.data.transforms import choose_bucket, make_example
 log = logging.getLogger(__name__)
 
 MAST3R_RESOLUTIONS = ((512, 384), (512, 336), (512, 288), (512, 256), (512, 160))
-"""Landscape ``(w, h)`` aspect buckets of MASt3R's training (spec 6.1)."""
+"""Landscape ``(w, h)`` aspect buckets of MASt3R's training (``resolution=`` in its README's train commands)."""
 
 
 @dataclasses.dataclass(frozen=True)

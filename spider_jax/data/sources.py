@@ -5,7 +5,8 @@ refuses a different pipeline):
 
 * :class:`SyntheticPairs` — ray-cast scenes from :mod:`spider_jax.data.synthetic`, record ``i`` identical
   on every call; optional in-memory cache (tiny CPU runs revisit a few scenes many times).
-* :class:`MegaDepthPairs` — MegaDepth / Aerial-MegaDepth in dust3r's preprocessed layout (spec 6.1)::
+* :class:`MegaDepthPairs` — MegaDepth / Aerial-MegaDepth in dust3r's preprocessed layout (as
+  ``dust3r/datasets/megadepth.py`` reads it)::
 
       ROOT/{index}.npz          scenes [S] str ("scene subscene" -> ROOT/scene/subscene), images [I] str,
                                 pairs [P] rows (scene_id, im1_id, im2_id, score) (structured or [P, 4])

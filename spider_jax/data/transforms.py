@@ -1,6 +1,6 @@
 """Per-example training transforms (numpy, host side): aspect buckets, portrait handling, crops, jitter.
 
-Geometry follows dust3r's ``_crop_resize_if_necessary`` (spec 6.1) with the intrinsics kept exact:
+Geometry follows dust3r's ``BaseStereoViewDataset._crop_resize_if_necessary`` with the intrinsics kept exact:
 
 1. **Bucket.** Every batch has one target size ``(w, h)``: a landscape resolution from the config
    (MASt3R's ``(512, 384), (512, 336), (512, 288), (512, 256), (512, 160)``), or its transpose for a

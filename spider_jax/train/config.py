@@ -34,7 +34,8 @@ TINY_MODEL = SpiderConfig(
 
 @dataclasses.dataclass(frozen=True)
 class OptimConfig:
-    """AdamW with linear warm-up then cosine decay to ``min_lr_ratio * lr`` (spec 6.2, the paper's recipe).
+    """AdamW with linear warm-up then cosine decay to ``min_lr_ratio * lr`` (the paper's recipe, as croco's
+    ``adjust_learning_rate``).
 
     Betas and weight decay are dust3r/croco's (``(0.9, 0.95)``, 0.05, none on biases and norms);
     ``fine_lr_mult`` scales the learning rate of a trained VGG trunk (RoMa: head lr / 20).

@@ -154,7 +154,7 @@ def robust_losses(corresps, depth1, depth2, T1_c2w, T2_c2w, K1, K2, config=ROMA_
       depth1, depth2, T1_c2w, T2_c2w, K1, K2: as in :func:`get_gt_warp` (OpenCV intrinsics).
       config: :class:`WarpLossConfig`.
       portrait2: optional ``[B]`` bool; where view 2 is portrait the predicted flow is in its real
-        orientation, so x and y of the GT warp are swapped (spec 3.10).
+        orientation, so x and y of the GT warp are swapped (``RobustLosses.forward``, ``spider/losses.py``).
 
     Returns:
       ``(total, details)`` as :func:`warp_loss_from_gt`.

@@ -1,4 +1,4 @@
-"""Optimizer: global-norm clipping, then AdamW with linear warm-up + cosine decay (spec 6.2).
+"""Optimizer: global-norm clipping, then AdamW with linear warm-up + cosine decay (croco's ``adjust_learning_rate``).
 
 Weight decay skips biases and every 1-D leaf (norm scales, BatchNorm affine), as dust3r's
 ``get_parameter_groups``; a trained VGG trunk (``cnn1``/``cnn2``) gets ``lr * fine_lr_mult``.

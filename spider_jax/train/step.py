@@ -13,7 +13,7 @@ The train state is a dict pytree of jax arrays, so a step can be jitted with in/
 ================  ======================================================================================
 
 ``train_step(state, batch) -> (state, metrics)`` with ``batch`` the device form of the schema in
-:mod:`spider_jax.data.schema`. Batches are **symmetrised** here (spec 6.1): the ``B`` pairs are run as
+:mod:`spider_jax.data.schema`. Batches are **symmetrised** here (``make_batch_symmetric``): the ``B`` pairs are run as
 ``2B`` ordered pairs ``[(0, 1); (1, 0)]`` by :meth:`SPIDER.both_orders` — the pass inference and the
 parity tool run —, every image encoded once for both orders. The step adds only the losses; the
 precision and rematerialisation policies (``cfg.precision``, ``cfg.remat``; :mod:`spider_jax.models.policy`)
