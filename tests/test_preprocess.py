@@ -1,5 +1,5 @@
 """spider_jax.preprocess against the official resize (tests/data/functions.npz ``preprocess/*``, made with
-Pillow 13.0.0), the spec's size examples, and the loader's error handling."""
+Pillow 13.0.0), the MegaDepth and ScanNet image sizes at 512 and 1600, and the loader's error handling."""
 
 from __future__ import annotations
 
@@ -48,7 +48,7 @@ def test_resize_without_intrinsics(fx):
         ((10, 400), 512, (16, 512)),
     ],
 )
-def test_resized_shape_spec_examples(hw, size, expected):
+def test_resized_shape_of_benchmark_images(hw, size, expected):
     assert resized_shape(*hw, size) == expected
 
 
