@@ -10,10 +10,13 @@ Paper: 160 epochs x 40 K pairs, AdamW 1e-4, linear warm-up then cosine, max side
 size is not stated. Here: batch 32 (per process), 200 K steps = 6.4 M pairs, warm-up 5 % (croco's 40 of
 800 epochs); the VGG trunk at lr / 20 (RoMa); every matmul / convolution in bfloat16, the warp head's
 blocks rematerialised (``remat='heads'``).
-Memory (``python -m spider_jax.aot --config warp_head --batch 32 --target tpu:v5e:2x4``, docs/SCALING.md):
-this is the lightest measured policy, and still 21.5 GiB per chip at 4 pairs per v5e chip (3.3 arguments
-+ 18.2 temporaries): batch 32 does **not** fit a v5e-8 slice, and is 1 % over on v5e-16 (2 pairs per
-chip, 16.1 GiB). Run it on >= 32 v5e chips (1 pair per chip), or lower ``data.batch_size``.
+Memory (docs/SCALING.md): each batch of 32 runs as ``grad_accum=4`` micro-batches of 8, one optimizer
+update per batch, so a v5e-8 slice holds one pair per chip: 12.75 GiB per chip (3.34 arguments + 9.41
+temporaries), 20 % headroom of its 16 GiB (``python -m spider_jax.aot --program train --config warp_head
+--size 384x512 --batch 32 --target tpu:v5e:2x4``). Without accumulation the same batch needs 21.5 GiB per
+chip and fits no v5e slice below 32 chips. On other device counts keep ``data.batch_size`` a multiple of
+``grad_accum x devices``; raise ``grad_accum`` where memory is short, lower it where it is not (fewer,
+larger micro-batches are faster).
 Expected time: not measured (no accelerator was available); on a CPU one step at batch 1 takes seconds to
 minutes (``bench/train_bench.py``). Expected result: the released checkpoint's warp quality (``eval.py``'s benchmarks).
 """
@@ -46,6 +49,7 @@ def get_config() -> TrainConfig:
         train_fine_encoder=True,
         precision="bfloat16",
         remat="heads",
+        grad_accum=4,
         log_every=100,
         ckpt_every=5000,
         eval_every=5000,
