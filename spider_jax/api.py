@@ -72,12 +72,13 @@ def data_mesh(devices: Sequence[jax.Device] | None = None) -> jax.sharding.Mesh:
 class MatchResult:
     """Dense output of :meth:`SpiderMatcher.match` for one pair (no batch axis; jax arrays).
 
-    warp12: ``[h0, w0, 4]`` normalized ``[x0, y0, x1, y1]``: every pixel centre of image 0 and where it
+    warp_0to1: ``[h0, w0, 4]`` normalized ``[x0, y0, x1, y1]``: every pixel centre of image 0 and where it
       lands in image 1 (``match_single``, clamped to ``[-1, 1]``).
-    certainty12: ``[h0, w0]`` in ``[0, 1]`` (sigmoid of the attenuated logit, 0 where the flow left image 1).
-    warp21, certainty21: ``[h1, w1, 4]``, ``[h1, w1]``: the 1->0 direction, also written image 0 first.
+    certainty_0to1: ``[h0, w0]`` in ``[0, 1]`` (sigmoid of the attenuated logit, 0 where the flow left image 1).
+    warp_1to0, certainty_1to0: ``[h1, w1, 4]``, ``[h1, w1]``: the direction 1 -> 0, also written image 0 first.
     desc0, desc1: ``[2, hd, wd, D]`` descriptors of image 0 / image 1 at the 512 resolution; index 0 is the
-      order (0, 1) (``res11``, ``res21``), index 1 the order (1, 0) (``res12``, ``res22``).
+      order (0, 1), index 1 the order (1, 0) (:class:`~spider_jax.models.spider.Symmetric`'s ``desc0_0to1``,
+      ``desc0_1to0`` and ``desc1_0to1``, ``desc1_1to0``).
     desc_conf0, desc_conf1: ``[2, hd, wd]`` descriptor confidences (positive, unbounded).
     shape0, shape1: ``(H, W)`` of the original images.
     K0, K1: ``[3, 3]`` intrinsics scaled to the warp resolution (what the official protocol passes to
@@ -88,10 +89,10 @@ class MatchResult:
     n_crop_pairs: how many window pairs produced them.
     """
 
-    warp12: jax.Array
-    certainty12: jax.Array
-    warp21: jax.Array
-    certainty21: jax.Array
+    warp_0to1: jax.Array
+    certainty_0to1: jax.Array
+    warp_1to0: jax.Array
+    certainty_1to0: jax.Array
     desc0: jax.Array
     desc1: jax.Array
     desc_conf0: jax.Array
@@ -106,11 +107,11 @@ class MatchResult:
 
     @property
     def warp_shape0(self) -> tuple[int, int]:
-        return tuple(self.warp12.shape[:2])
+        return tuple(self.warp_0to1.shape[:2])
 
     @property
     def warp_shape1(self) -> tuple[int, int]:
-        return tuple(self.warp21.shape[:2])
+        return tuple(self.warp_1to0.shape[:2])
 
     @property
     def desc_shape0(self) -> tuple[int, int]:
@@ -153,24 +154,24 @@ def _dense(c: dict, cert16, inverse: bool):
 def _low_pass(model: SPIDER, img0, img1) -> dict:
     """Symmetric 512 pass reduced to what matching needs (jitted by :class:`SpiderMatcher`)."""
     sym = model.symmetric(img0, img1)
-    c12, c21 = sym["corresps12"], sym["corresps21"]
-    out = {"cert16_12": c12[16]["certainty"], "cert16_21": c21[16]["certainty"]}
-    out["warp12"], out["certainty12"] = _dense(c12, out["cert16_12"], False)
-    out["warp21"], out["certainty21"] = _dense(c21, out["cert16_21"], True)
-    out["low12"] = {k: c12[1][k] for k in ("flow", "certainty")}
-    out["low21"] = {k: c21[1][k] for k in ("flow", "certainty")}
-    for side, (a, b) in (("0", ("res11", "res12")), ("1", ("res21", "res22"))):
-        out["desc" + side] = jnp.stack([sym[a]["desc"], sym[b]["desc"]], axis=1)
-        out["desc_conf" + side] = jnp.stack([sym[a]["desc_conf"], sym[b]["desc_conf"]], axis=1)
+    c01, c10 = sym.warp_0to1, sym.warp_1to0
+    out = {"cert16_0to1": c01[16]["certainty"], "cert16_1to0": c10[16]["certainty"]}
+    out["warp_0to1"], out["certainty_0to1"] = _dense(c01, out["cert16_0to1"], False)
+    out["warp_1to0"], out["certainty_1to0"] = _dense(c10, out["cert16_1to0"], True)
+    out["low_0to1"] = {k: c01[1][k] for k in ("flow", "certainty")}
+    out["low_1to0"] = {k: c10[1][k] for k in ("flow", "certainty")}
+    for side, (a, b) in (("0", (sym.desc0_0to1, sym.desc0_1to0)), ("1", (sym.desc1_0to1, sym.desc1_1to0))):
+        out["desc" + side] = jnp.stack([a["desc"], b["desc"]], axis=1)
+        out["desc_conf" + side] = jnp.stack([a["desc_conf"], b["desc_conf"]], axis=1)
     return out
 
 
 def _high_pass(model: SPIDER, img0, img1, low: dict) -> dict:
     """1600 warp refinement seeded by the 512 pass; ``match_single`` with the 512 scale-16 certainty."""
-    c12, c21 = model.refine_highres(img0, img1, low["low12"], low["low21"])
+    c01, c10 = model.refine_highres(img0, img1, low["low_0to1"], low["low_1to0"])
     out = {}
-    out["warp12"], out["certainty12"] = _dense(c12, low["cert16_12"], False)
-    out["warp21"], out["certainty21"] = _dense(c21, low["cert16_21"], True)
+    out["warp_0to1"], out["certainty_0to1"] = _dense(c01, low["cert16_0to1"], False)
+    out["warp_1to0"], out["certainty_1to0"] = _dense(c10, low["cert16_1to0"], True)
     return out
 
 
@@ -311,7 +312,7 @@ class SpiderMatcher:
         stacked = self._to_device([np.stack(a) for a in zip(*batch)])
         out = _low_pass_jit(self.model, stacked[0], stacked[1])
         dense = _high_pass_jit(self.model, stacked[2], stacked[3], out) if res == "high" else out
-        keys = ("warp12", "certainty12", "warp21", "certainty21")
+        keys = ("warp_0to1", "certainty_0to1", "warp_1to0", "certainty_1to0")
         fields = {k: dense[k] for k in keys} | {k: out[k] for k in ("desc0", "desc1", "desc_conf0", "desc_conf1")}
         return [{k: v[i] for k, v in fields.items()} for i in range(len(batch))]
 
@@ -362,7 +363,7 @@ class SpiderMatcher:
         Returns:
           matches ``[num, 4]`` normalized ``[x0, y0, x1, y1]`` and their thresholded certainty ``[num]``.
         """
-        args = (result.warp12, result.certainty12, result.warp21, result.certainty21)
+        args = (result.warp_0to1, result.certainty_0to1, result.warp_1to0, result.certainty_1to0)
         return sample_threshold_balanced(key, *args, num=num)
 
     @staticmethod

@@ -25,7 +25,7 @@ from flax import nnx
 
 from spider_jax.config import SpiderConfig
 from spider_jax.models.policy import PRECISIONS, apply_policy
-from spider_jax.models.spider import SPIDER
+from spider_jax.models.spider import SPIDER, Symmetric
 
 OFFICIAL_FLOPS_384x512 = 4.244414548992e12
 OFFICIAL_CPU = {"seconds": 23.0, "peak_rss_gb": 5.2, "threads": 2}
@@ -54,11 +54,13 @@ def timed(fn, *args, runs: int):
     return compile_s, first_s, times
 
 
-def _outputs(sym: dict) -> dict:
+def _outputs(sym: Symmetric) -> dict:
     """What a user keeps: finest warps/certainties of both directions, coarse certainty, descriptors."""
-    keep = {k: {f: sym[k][1][f] for f in ("flow", "certainty")} for k in ("corresps12", "corresps21")}
-    keep["cert16"] = (sym["corresps12"][16]["certainty"], sym["corresps21"][16]["certainty"])
-    keep.update({r: (sym[r]["desc"], sym[r]["desc_conf"]) for r in ("res11", "res21", "res22", "res12")})
+    warps = {"warp_0to1": sym.warp_0to1, "warp_1to0": sym.warp_1to0}
+    keep = {k: {f: c[1][f] for f in ("flow", "certainty")} for k, c in warps.items()}
+    keep["cert16"] = (sym.warp_0to1[16]["certainty"], sym.warp_1to0[16]["certainty"])
+    for r in ("desc0_0to1", "desc1_0to1", "desc1_1to0", "desc0_1to0"):
+        keep[r] = (getattr(sym, r)["desc"], getattr(sym, r)["desc_conf"])
     return keep
 
 

@@ -125,13 +125,13 @@ def save_matches(path, matches: Matches) -> None:
 
 
 def draw_warp(img0, img1, result: MatchResult) -> np.ndarray:
-    """Image 0 (at the warp resolution) next to image 1 sampled at ``warp12`` and blended with white by
-    ``certainty12`` (the official demo's visualisation)."""
+    """Image 0 (at the warp resolution) next to image 1 sampled at ``warp_0to1`` and blended with white by
+    ``certainty_0to1`` (the official demo's visualisation)."""
     (h0, w0), (h1, w1) = result.warp_shape0, result.warp_shape1
     a = cv2.resize(img0, (w0, h0), interpolation=cv2.INTER_AREA)
     b = jnp.asarray(cv2.resize(img1, (w1, h1), interpolation=cv2.INTER_AREA), jnp.float32)
-    warped = np.asarray(grid_sample(b[None], result.warp12[None, ..., 2:]))[0]
-    cert = np.asarray(result.certainty12)[..., None]
+    warped = np.asarray(grid_sample(b[None], result.warp_0to1[None, ..., 2:]))[0]
+    cert = np.asarray(result.certainty_0to1)[..., None]
     blend = cert * warped + (1 - cert) * 255.0
     return side_by_side(a, np.clip(blend, 0, 255).astype(np.uint8))
 

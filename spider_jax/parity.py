@@ -55,6 +55,7 @@ from flax import nnx
 from spider_jax.fixtures import fixture_config, fixture_model
 from spider_jax.matching.dense import match_single
 from spider_jax.matching.reciprocal import extract_correspondences, fast_reciprocal_nns
+from spider_jax.models.spider import Symmetric
 
 FLOOR = 1e-4  # the smallest tolerance (relative to max|reference|) of any float array
 K = 3.0  # tolerance = K x the measured noise (module docstring)
@@ -148,8 +149,27 @@ def _desc_arrays(prefix: str, res: dict, out: dict) -> None:
     out[f"{prefix}/desc_conf"] = np.asarray(res["desc_conf"])
 
 
-def ours_by_fixture_name(fwd: dict, sym: dict) -> dict:
-    """Our outputs under the fixture's array names (fixture layouts: NCHW maps, tokens [B, N, C])."""
+# The official names of the symmetric outputs (``two_symmetric_inference``'s), as the fixtures store them
+# (``sym/<name>/...``): the one place they appear. The official images are 1 and 2 (ours 0 and 1), and
+# ``resXY`` is the head-``X`` output on image ``Y``: head 1 describes the first image of an order, head 2
+# the second.
+SYMMETRIC_FIXTURE_NAMES = {
+    "warp_0to1": "corresps12",
+    "warp_1to0": "corresps21",
+    "desc0_0to1": "res11",
+    "desc1_0to1": "res21",
+    "desc1_1to0": "res22",
+    "desc0_1to0": "res12",
+}
+WARP_FIELDS = ("warp_0to1", "warp_1to0")
+DESC_FIELDS = ("desc0_0to1", "desc1_0to1", "desc1_1to0", "desc0_1to0")
+
+
+def ours_by_fixture_name(fwd: dict, sym: Symmetric) -> dict:
+    """Our outputs under the fixture's array names (fixture layouts: NCHW maps, tokens [B, N, C]).
+
+    ``fwd`` is the order (0, 1) (:func:`first_order`), ``sym`` the symmetric pass. The fixtures number
+    images from 1: our image ``k`` is their ``img{k + 1}``."""
     o: dict = {}
     for k, e in enumerate(fwd["encodings"], start=1):
         o[f"patch_embed/img{k}/tokens"] = np.asarray(e["patch_tokens"])
@@ -177,40 +197,41 @@ def ours_by_fixture_name(fwd: dict, sym: dict) -> dict:
     o["warp/embedding_decoder/gm_cls"] = _nchw(c[16]["gm_cls"])
     o["warp/embedding_decoder/gm_certainty"] = np.asarray(c[16]["gm_certainty"])[:, None]
     _warp_arrays("warp/out", c, o)
-    for h, res in (("desc_head1", fwd["res_a"]), ("desc_head2", fwd["res_b"])):
+    for h, res in (("desc_head1", fwd["desc_view0"]), ("desc_head2", fwd["desc_view1"])):
         for name, v in res.items():
             v = np.asarray(v)
             o[f"{h}/out/{name}" if name in ("desc", "desc_conf") else f"{h}/{name}"] = (
                 v if name in ("desc", "desc_conf") else (_nchw(v) if v.ndim == 4 else v[:, None])
             )
-    _warp_arrays("sym/corresps12", sym["corresps12"], o)
-    _warp_arrays("sym/corresps21", sym["corresps21"], o)
-    for r in ("res11", "res21", "res22", "res12"):
-        _desc_arrays(f"sym/{r}", sym[r], o)
+    for field in WARP_FIELDS:
+        _warp_arrays(f"sym/{SYMMETRIC_FIXTURE_NAMES[field]}", getattr(sym, field), o)
+    for field in DESC_FIELDS:
+        _desc_arrays(f"sym/{SYMMETRIC_FIXTURE_NAMES[field]}", getattr(sym, field), o)
     return o
 
 
-def post_arrays(sym: dict) -> dict:
+def post_arrays(sym: Symmetric) -> dict:
     """The official post-processing of a symmetric pass, under the fixtures' ``post/*`` names (batch item 0).
 
-    ``match12`` / ``match21_inverse``: ``match_single`` of each direction's scale-1 flow and certainty with
-    its scale-16 certainty; ``extract_correspondences_sub{8,16}``: descriptor matches of both orders
-    (pairs (res11, res21) and (res12, res22)); ``fast_reciprocal_NNs_sub{8,4}``: one-way reciprocal NN of
-    (res11, res21). Integer pixel indices are int64, as the reference's.
+    ``match12`` / ``match21_inverse``: ``match_single`` of ``warp_0to1`` / ``warp_1to0`` (scale-1 flow and
+    certainty with the scale-16 certainty); ``extract_correspondences_sub{8,16}``: descriptor matches of
+    both orders; ``fast_reciprocal_NNs_sub{8,4}``: one-way reciprocal NN of the order (0, 1). The fixtures'
+    ``xy1`` / ``xy2`` are pixel indices of our image 0 / image 1, int64 as the reference's.
     """
     o: dict = {}
-    for name, c, inverse in (("match12", sym["corresps12"], False), ("match21_inverse", sym["corresps21"], True)):
+    for name, c, inverse in (("match12", sym.warp_0to1, False), ("match21_inverse", sym.warp_1to0, True)):
         warp, cert = match_single(c[1]["flow"], c[1]["certainty"], c[16]["certainty"], inverse=inverse)
         o[f"post/{name}/warp"], o[f"post/{name}/certainty"] = np.asarray(warp[0]), np.asarray(cert[0])
-    desc = {r: np.asarray(sym[r]["desc"][0]) for r in ("res11", "res21", "res12", "res22")}
-    conf = {r: np.asarray(sym[r]["desc_conf"][0]) for r in ("res11", "res21", "res12", "res22")}
+    orders = (sym.desc0_0to1, sym.desc1_0to1, sym.desc0_1to0, sym.desc1_1to0)
+    desc = [np.asarray(r["desc"][0]) for r in orders]
+    conf = [np.asarray(r["desc_conf"][0]) for r in orders]
     for s in (8, 16):
-        xy1, xy2, q = extract_correspondences(*desc.values(), *conf.values(), subsample=s)
+        xy0, xy1, q = extract_correspondences(*desc, *conf, subsample=s)
         p = f"post/extract_correspondences_sub{s}/"
-        o[p + "xy1"], o[p + "xy2"], o[p + "conf"] = xy1, xy2, q
+        o[p + "xy1"], o[p + "xy2"], o[p + "conf"] = xy0, xy1, q
     for s in (8, 4):
         p = f"post/fast_reciprocal_NNs_sub{s}/"
-        o[p + "xy1"], o[p + "xy2"] = fast_reciprocal_nns(desc["res11"], desc["res21"], subsample=s)
+        o[p + "xy1"], o[p + "xy2"] = fast_reciprocal_nns(desc[0], desc[1], subsample=s)
     return o
 
 
@@ -227,27 +248,27 @@ def compare(ref: np.ndarray, ours: np.ndarray):
 
 def run_mode(model, arrays: dict, mode: str, dtype=np.float32):
     model.set_bn_mode(mode)
-    img1 = np.transpose(arrays["input/img1"], (0, 2, 3, 1)).astype(dtype)
-    img2 = np.transpose(arrays["input/img2"], (0, 2, 3, 1)).astype(dtype)
-    sym = jax.device_get(nnx.jit(lambda m, a, b: m.symmetric(a, b, collect=True))(model, img1, img2))
+    img0 = np.transpose(arrays["input/img1"], (0, 2, 3, 1)).astype(dtype)
+    img1 = np.transpose(arrays["input/img2"], (0, 2, 3, 1)).astype(dtype)
+    sym = jax.device_get(nnx.jit(lambda m, a, b: m.symmetric(a, b, collect=True))(model, img0, img1))
     return {**ours_by_fixture_name(first_order(sym), sym), **post_arrays(sym)}
 
 
-def first_order(sym: dict) -> dict:
-    """The order (1, 2) as ``model(img1, img2)`` returns it, read off the symmetric pass (one compile
+def first_order(sym: Symmetric) -> dict:
+    """The order (0, 1) as ``model(img0, img1)`` returns it, read off the symmetric pass (one compile
     instead of two; ``tests/test_model.py`` checks that both are equal). With same-size images both
-    orders ran as one batch ``[order 12; order 21]``, so order 12 is the first half."""
-    (o, *rest) = sym["orders"]
+    orders ran as one batch ``[order (0, 1); order (1, 0)]``, so order (0, 1) is the first half."""
+    (o, *rest) = sym.orders
     if rest:
-        return {**o, "encodings": sym["encodings"]}
+        return {**o, "encodings": sym.encodings}
 
     def half(tree, axis=0):
         return jax.tree.map(lambda v: np.split(np.asarray(v), 2, axis=axis)[0], tree)
 
     dec = o["decoder"]
-    fwd = {k: half(o[k]) for k in ("corresps", "res_a", "res_b", "feat16", "warp_proj")}
+    fwd = {k: half(o[k]) for k in ("corresps", "desc_view0", "desc_view1", "feat16", "warp_proj")}
     fwd["decoder"] = {"embed": half(dec["embed"]), "out": half(dec["out"]), "blocks": half(dec["blocks"], 1)}
-    return {**fwd, "encodings": sym["encodings"]}
+    return {**fwd, "encodings": sym.encodings}
 
 
 def _rel_errors(reference: dict, ours: dict) -> dict:

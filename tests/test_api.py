@@ -42,14 +42,14 @@ def high(matcher, pair):
 
 def test_dense_shapes_and_conventions(low, pair):
     assert low.shape0 == (96, 128) and low.warp_shape0 == (48, 64) and low.desc_shape1 == (48, 64)
-    assert low.warp12.shape == (48, 64, 4) and low.certainty21.shape == (48, 64)
+    assert low.warp_0to1.shape == (48, 64, 4) and low.certainty_1to0.shape == (48, 64)
     assert low.desc0.shape == (2, 48, 64, 24) and low.desc_conf1.shape == (2, 48, 64)
     grid = np.asarray(normalized_grid(48, 64))
-    np.testing.assert_allclose(low.warp12[..., :2], grid, atol=1e-6)  # 0->1: image-0 grid first
-    np.testing.assert_allclose(low.warp21[..., 2:], grid, atol=1e-6)  # 1->0: image 0 first too, grid of 1 last
-    for c in (low.certainty12, low.certainty21):
+    np.testing.assert_allclose(low.warp_0to1[..., :2], grid, atol=1e-6)  # 0->1: image-0 grid first
+    np.testing.assert_allclose(low.warp_1to0[..., 2:], grid, atol=1e-6)  # 1->0: image 0 first too, grid of 1 last
+    for c in (low.certainty_0to1, low.certainty_1to0):
         assert 0 <= float(c.min()) and float(c.max()) <= 1
-    assert np.abs(np.asarray(low.warp12)).max() <= 1
+    assert np.abs(np.asarray(low.warp_0to1)).max() <= 1
     K = pair["K1"].copy()
     K[0] *= 0.5
     K[1, 1:] *= 0.5  # per axis: fx, cx by 64/128; fy, cy by 48/96
@@ -62,8 +62,8 @@ def test_matches_official_post_processing(matcher, micro_meta):
         ref = {k: f[k] for k in f.files if k.startswith(("input/", "official/post/"))}
     r = matcher.match(ref["input/img1_uint8"], ref["input/img2_uint8"])  # 48x64 stays 48x64 at size 64
     p = "official/post/"
-    np.testing.assert_allclose(r.warp12, ref[p + "match12/warp"], atol=1e-5)
-    np.testing.assert_allclose(r.certainty21, ref[p + "match21_inverse/certainty"], atol=1e-3)
+    np.testing.assert_allclose(r.warp_0to1, ref[p + "match12/warp"], atol=1e-5)
+    np.testing.assert_allclose(r.certainty_1to0, ref[p + "match21_inverse/certainty"], atol=1e-3)
     xy0, xy1, conf = matcher.descriptor_matches(r, subsample=8)
     np.testing.assert_array_equal(xy0, ref[p + "extract_correspondences_sub8/xy1"])
     np.testing.assert_array_equal(xy1, ref[p + "extract_correspondences_sub8/xy2"])
@@ -74,11 +74,11 @@ def test_inputs_path_and_grayscale(matcher, pair, low, tmp_path):
     path = tmp_path / "a.png"
     Image.fromarray(pair["image1"]).save(path)
     from_path = matcher.match(path, pair["image2"], pair["K1"], pair["K2"])
-    np.testing.assert_array_equal(from_path.warp12, low.warp12)
+    np.testing.assert_array_equal(from_path.warp_0to1, low.warp_0to1)
     gray = pair["image1"].mean(-1).astype(np.uint8)
     r_gray = matcher.match(gray, pair["image2"])
     r_rgb = matcher.match(np.repeat(gray[..., None], 3, -1), pair["image2"])
-    np.testing.assert_array_equal(r_gray.certainty12, r_rgb.certainty12)
+    np.testing.assert_array_equal(r_gray.certainty_0to1, r_rgb.certainty_0to1)
     assert r_gray.K0 is None
     with pytest.raises(ValueError, match="res must be"):
         matcher.match(gray, gray, res="medium")
@@ -93,7 +93,7 @@ def test_from_pretrained_and_from_config(matcher, pair, low, tmp_path):
     jax.tree.map(np.testing.assert_array_equal, nnx.state(loaded.model), nnx.state(matcher.model))
     assert loaded.bn_mode == "eval" and loaded.model.cnn1.bns[0].mode == "eval"
     random = SpiderMatcher.from_config(matcher.model.cfg, seed=1, coarse_size=64)
-    assert not np.allclose(random.match(pair["image1"], pair["image2"]).warp12, low.warp12)
+    assert not np.allclose(random.match(pair["image1"], pair["image2"]).warp_0to1, low.warp_0to1)
 
 
 @pytest.mark.slow  # compiles the batch-2 pass
@@ -101,9 +101,9 @@ def test_batch_equals_single(matcher, pair, low):
     """Official-mode BatchNorm statistics are per pair, so a pair's result does not depend on its batch."""
     other = make_pair(1, H=96, W=128)
     both = matcher.match_batch([pair["image1"], other["image1"]], [pair["image2"], other["image2"]])
-    np.testing.assert_allclose(both[0].warp12, low.warp12, atol=1e-5)
+    np.testing.assert_allclose(both[0].warp_0to1, low.warp_0to1, atol=1e-5)
     np.testing.assert_allclose(both[0].desc1, low.desc1, atol=1e-5)
-    assert not np.allclose(both[1].warp12, low.warp12)
+    assert not np.allclose(both[1].warp_0to1, low.warp_0to1)
 
 
 def test_sample_and_coordinates(matcher, low):

@@ -14,6 +14,7 @@ import pytest
 from spider_jax.api import SpiderMatcher
 from spider_jax.matching.dense import kde, match_single, sample_threshold_balanced
 from spider_jax.matching.reciprocal import extract_correspondences, fast_reciprocal_nns, grid_seeds
+from spider_jax.parity import SYMMETRIC_FIXTURE_NAMES
 
 DATA = pathlib.Path(__file__).parent / "data"
 
@@ -39,13 +40,16 @@ def _nhwc(a):
     return a[..., 0] if a.shape[-1] == 1 else a
 
 
-def _micro_match(micro, direction, inverse):
-    g = lambda k: _nhwc(micro[f"eval/sym/corresps{direction}/{k}"])  # noqa: E731
+def _micro_match(micro, field, inverse):
+    """``match_single`` of the fixture's symmetric warp ``field`` (``'warp_0to1'`` or ``'warp_1to0'``)."""
+    g = lambda k: _nhwc(micro[f"eval/sym/{SYMMETRIC_FIXTURE_NAMES[field]}/{k}"])  # noqa: E731
     return match_single(g("s1/flow"), g("s1/certainty"), g("s16/certainty"), inverse=inverse)
 
 
-def _micro_res(micro, k):
-    return micro[f"eval/sym/res{k}/desc"][0], micro[f"eval/sym/res{k}/desc_conf"][0]
+def _micro_res(micro, field):
+    """``(desc, desc_conf)`` of batch item 0 of the fixture's symmetric descriptor result ``field``."""
+    name = SYMMETRIC_FIXTURE_NAMES[field]
+    return micro[f"eval/sym/{name}/desc"][0], micro[f"eval/sym/{name}/desc_conf"][0]
 
 
 # ---------------------------------------------------------------- match_single
@@ -62,9 +66,11 @@ def test_match_single_functions(fx, inverse):
     np.testing.assert_allclose(cert[0], fx[ref + "certainty"], rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize("name, direction, inverse", [("match12", "12", False), ("match21_inverse", "21", True)])
-def test_match_single_micro(micro, name, direction, inverse):
-    warp, cert = _micro_match(micro, direction, inverse)
+@pytest.mark.parametrize(
+    "name, field, inverse", [("match12", "warp_0to1", False), ("match21_inverse", "warp_1to0", True)]
+)
+def test_match_single_micro(micro, name, field, inverse):
+    warp, cert = _micro_match(micro, field, inverse)
     assert warp.shape == (1, 48, 64, 4) and cert.shape == (1, 48, 64)
     np.testing.assert_allclose(warp[0], micro[f"eval/post/{name}/warp"], rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(cert[0], micro[f"eval/post/{name}/certainty"], rtol=1e-5, atol=1e-6)
@@ -94,15 +100,15 @@ def test_kde_closed_form():
 
 
 def test_sample_threshold_balanced(micro):
-    warp12, cert12 = _micro_match(micro, "12", False)
-    warp21, cert21 = _micro_match(micro, "21", True)
-    args = (warp12[0], cert12[0], warp21[0], cert21[0])
+    warp_0to1, cert_0to1 = _micro_match(micro, "warp_0to1", False)
+    warp_1to0, cert_1to0 = _micro_match(micro, "warp_1to0", True)
+    args = (warp_0to1[0], cert_0to1[0], warp_1to0[0], cert_1to0[0])
     # 2935 of the 6144 pixels have a positive certainty (eval-mode flows often leave the image), so up
     # to 4 num = 2800 candidates are drawn from positive weights only, as torch requires.
     matches, cert = sample_threshold_balanced(jax.random.key(0), *args, num=700)
     assert matches.shape == (700, 4) and cert.shape == (700,)
-    pool = np.concatenate([np.asarray(warp12[0]).reshape(-1, 4), np.asarray(warp21[0]).reshape(-1, 4)])
-    pool_cert = np.concatenate([np.asarray(cert12[0]).ravel(), np.asarray(cert21[0]).ravel()])
+    pool = np.concatenate([np.asarray(warp_0to1[0]).reshape(-1, 4), np.asarray(warp_1to0[0]).reshape(-1, 4)])
+    pool_cert = np.concatenate([np.asarray(cert_0to1[0]).ravel(), np.asarray(cert_1to0[0]).ravel()])
     assert (pool_cert > 0).sum() == 2935
     pool_cert = np.where(pool_cert > 0.05, 1.0, pool_cert)
     rows = {tuple(r): i for i, r in enumerate(pool)}
@@ -114,8 +120,8 @@ def test_sample_threshold_balanced(micro):
     other, _ = sample_threshold_balanced(jax.random.key(1), *args, num=700)
     np.testing.assert_array_equal(matches, again)
     assert not np.array_equal(np.asarray(matches), np.asarray(other))
-    kpts1, kpts2 = SpiderMatcher.to_pixel_coordinates(matches, 48, 64, 48, 64)
-    assert (kpts1 >= 0).all() and (kpts1[:, 0] <= 64).all() and (kpts2[:, 1] <= 48).all()
+    kpts0, kpts1 = SpiderMatcher.to_pixel_coordinates(matches, 48, 64, 48, 64)
+    assert (kpts0 >= 0).all() and (kpts0[:, 0] <= 64).all() and (kpts1[:, 1] <= 48).all()
 
 
 def test_sampling_avoids_isolated_and_zero_weight():
@@ -149,33 +155,34 @@ def test_fast_nn_l2_matches_kdtree(fx):
 
 
 @pytest.mark.parametrize("S", [8, 4])
-def test_fast_nn_micro_res11_res21(micro, S):
-    # The fixture's pair is (res11, res21): image 1 in the 1->2 pass against image 2 in the same pass.
-    xy1, xy2 = fast_reciprocal_nns(_micro_res(micro, "11")[0], _micro_res(micro, "21")[0], subsample=S)
-    np.testing.assert_array_equal(xy1, micro[f"eval/post/fast_reciprocal_NNs_sub{S}/xy1"])
-    np.testing.assert_array_equal(xy2, micro[f"eval/post/fast_reciprocal_NNs_sub{S}/xy2"])
+def test_fast_nn_micro_order_0to1(micro, S):
+    # The fixture's pair is image 0 against image 1, both from the order (0, 1); its xy1 / xy2 are ours 0 / 1.
+    xy0, xy1 = fast_reciprocal_nns(_micro_res(micro, "desc0_0to1")[0], _micro_res(micro, "desc1_0to1")[0], subsample=S)
+    np.testing.assert_array_equal(xy0, micro[f"eval/post/fast_reciprocal_NNs_sub{S}/xy1"])
+    np.testing.assert_array_equal(xy1, micro[f"eval/post/fast_reciprocal_NNs_sub{S}/xy2"])
 
 
 @pytest.mark.parametrize("S", [8, 16])
 def test_extract_correspondences_micro(micro, S):
-    (d11, q11), (d21, q21), (d12, q12), (d22, q22) = (_micro_res(micro, k) for k in ("11", "21", "12", "22"))
-    xy1, xy2, conf = extract_correspondences(d11, d21, d12, d22, q11, q21, q12, q22, subsample=S)
+    fields = ("desc0_0to1", "desc1_0to1", "desc0_1to0", "desc1_1to0")
+    desc, conf = zip(*(_micro_res(micro, k) for k in fields))
+    xy0, xy1, conf = extract_correspondences(*desc, *conf, subsample=S)
     ref = f"eval/post/extract_correspondences_sub{S}/"
-    np.testing.assert_array_equal(xy1, micro[ref + "xy1"])
-    np.testing.assert_array_equal(xy2, micro[ref + "xy2"])
+    np.testing.assert_array_equal(xy0, micro[ref + "xy1"])
+    np.testing.assert_array_equal(xy1, micro[ref + "xy2"])
     np.testing.assert_allclose(conf, micro[ref + "conf"], rtol=1e-6)
     assert conf.dtype == np.float32
 
 
 def test_fast_nn_returns_mutual_nearest_neighbours():
     rng = np.random.default_rng(0)
-    d1 = rng.standard_normal((20, 30, 8)).astype(np.float32)
-    d2 = rng.standard_normal((25, 17, 8)).astype(np.float32)
-    idx1, idx2 = fast_reciprocal_nns(d1, d2, subsample=3, ret_xy=False)
-    sim = d1.reshape(-1, 8) @ d2.reshape(-1, 8).T
-    assert len(idx1) > 0
-    np.testing.assert_array_equal(sim[idx1].argmax(1), idx2)
-    np.testing.assert_array_equal(sim[:, idx2].argmax(0), idx1)
-    keys = idx1 * sim.shape[1] + idx2
-    assert (np.diff(keys) > 0).all()  # unique, sorted by idx1 then idx2
+    d0 = rng.standard_normal((20, 30, 8)).astype(np.float32)
+    d1 = rng.standard_normal((25, 17, 8)).astype(np.float32)
+    idx0, idx1 = fast_reciprocal_nns(d0, d1, subsample=3, ret_xy=False)
+    sim = d0.reshape(-1, 8) @ d1.reshape(-1, 8).T
+    assert len(idx0) > 0
+    np.testing.assert_array_equal(sim[idx0].argmax(1), idx1)
+    np.testing.assert_array_equal(sim[:, idx1].argmax(0), idx0)
+    keys = idx0 * sim.shape[1] + idx1
+    assert (np.diff(keys) > 0).all()  # unique, sorted by idx0 then idx1
     np.testing.assert_array_equal(grid_seeds(5, 7, 4), [2 * 7 + 2, 2 * 7 + 6])

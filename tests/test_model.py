@@ -169,15 +169,15 @@ def test_symmetric_shapes_mixed_sizes(micro_model, sym_fn):
     micro_model.set_bn_mode("eval")
     out = sym_fn(micro_model, _images(2, 48, 64, 0), _images(2, 64, 32, 1))
     cfg = micro_model.cfg
-    chex.assert_shape(out["corresps12"][1]["flow"], (2, 48, 64, 2))
-    chex.assert_shape(out["corresps21"][1]["flow"], (2, 64, 32, 2))
-    chex.assert_shape(out["corresps12"][16]["gm_cls"], (2, 3, 4, cfg.cls_res**2))
-    chex.assert_shape(out["corresps21"][8]["certainty"], (2, 8, 4))
-    chex.assert_shape([out["res11"]["desc"], out["res12"]["desc"]], [(2, 48, 64, 24)] * 2)
-    chex.assert_shape([out["res21"]["desc_conf"], out["res22"]["desc_conf"]], [(2, 64, 32)] * 2)
-    chex.assert_type(out["corresps12"][1]["flow"], jnp.float32)
-    chex.assert_tree_all_finite(out["corresps12"])
-    np.testing.assert_allclose(jnp.linalg.norm(out["res11"]["desc"], axis=-1), 1.0, atol=1e-5)
+    chex.assert_shape(out.warp_0to1[1]["flow"], (2, 48, 64, 2))
+    chex.assert_shape(out.warp_1to0[1]["flow"], (2, 64, 32, 2))
+    chex.assert_shape(out.warp_0to1[16]["gm_cls"], (2, 3, 4, cfg.cls_res**2))
+    chex.assert_shape(out.warp_1to0[8]["certainty"], (2, 8, 4))
+    chex.assert_shape([out.desc0_0to1["desc"], out.desc0_1to0["desc"]], [(2, 48, 64, 24)] * 2)
+    chex.assert_shape([out.desc1_0to1["desc_conf"], out.desc1_1to0["desc_conf"]], [(2, 64, 32)] * 2)
+    chex.assert_type(out.warp_0to1[1]["flow"], jnp.float32)
+    chex.assert_tree_all_finite(out.warp_0to1)
+    np.testing.assert_allclose(jnp.linalg.norm(out.desc0_0to1["desc"], axis=-1), 1.0, atol=1e-5)
 
 
 def _assert_close_to_scale(got, want, tol: float):
@@ -197,8 +197,9 @@ def test_batched_pairs_equal_single_pairs(micro_model, sym_fn, mode):
     batched = sym_fn(micro_model, a, b)
     single = sym_fn(micro_model, a[1:2], b[1:2])
     pick = lambda t: jax.tree.map(lambda x: x[1:2], t)  # noqa: E731
-    for key in ("corresps12", "corresps21", "res22"):
-        out, alone = (batched[key], single[key]) if key == "res22" else (batched[key][1], single[key][1])
+    for key in ("warp_0to1", "warp_1to0", "desc1_1to0"):
+        out, alone = getattr(batched, key), getattr(single, key)
+        out, alone = (out, alone) if key.startswith("desc") else (out[1], alone[1])
         _assert_close_to_scale(pick(out), alone, 1e-4)
 
 
@@ -210,10 +211,11 @@ def test_heads_image_by_image_equal_the_batched_heads(micro_model, sym_fn, mode)
     a, b = _images(2, 48, 64, 8), _images(2, 48, 64, 9)
     mapped = sym_fn(micro_model, a, b)
     batched = nnx.jit(lambda m, x, y: m.symmetric(x, y, collect=True))(micro_model, a, b)
-    for key in ("res11", "res21", "res22", "res12"):
-        assert set(mapped[key]) == {"desc", "desc_conf"} and "fuse2_1/y" in batched[key]
+    for key in ("desc0_0to1", "desc1_0to1", "desc1_1to0", "desc0_1to0"):
+        one, all_maps = getattr(mapped, key), getattr(batched, key)
+        assert set(one) == {"desc", "desc_conf"} and "fuse2_1/y" in all_maps
         for field in ("desc", "desc_conf"):
-            chex.assert_trees_all_close(mapped[key][field], batched[key][field], atol=1e-5, rtol=1e-5)
+            chex.assert_trees_all_close(one[field], all_maps[field], atol=1e-5, rtol=1e-5)
 
 
 def test_forward_equals_first_order_of_symmetric(micro_model, sym_fn):
@@ -221,8 +223,8 @@ def test_forward_equals_first_order_of_symmetric(micro_model, sym_fn):
     a, b = _images(1, 48, 64, 4), _images(1, 48, 64, 5)
     fwd = nnx.jit(lambda m, x, y: m(x, y))(micro_model, a, b)
     sym = sym_fn(micro_model, a, b)
-    chex.assert_trees_all_close(fwd["corresps"][1]["flow"], sym["corresps12"][1]["flow"], atol=1e-5)
-    chex.assert_trees_all_close(fwd["res_b"]["desc"], sym["res21"]["desc"], atol=1e-5)
+    chex.assert_trees_all_close(fwd["corresps"][1]["flow"], sym.warp_0to1[1]["flow"], atol=1e-5)
+    chex.assert_trees_all_close(fwd["desc_view1"]["desc"], sym.desc1_0to1["desc"], atol=1e-5)
 
 
 def test_highres_refinement_shapes(micro_model, sym_fn):
@@ -230,12 +232,12 @@ def test_highres_refinement_shapes(micro_model, sym_fn):
     lo0, lo1 = _images(1, 48, 64, 6), _images(1, 48, 64, 7)
     low = sym_fn(micro_model, lo0, lo1)
     hi0, hi1 = _images(1, 96, 128, 8), _images(1, 96, 128, 9)
-    c12, c21 = nnx.jit(lambda m, a, b, l12, l21: m.refine_highres(a, b, l12, l21))(
-        micro_model, hi0, hi1, low["corresps12"][1], low["corresps21"][1]
+    c01, c10 = nnx.jit(lambda m, a, b, l01, l10: m.refine_highres(a, b, l01, l10))(
+        micro_model, hi0, hi1, low.warp_0to1[1], low.warp_1to0[1]
     )
-    assert sorted(c12) == [1, 2, 4, 8]
-    chex.assert_shape([c12[1]["flow"], c21[1]["flow"]], [(1, 96, 128, 2)] * 2)
-    chex.assert_tree_all_finite((c12, c21))
+    assert sorted(c01) == [1, 2, 4, 8]
+    chex.assert_shape([c01[1]["flow"], c10[1]["flow"]], [(1, 96, 128, 2)] * 2)
+    chex.assert_tree_all_finite((c01, c10))
 
 
 @pytest.mark.parametrize(

@@ -48,12 +48,12 @@ def test_training_forward_is_the_symmetric_inference(micro_model, head):
         return jax.tree.map(lambda a, b: jnp.concatenate([a, b]), x, y)
 
     if head == "warp":
-        assert set(train) >= {"corresps"} and "res_a" not in train  # only the trained head runs
-        chex.assert_trees_all_close(train["corresps"], cat(sym["corresps12"], sym["corresps21"]), atol=1e-6)
+        assert set(train) >= {"corresps"} and "desc_view0" not in train  # only the trained head runs
+        chex.assert_trees_all_close(train["corresps"], cat(sym.warp_0to1, sym.warp_1to0), atol=1e-6)
     else:
         assert "corresps" not in train
-        chex.assert_trees_all_close(train["res_a"], cat(sym["res11"], sym["res22"]), atol=1e-6)
-        chex.assert_trees_all_close(train["res_b"], cat(sym["res21"], sym["res12"]), atol=1e-6)
+        chex.assert_trees_all_close(train["desc_view0"], cat(sym.desc0_0to1, sym.desc1_1to0), atol=1e-6)
+        chex.assert_trees_all_close(train["desc_view1"], cat(sym.desc1_0to1, sym.desc0_1to0), atol=1e-6)
 
 
 # Measured on the micro fixture pair (48x64, official BatchNorm mode, 2-core CPU): official precision moves
@@ -77,17 +77,18 @@ def test_precision_deviation_is_bounded(micro_model, precision):
     finally:
         set_precision(micro_model, "float32")
     median_px, p90_px, min_cos = BOUNDS[precision]
-    for c in ("corresps12", "corresps21"):
-        chex.assert_type([out[c][1]["flow"], out[c][1]["certainty"]], jnp.float32)
-        err = np.linalg.norm((out[c][1]["flow"] - ref[c][1]["flow"]) * np.array([w / 2, h / 2]), axis=-1)
+    for c in ("warp_0to1", "warp_1to0"):
+        got, want = getattr(out, c)[1], getattr(ref, c)[1]
+        chex.assert_type([got["flow"], got["certainty"]], jnp.float32)
+        err = np.linalg.norm((got["flow"] - want["flow"]) * np.array([w / 2, h / 2]), axis=-1)
         assert 1e-3 < np.median(err) < median_px and np.percentile(err, 90) < p90_px, (c, np.median(err))
-        cert = np.abs(jax.nn.sigmoid(out[c][1]["certainty"]) - jax.nn.sigmoid(ref[c][1]["certainty"]))
+        cert = np.abs(jax.nn.sigmoid(got["certainty"]) - jax.nn.sigmoid(want["certainty"]))
         assert cert.mean() < 0.03
-    for r in ("res11", "res21", "res22", "res12"):
-        chex.assert_type(out[r]["desc"], jnp.float32)
-        assert np.mean(np.sum(out[r]["desc"] * ref[r]["desc"], -1)) > min_cos
+    for r in ("desc0_0to1", "desc1_0to1", "desc1_1to0", "desc0_1to0"):
+        chex.assert_type(getattr(out, r)["desc"], jnp.float32)
+        assert np.mean(np.sum(getattr(out, r)["desc"] * getattr(ref, r)["desc"], -1)) > min_cos
     again = jax.device_get(_sym(micro_model, img0, img1))  # float32 again: bit for bit the reference
-    chex.assert_trees_all_equal(again["corresps12"][1], ref["corresps12"][1])
+    chex.assert_trees_all_equal(again.warp_0to1[1], ref.warp_0to1[1])
 
 
 def test_policy_names_are_checked(micro_model):

@@ -1,7 +1,8 @@
 """Warp -> dense match field -> balanced sparse matches (``spider/utils/utils.py``).
 
 Coordinates are normalized (``[-1, 1]``, pixel centres at ``-1 + (2 i + 1) / N``, ``(x, y)`` order, see
-:mod:`spider_jax.geometry.coords`). A dense warp has the column order ``[xA, yA, xB, yB]``.
+:mod:`spider_jax.geometry.coords`). A dense warp has the column order ``[x0, y0, x1, y1]``: image 0 first in
+both directions.
 """
 
 from __future__ import annotations
@@ -29,11 +30,11 @@ def match_single(flow, certainty, cert16, inverse: bool = False):
       flow: ``[B, h, w, 2]`` normalized positions in the other image of every pixel of this one.
       certainty: ``[B, h, w]`` logits at the same resolution.
       cert16: ``[B, h16, w16]`` logits at scale 16 (in hi-res mode: those of the 512 pass).
-      inverse: False for the 1->2 warp (``[grid_A, flow]``), True for the 2->1 warp, which is then written
-        in image-1-first order (``[flow, grid_B]``).
+      inverse: False for the warp 0 -> 1 (``[grid_0, flow]``), True for the warp 1 -> 0, which is then
+        written image 0 first (``[flow, grid_1]``).
 
     Returns:
-      warp ``[B, h, w, 4]`` as ``[xA, yA, xB, yB]`` and certainty ``[B, h, w]`` in ``[0, 1]``.
+      warp ``[B, h, w, 4]`` as ``[x0, y0, x1, y1]`` and certainty ``[B, h, w]`` in ``[0, 1]``.
     """
     b, h, w, _ = flow.shape
     low = resize_bilinear(cert16[..., None], (h, w))[..., 0]
@@ -87,7 +88,7 @@ def _sample_without_replacement(key, weights, num: int):
 
 
 @partial(jax.jit, static_argnames=("num",))
-def sample_threshold_balanced(key, warp12, cert12, warp21_inverse, cert21, num: int = 5000, thr: float = 0.05):
+def sample_threshold_balanced(key, warp_0to1, cert_0to1, warp_1to0, cert_1to0, num: int = 5000, thr: float = 0.05):
     """Balanced sampling of both warp directions (official ``sample_symmetric``, mode
     ``threshold_balanced``).
 
@@ -97,14 +98,16 @@ def sample_threshold_balanced(key, warp12, cert12, warp21_inverse, cert21, num: 
 
     Args:
       key: ``jax.random`` key.
-      warp12, cert12: ``[h1, w1, 4]``, ``[h1, w1]`` from ``match_single(..., inverse=False)`` (batch dropped).
-      warp21_inverse, cert21: ``[h2, w2, 4]``, ``[h2, w2]`` from ``match_single(..., inverse=True)``.
+      warp_0to1, cert_0to1: ``[h0, w0, 4]``, ``[h0, w0]`` from ``match_single(..., inverse=False)`` (batch
+        dropped).
+      warp_1to0, cert_1to0: ``[h1, w1, 4]``, ``[h1, w1]`` from ``match_single(..., inverse=True)`` (image 0
+        first).
 
     Returns:
-      matches ``[num', 4]`` normalized ``[xA, yA, xB, yB]`` and their thresholded certainty ``[num']``.
+      matches ``[num', 4]`` normalized ``[x0, y0, x1, y1]`` and their thresholded certainty ``[num']``.
     """
-    matches = jnp.concatenate([warp12.reshape(-1, 4), warp21_inverse.reshape(-1, 4)])
-    cert = jnp.concatenate([cert12.reshape(-1), cert21.reshape(-1)])
+    matches = jnp.concatenate([warp_0to1.reshape(-1, 4), warp_1to0.reshape(-1, 4)])
+    cert = jnp.concatenate([cert_0to1.reshape(-1), cert_1to0.reshape(-1)])
     cert = jnp.where(cert > thr, 1.0, cert)
     key_good, key_balanced = jax.random.split(key)
     good = _sample_without_replacement(key_good, cert, min(4 * num, cert.shape[0]))

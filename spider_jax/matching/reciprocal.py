@@ -88,33 +88,33 @@ def grid_seeds(h: int, w: int, subsample: int) -> np.ndarray:
     return np.unique(xs.ravel() + w * ys.ravel()).astype(np.int64)
 
 
-def _reciprocal_flat(db1: _Database, db2: _Database, seeds: np.ndarray, max_iter: int):
-    """MASt3R's alternating NN iterations from ``seeds`` (flat indices of image 1).
+def _reciprocal_flat(db0: _Database, db1: _Database, seeds: np.ndarray, max_iter: int):
+    """MASt3R's alternating NN iterations from ``seeds`` (flat indices of image 0, ``db0``'s).
 
-    A seed converges when its match stops moving (then ``(idx1, idx2)`` is a mutual NN pair); the others
-    are dropped after ``max_iter`` rounds. Returns the converged ``(idx1, idx2)``, unsorted.
+    A seed converges when its match stops moving (then ``(idx0, idx1)`` is a mutual NN pair); the others
+    are dropped after ``max_iter`` rounds. Returns the converged ``(idx0, idx1)``, unsorted.
     """
-    idx1 = seeds.copy()
-    idx2 = np.full_like(idx1, -1)
-    old1, old2 = idx1.copy(), idx2.copy()
-    active = np.ones(len(idx1), bool)
+    idx0 = seeds.copy()
+    idx1 = np.full_like(idx0, -1)
+    old0, old1 = idx0.copy(), idx1.copy()
+    active = np.ones(len(idx0), bool)
     for _ in range(max_iter):
         if not active.any():
             break
-        idx2[active] = _nearest(db1, idx1[active], db2)
-        active &= old2 != idx2
-        if active.any():
-            idx1[active] = _nearest(db2, idx2[active], db1)
+        idx1[active] = _nearest(db0, idx0[active], db1)
         active &= old1 != idx1
-        old1[:], old2[:] = idx1, idx2
-    return idx1[~active], idx2[~active]
+        if active.any():
+            idx0[active] = _nearest(db1, idx1[active], db0)
+        active &= old0 != idx0
+        old0[:], old1[:] = idx0, idx1
+    return idx0[~active], idx1[~active]
 
 
-def unique_pairs(idx1: np.ndarray, idx2: np.ndarray, n2: int):
-    """Unique ``(idx1, idx2)`` pairs sorted by ``idx1`` then ``idx2``, and the index of each pair's first
-    occurrence (MASt3R's ``merge_corres``; ``n2`` = number of pixels of image 2)."""
-    keys, first = np.unique(np.asarray(idx1, np.int64) * n2 + idx2, return_index=True)
-    return keys // n2, keys % n2, first
+def unique_pairs(idx0: np.ndarray, idx1: np.ndarray, n1: int):
+    """Unique ``(idx0, idx1)`` pairs sorted by ``idx0`` then ``idx1``, and the index of each pair's first
+    occurrence (MASt3R's ``merge_corres``; ``n1`` = number of pixels of image 1)."""
+    keys, first = np.unique(np.asarray(idx0, np.int64) * n1 + idx1, return_index=True)
+    return keys // n1, keys % n1, first
 
 
 def _to_xy(flat: np.ndarray, w: int) -> np.ndarray:
@@ -122,54 +122,65 @@ def _to_xy(flat: np.ndarray, w: int) -> np.ndarray:
     return np.stack([flat % w, flat // w], axis=-1).astype(np.int64)
 
 
-def fast_reciprocal_nns(desc1, desc2, subsample: int = 8, max_iter: int = 10, dist: str = "dot", ret_xy=True):
+def fast_reciprocal_nns(desc0, desc1, subsample: int = 8, max_iter: int = 10, dist: str = "dot", ret_xy=True):
     """Mutual nearest neighbours reached from a seed grid (MASt3R ``fast_reciprocal_NNs``).
 
     Args:
-      desc1: ``[H1, W1, D]`` descriptors of image 1 (seeds live here). desc2: ``[H2, W2, D]``.
+      desc0: ``[H0, W0, D]`` descriptors of image 0 (seeds live here). desc1: ``[H1, W1, D]``, image 1's.
       subsample: seed stride S (16 at low resolution, 8 in the hi-res coarse pass).
       max_iter: alternating NN rounds. dist: ``'dot'`` (SPIDER/MASt3R) or ``'l2'``.
       ret_xy: return ``(x, y)`` pixel indices; otherwise flat indices ``y * W + x``.
 
     Returns:
-      ``xy1 [M, 2]``, ``xy2 [M, 2]`` int64 (or ``idx1 [M]``, ``idx2 [M]``): unique converged pairs sorted
-      by flat index in image 1, then in image 2.
+      ``xy0 [M, 2]``, ``xy1 [M, 2]`` int64 (or ``idx0 [M]``, ``idx1 [M]``): unique converged pairs sorted
+      by flat index in image 0, then in image 1.
     """
-    (h1, w1, _), (h2, w2, _) = desc1.shape, desc2.shape
-    seeds = grid_seeds(h1, w1, subsample)
-    idx1, idx2 = _reciprocal_flat(_Database(desc1, dist), _Database(desc2, dist), seeds, max_iter)
-    idx1, idx2, _ = unique_pairs(idx1, idx2, h2 * w2)
+    (h0, w0, _), (h1, w1, _) = desc0.shape, desc1.shape
+    seeds = grid_seeds(h0, w0, subsample)
+    idx0, idx1 = _reciprocal_flat(_Database(desc0, dist), _Database(desc1, dist), seeds, max_iter)
+    idx0, idx1, _ = unique_pairs(idx0, idx1, h1 * w1)
     if not ret_xy:
-        return idx1, idx2
-    return _to_xy(idx1, w1), _to_xy(idx2, w2)
+        return idx0, idx1
+    return _to_xy(idx0, w0), _to_xy(idx1, w1)
 
 
 def extract_correspondences(
-    desc11, desc21, desc12, desc22, conf11, conf21, conf12, conf22, subsample: int = 8, max_iter: int = 10
+    desc0_0to1,
+    desc1_0to1,
+    desc0_1to0,
+    desc1_1to0,
+    conf0_0to1,
+    conf1_0to1,
+    conf0_1to0,
+    conf1_1to0,
+    subsample: int = 8,
+    max_iter: int = 10,
 ):
     """Symmetric descriptor matches of a pair (MASt3R ``sparse_ga.extract_correspondences``).
 
-    Naming as in the symmetric inference: ``res11`` = head1(img1 | order 12), ``res21`` = head2(img2 | 12),
-    ``res22`` = head1(img2 | 21), ``res12`` = head2(img1 | 21). The pairs (11, 21) and (12, 22) are
-    matched both ways with MASt3R's iterations (dot product); the four lists are merged into unique pairs,
-    and the first occurrence in the order (11, 21) then (12, 22) provides ``conf = sqrt(q1 q2)``.
+    Naming as :class:`~spider_jax.models.spider.Symmetric`: ``descK_0to1`` describes image ``K`` in the
+    order (0, 1), ``descK_1to0`` in the order (1, 0). The pairs of each order, (``desc0_0to1``,
+    ``desc1_0to1``) and (``desc0_1to0``, ``desc1_1to0``), are matched both ways with MASt3R's iterations
+    (dot product); the four lists are merged into unique pairs, and the first occurrence in the order
+    (0, 1) then (1, 0) provides ``conf = sqrt(q0 q1)``.
 
     Args:
-      desc11, desc12: ``[H1, W1, D]``; desc21, desc22: ``[H2, W2, D]``; confXY: ``[H, W]`` matching maps.
+      desc0_*: ``[H0, W0, D]``; desc1_*: ``[H1, W1, D]``; conf*: ``[H, W]`` matching maps of the same names.
 
     Returns:
-      ``xy1 [M, 2]``, ``xy2 [M, 2]`` int64 pixel indices ``(x, y)`` and ``conf [M]`` float32.
+      ``xy0 [M, 2]``, ``xy1 [M, 2]`` int64 pixel indices ``(x, y)`` and ``conf [M]`` float32.
     """
-    (h1, w1), (h2, w2) = desc11.shape[:2], desc21.shape[:2]
-    idx1, idx2, q1, q2 = [], [], [], []
-    for d1, d2, c1, c2 in [(desc11, desc21, conf11, conf21), (desc12, desc22, conf12, conf22)]:
-        db1, db2 = _Database(d1, "dot"), _Database(d2, "dot")
-        a1, a2 = _reciprocal_flat(db1, db2, grid_seeds(h1, w1, subsample), max_iter)
-        b2, b1 = _reciprocal_flat(db2, db1, grid_seeds(h2, w2, subsample), max_iter)
+    (h0, w0), (h1, w1) = desc0_0to1.shape[:2], desc1_0to1.shape[:2]
+    idx0, idx1, q0, q1 = [], [], [], []
+    orders = [(desc0_0to1, desc1_0to1, conf0_0to1, conf1_0to1), (desc0_1to0, desc1_1to0, conf0_1to0, conf1_1to0)]
+    for d0, d1, c0, c1 in orders:
+        db0, db1 = _Database(d0, "dot"), _Database(d1, "dot")
+        a0, a1 = _reciprocal_flat(db0, db1, grid_seeds(h0, w0, subsample), max_iter)
+        b1, b0 = _reciprocal_flat(db1, db0, grid_seeds(h1, w1, subsample), max_iter)
+        idx0.append(np.r_[a0, b0])
         idx1.append(np.r_[a1, b1])
-        idx2.append(np.r_[a2, b2])
+        q0.append(np.asarray(c0, np.float32).ravel()[idx0[-1]])
         q1.append(np.asarray(c1, np.float32).ravel()[idx1[-1]])
-        q2.append(np.asarray(c2, np.float32).ravel()[idx2[-1]])
-    idx1, idx2, first = unique_pairs(np.concatenate(idx1), np.concatenate(idx2), h2 * w2)
-    conf = np.sqrt(np.concatenate(q1)[first] * np.concatenate(q2)[first])
-    return _to_xy(idx1, w1), _to_xy(idx2, w2), conf
+    idx0, idx1, first = unique_pairs(np.concatenate(idx0), np.concatenate(idx1), h1 * w1)
+    conf = np.sqrt(np.concatenate(q0)[first] * np.concatenate(q1)[first])
+    return _to_xy(idx0, w0), _to_xy(idx1, w1), conf

@@ -130,21 +130,21 @@ class Backbone(nnx.Module):
         out, per_block = scan_stack(self.enc_blocks, lambda blk, t: blk(t, rope), tokens, collect=collect)
         return {"patch_tokens": tokens, "out": self.enc_norm(out), "blocks": per_block}
 
-    def decode(self, enc1, enc2, grid1, grid2, *, collect: bool = False):
-        """Run both decoders for the order (1, 2).
+    def decode(self, enc0, enc1, grid0, grid1, *, collect: bool = False):
+        """Run both decoders for the ordered pair (view 0, view 1).
 
-        Image 1 goes through ``dec_blocks`` and image 2 through ``dec_blocks2``; each layer reads both
-        previous outputs. ``grid{k}`` is the ``(h, w)`` token grid of image ``k``. Returns the
+        View 0 goes through ``dec_blocks`` and view 1 through ``dec_blocks2``; each layer reads both
+        previous outputs. ``grid{k}`` is the ``(h, w)`` token grid of view ``k``. Returns the
         ``dec_norm``-ed last outputs ``[B, N_k, dec_dim]`` (and the per-block ones when ``collect``).
         """
         dim, heads = self.cfg.dec_dim, self.cfg.dec_heads
-        rope1, rope2 = self._rope(grid1, dim, heads), self._rope(grid2, dim, heads)
-        f1, f2 = self.decoder_embed(enc1), self.decoder_embed(enc2)
+        rope0, rope1 = self._rope(grid0, dim, heads), self._rope(grid1, dim, heads)
+        f0, f1 = self.decoder_embed(enc0), self.decoder_embed(enc1)
         pair = nnx.List([self.dec_blocks, self.dec_blocks2])  # both stacks share the depth axis
 
         def step(blocks, carry):
-            x1, x2 = carry
-            return blocks[0](x1, x2, rope1, rope2), blocks[1](x2, x1, rope2, rope1)
+            x0, x1 = carry
+            return blocks[0](x0, x1, rope0, rope1), blocks[1](x1, x0, rope1, rope0)
 
-        (d1, d2), per_block = scan_stack(pair, step, (f1, f2), collect=collect)
-        return {"embed": (f1, f2), "out": (self.dec_norm(d1), self.dec_norm(d2)), "blocks": per_block}
+        (d0, d1), per_block = scan_stack(pair, step, (f0, f1), collect=collect)
+        return {"embed": (f0, f1), "out": (self.dec_norm(d0), self.dec_norm(d1)), "blocks": per_block}

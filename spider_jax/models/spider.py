@@ -11,6 +11,8 @@ multiples of 16. Outputs are NHWC; flows are normalized ``(x, y)`` coordinates i
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 from flax import nnx
@@ -45,13 +47,32 @@ def check_images(img0, img1, patch: int = 16) -> None:
         raise ValueError(f"batch sizes differ: image0 has {img0.shape[0]}, image1 has {img1.shape[0]}")
 
 
+class Symmetric(NamedTuple):
+    """Both orders of a pair (:meth:`SPIDER.symmetric`); a pytree, so it passes through ``jax.jit``.
+
+    ``warp_*`` are per-scale dicts ``{s: {'flow', 'certainty', ...}}`` of the warp head; the ``desc*`` fields
+    are ``{'desc', 'desc_conf', ...}`` of a descriptor head, named by image and order. In an ordered pair
+    ``head1`` describes its first image and ``head2`` its second, so ``desc0_0to1`` and ``desc1_1to0`` are
+    ``head1``'s, ``desc1_0to1`` and ``desc0_1to0`` ``head2``'s.
+    """
+
+    warp_0to1: dict  # order (0, 1): where image 0's pixels land in image 1
+    warp_1to0: dict  # order (1, 0): where image 1's pixels land in image 0
+    desc0_0to1: dict  # head1 on image 0, order (0, 1)
+    desc1_0to1: dict  # head2 on image 1, order (0, 1)
+    desc1_1to0: dict  # head1 on image 1, order (1, 0)
+    desc0_1to0: dict  # head2 on image 0, order (1, 0)
+    encodings: tuple  # (e0, e1): :meth:`SPIDER.encode` of image 0 and image 1
+    orders: tuple  # the :meth:`SPIDER._order` dicts: one batched [order (0, 1); order (1, 0)], or one per order
+
+
 def swap_halves(x):
-    """``[x_a; x_b] -> [x_b; x_a]`` along the batch axis (pytree-wise)."""
+    """``[x_0; x_1] -> [x_1; x_0]`` along the batch axis (pytree-wise)."""
     return jax.tree.map(lambda v: jnp.concatenate(jnp.split(v, 2)[::-1]), x)
 
 
 def _half(x, i: int):
-    """Half ``i`` of ``[x_a; x_b]`` along the batch axis (pytree-wise)."""
+    """Half ``i`` of ``[x_0; x_1]`` along the batch axis (pytree-wise)."""
     return jax.tree.map(lambda v: jnp.split(v, 2)[i], x)
 
 
@@ -129,23 +150,30 @@ class SPIDER(nnx.Module):
         return self.encode(img0, collect=collect, heads=heads), self.encode(img1, collect=collect, heads=heads), None
 
     # -- per-order work -------------------------------------------------------------------------
-    def _order(self, ea: dict, eb: dict, *, collect: bool = False, heads: tuple[str, ...] = HEADS) -> dict:
-        """Decoders + ``heads`` for the order (A, B); ``ea``/``eb`` are :meth:`encode` outputs."""
-        dec = self.backbone.decode(ea["enc"], eb["enc"], ea["grid"], eb["grid"], collect=collect)
-        da, db = dec["out"]
-        fa16, fb16 = features16(ea["enc"], da, ea["grid"]), features16(eb["enc"], db, eb["grid"])
-        out = {"decoder": dec, "feat16": (fa16, fb16)}
+    def _order(self, e0: dict, e1: dict, *, collect: bool = False, heads: tuple[str, ...] = HEADS) -> dict:
+        """Decoders + ``heads`` for one ordered pair (view 0, view 1); ``e0``/``e1`` are :meth:`encode`
+        outputs of its first and second image.
+
+        Returns ``{'decoder', 'feat16': (view 0, view 1)}`` plus, for ``'warp'``, ``'corresps'`` (the warp
+        view 0 → view 1, per scale) and ``'warp_proj'``, and for ``'desc'``, ``'desc_view0'`` (``head1`` on
+        view 0) and ``'desc_view1'`` (``head2`` on view 1).
+        """
+        dec = self.backbone.decode(e0["enc"], e1["enc"], e0["grid"], e1["grid"], collect=collect)
+        d0, d1 = dec["out"]
+        f0, f1 = features16(e0["enc"], d0, e0["grid"]), features16(e1["enc"], d1, e1["grid"])
+        out = {"decoder": dec, "feat16": (f0, f1)}
         if "warp" in heads:
-            pa = {**ea["warp_proj"], 16: self.warp_head.project(16, fa16)}
-            pb = {**eb["warp_proj"], 16: self.warp_head.project(16, fb16)}
-            out.update(corresps=self.warp_head.decode(pa, pb), warp_proj=(pa, pb))
+            p0 = {**e0["warp_proj"], 16: self.warp_head.project(16, f0)}
+            p1 = {**e1["warp_proj"], 16: self.warp_head.project(16, f1)}
+            out.update(corresps=self.warp_head.decode(p0, p1), warp_proj=(p0, p1))
         if "desc" in heads:
-            out["res_a"] = _run_head(self.head1, {**dict(zip(FINE_SCALES, ea["vgg_desc"])), 16: fa16}, collect)
-            out["res_b"] = _run_head(self.head2, {**dict(zip(FINE_SCALES, eb["vgg_desc"])), 16: fb16}, collect)
+            out["desc_view0"] = _run_head(self.head1, {**dict(zip(FINE_SCALES, e0["vgg_desc"])), 16: f0}, collect)
+            out["desc_view1"] = _run_head(self.head2, {**dict(zip(FINE_SCALES, e1["vgg_desc"])), 16: f1}, collect)
         return out
 
     def __call__(self, img0, img1, *, collect: bool = False) -> dict:
-        """One order (0 → 1): ``{'corresps': {s: {...}}, 'res_a': head1(img0), 'res_b': head2(img1)}``."""
+        """One order (0 → 1): :meth:`_order`'s dict (``'corresps'``: warp 0 → 1, ``'desc_view0'``:
+        ``head1(img0)``, ``'desc_view1'``: ``head2(img1)``) plus ``'encodings'`` ``(e0, e1)``."""
         check_images(img0, img1, self.cfg.patch_size)
         e0, e1, _ = self._encode_pair(img0, img1, collect)
         out = self._order(e0, e1, collect=collect)
@@ -156,8 +184,9 @@ class SPIDER(nnx.Module):
         """Both orders of same-size pairs as one batch of ``2B`` ordered pairs ``[(0 → 1); (1 → 0)]``, each
         image encoded once: the pass :meth:`symmetric` splits, and the one training computes its losses on.
 
-        Returns :meth:`_order`'s dict for ``heads`` (``'corresps'``: the warp A → B of every ordered pair,
-        ``'res_a'``: ``head1`` on A, ``'res_b'``: ``head2`` on B) plus ``'encodings'`` ``(e0, e1, e_both)``.
+        Returns :meth:`_order`'s dict for ``heads`` (``'corresps'``: the warp view 0 → view 1 of every ordered
+        pair, ``'desc_view0'``: ``head1`` on view 0, ``'desc_view1'``: ``head2`` on view 1; view 0 is
+        ``[img0; img1]``) plus ``'encodings'`` ``(e0, e1, e_both)``.
         """
         check_images(img0, img1, self.cfg.patch_size)
         if img0.shape != img1.shape:
@@ -169,50 +198,47 @@ class SPIDER(nnx.Module):
         out["encodings"] = (e0, e1, both)
         return out
 
-    def symmetric(self, img0, img1, *, collect: bool = False) -> dict:
-        """Both orders, as the official ``two_symmetric_inference``.
-
-        Returns ``corresps12`` (warp 0→1), ``corresps21`` (warp 1→0) and the descriptor results
-        ``res11 = head1(img0 | 01)``, ``res21 = head2(img1 | 01)``, ``res22 = head1(img1 | 10)``,
-        ``res12 = head2(img0 | 10)``.
-        """
+    def symmetric(self, img0, img1, *, collect: bool = False) -> Symmetric:
+        """Both orders, as the official ``two_symmetric_inference``; see :class:`Symmetric`."""
         check_images(img0, img1, self.cfg.patch_size)
-        if img0.shape == img1.shape:  # same size: both orders as one batch [order 01; order 10]
+        if img0.shape == img1.shape:  # same size: both orders as one batch [order (0, 1); order (1, 0)]
             o = self.both_orders(img0, img1, collect=collect)
             e0, e1, _ = o.pop("encodings")
-            c12, c21 = _half(o["corresps"], 0), _half(o["corresps"], 1)
-            r11, r22 = _half(o["res_a"], 0), _half(o["res_a"], 1)
-            r21, r12 = _half(o["res_b"], 0), _half(o["res_b"], 1)
-            orders = (o,)
-        else:
-            e0, e1, _ = self._encode_pair(img0, img1, collect)
-            o12, o21 = self._order(e0, e1, collect=collect), self._order(e1, e0, collect=collect)
-            c12, c21 = o12["corresps"], o21["corresps"]
-            r11, r21, r22, r12 = o12["res_a"], o12["res_b"], o21["res_a"], o21["res_b"]
-            orders = (o12, o21)
-        return {
-            "corresps12": c12,
-            "corresps21": c21,
-            "res11": r11,
-            "res21": r21,
-            "res22": r22,
-            "res12": r12,
-            "encodings": (e0, e1),
-            "orders": orders,
-        }
+            return Symmetric(
+                warp_0to1=_half(o["corresps"], 0),
+                warp_1to0=_half(o["corresps"], 1),
+                desc0_0to1=_half(o["desc_view0"], 0),
+                desc1_0to1=_half(o["desc_view1"], 0),
+                desc1_1to0=_half(o["desc_view0"], 1),
+                desc0_1to0=_half(o["desc_view1"], 1),
+                encodings=(e0, e1),
+                orders=(o,),
+            )
+        e0, e1, _ = self._encode_pair(img0, img1, collect)
+        o01, o10 = self._order(e0, e1, collect=collect), self._order(e1, e0, collect=collect)
+        return Symmetric(
+            warp_0to1=o01["corresps"],
+            warp_1to0=o10["corresps"],
+            desc0_0to1=o01["desc_view0"],
+            desc1_0to1=o01["desc_view1"],
+            desc1_1to0=o10["desc_view0"],
+            desc0_1to0=o10["desc_view1"],
+            encodings=(e0, e1),
+            orders=(o01, o10),
+        )
 
     def descriptors(self, img0, img1) -> tuple[dict, dict]:
         """Descriptor heads only, one order (the official ``onlyfm_forward``, run on the high-resolution
-        crop pairs): ``(head1(img0 | 01), head2(img1 | 01))``, each ``{'desc', 'desc_conf', ...}``.
+        crop pairs): ``(head1(img0), head2(img1))`` of the order (0, 1), each ``{'desc', 'desc_conf', ...}``.
 
         No warp head and no ``cnn1``. Official-mode BatchNorm statistics are per pair, as in
         :meth:`encode` (the released code pools them over its whole batch of crops instead)."""
         check_images(img0, img1, self.cfg.patch_size)
         e0, e1, _ = self._encode_pair(img0, img1, False, heads=("desc",))
         out = self._order(e0, e1, heads=("desc",))
-        return out["res_a"], out["res_b"]
+        return out["desc_view0"], out["desc_view1"]
 
-    def refine_highres(self, img0, img1, low12: dict, low21: dict) -> tuple[dict, dict]:
+    def refine_highres(self, img0, img1, low_0to1: dict, low_1to0: dict) -> tuple[dict, dict]:
         """High-resolution warp refinement (the official ``two_symmetric_inference_upsample``): ``cnn1`` on the
         large images, refiners 8→1 seeded by a low-resolution pass's scale-1 ``{'flow', 'certainty'}`` in each
         direction."""
@@ -225,4 +251,4 @@ class SPIDER(nnx.Module):
             p0, p1 = (
                 {s: self.warp_head.project(s, f) for s, f in zip(FINE_SCALES, self.cnn1(img))} for img in (img0, img1)
             )
-        return self.warp_head.decode(p0, p1, init=low12), self.warp_head.decode(p1, p0, init=low21)
+        return self.warp_head.decode(p0, p1, init=low_0to1), self.warp_head.decode(p1, p0, init=low_1to0)

@@ -1,10 +1,10 @@
 """Warp head: RoMa-style coarse-to-fine dense matcher (``spider/heads.py: WarpHead``, ``spider/roma.py``).
 
-At scale 16 a Gaussian-process match embedding + a transformer classify every pixel of A into one of
-``cls_res^2`` anchors of B; conv refiners with local correlation then refine the warp at scales
-16, 8, 4, 2, 1. Conventions: maps are NHWC; ``flow [B, h, w, 2]`` holds normalized ``(x, y)``
-coordinates in image B (``spider_jax/geometry/coords.py``); ``certainty [B, h, w]`` is a cumulative
-logit. Between scales flow and certainty are bilinearly resized and carry no gradient.
+At scale 16 a Gaussian-process match embedding + a transformer classify every pixel of view 0 (the first
+image of the ordered pair) into one of ``cls_res^2`` anchors of view 1; conv refiners with local correlation
+then refine the warp at scales 16, 8, 4, 2, 1. Conventions: maps are NHWC; ``flow [B, h, w, 2]`` holds
+normalized ``(x, y)`` coordinates in view 1 (``spider_jax/geometry/coords.py``); ``certainty [B, h, w]`` is
+a cumulative logit. Between scales flow and certainty are bilinearly resized and carry no gradient.
 """
 
 from __future__ import annotations
@@ -46,24 +46,24 @@ def cos_kernel(x, y):
 
 
 class GP(nnx.Module):
-    """GP posterior mean of B's Fourier coordinate embedding, evaluated at A's features (no covariance)."""
+    """GP posterior mean of view 1's Fourier coordinate embedding, evaluated at view 0's features (no covariance)."""
 
     def __init__(self, gp_dim: int, *, rngs: nnx.Rngs):
         self.pos_conv = conv(2, gp_dim, 1, rngs=rngs)
 
-    def __call__(self, fa, fb):
-        """``fa [B, ha, wa, C]``, ``fb [B, hb, wb, C]`` → ``mu [B, ha, wa, gp_dim]`` (float32)."""
-        b, ha, wa, c = fa.shape
-        hb, wb = fb.shape[1:3]
-        basis = jnp.cos(8 * math.pi * self.pos_conv(normalized_grid(hb, wb)[None]))
-        basis = basis.reshape(1, hb * wb, -1)
-        dt = jnp.promote_types(fa.dtype, jnp.float32)  # the GP solve always runs in >= float32
-        x = fa.reshape(b, ha * wa, c).astype(dt)
-        y = fb.reshape(b, hb * wb, c).astype(dt)
-        k_yy = cos_kernel(y, y) + GP_NOISE * jnp.eye(hb * wb, dtype=dt)
+    def __call__(self, f0, f1):
+        """``f0 [B, h0, w0, C]``, ``f1 [B, h1, w1, C]`` → ``mu [B, h0, w0, gp_dim]`` (float32)."""
+        b, h0, w0, c = f0.shape
+        h1, w1 = f1.shape[1:3]
+        basis = jnp.cos(8 * math.pi * self.pos_conv(normalized_grid(h1, w1)[None]))
+        basis = basis.reshape(1, h1 * w1, -1)
+        dt = jnp.promote_types(f0.dtype, jnp.float32)  # the GP solve always runs in >= float32
+        x = f0.reshape(b, h0 * w0, c).astype(dt)
+        y = f1.reshape(b, h1 * w1, c).astype(dt)
+        k_yy = cos_kernel(y, y) + GP_NOISE * jnp.eye(h1 * w1, dtype=dt)
         # K_yy + sigma*I is symmetric positive definite: a Cholesky solve replaces the explicit inverse.
         alpha = spd_solve(k_yy, jnp.broadcast_to(basis, (b, *basis.shape[1:])).astype(dt))
-        return (cos_kernel(x, y) @ alpha).reshape(b, ha, wa, -1)
+        return (cos_kernel(x, y) @ alpha).reshape(b, h0, w0, -1)
 
 
 class MatchBlock(nnx.Module):
@@ -86,7 +86,7 @@ class MatchBlock(nnx.Module):
 
 
 class EmbeddingDecoder(nnx.Module):
-    """Transformer over ``concat(gp posterior, A features)`` tokens → anchor logits + certainty logit."""
+    """Transformer over ``concat(gp posterior, view-0 features)`` tokens → anchor logits + certainty logit."""
 
     def __init__(self, cfg: SpiderConfig, *, rngs: nnx.Rngs):
         dim = cfg.gp_dim + cfg.proj_dims[0]
@@ -137,7 +137,7 @@ class RefineBlock(nnx.Module):
 
 class ConvRefiner(nnx.Module):
     """Predicts a flow delta (2) and a certainty delta (1) at one scale from
-    ``concat(fA, fB(flow), disp_emb(flow - grid), local_corr)`` (blocks in series, no residuals)."""
+    ``concat(f0, f1(flow), disp_emb(flow - grid), local_corr)`` (blocks in series, no residuals)."""
 
     def __init__(self, cfg: SpiderConfig, scale: int, *, rngs: nnx.Rngs):
         i = SCALES.index(scale)
@@ -151,20 +151,20 @@ class ConvRefiner(nnx.Module):
         self.disp_emb = conv(2, cfg.disp_dims[i], 1, rngs=rngs)
         self.remat = False  # recompute in the backward pass (spider_jax.models.policy)
 
-    def __call__(self, fa, fb, flow):
-        return call(self, ConvRefiner._forward, fa, fb, flow)
+    def __call__(self, f0, f1, flow):
+        return call(self, ConvRefiner._forward, f0, f1, flow)
 
-    def _forward(self, fa, fb, flow):
-        b, h, w, _ = fa.shape
+    def _forward(self, f0, f1, flow):
+        b, h, w, _ = f0.shape
         flow = jax.lax.stop_gradient(flow)
-        x_hat = grid_sample(jax.lax.stop_gradient(fb), flow)
+        x_hat = grid_sample(jax.lax.stop_gradient(f1), flow)
         # 40/32 is RoMa's displacement scaling; SPIDER always passes scale_factor = 1
         # (``SPIDER_two._downstream_headwarp`` leaves ``WarpHead.forward``'s default).
         emb = self.disp_emb(1.25 * (flow - normalized_grid(h, w)[None]))
-        parts = [fa, x_hat, emb]
+        parts = [f0, x_hat, emb]
         if self.radius:
-            parts.append(local_correlation(fa, fb, flow, self.radius))
-        d = jnp.concatenate([p.astype(fa.dtype) for p in parts], axis=-1)
+            parts.append(local_correlation(f0, f1, flow, self.radius))
+        d = jnp.concatenate([p.astype(f0.dtype) for p in parts], axis=-1)
         x = self.block1(d)
         for blk in self.hidden_blocks:
             x = blk(x)
@@ -184,8 +184,8 @@ class WarpHead(nnx.Module):
         """Per-image projection of one pyramid level ``[B, h, w, C_s]`` (shared by both directions)."""
         return self.proj[f"s{scale}"](feats)
 
-    def decode(self, pa: dict, pb: dict, init: dict | None = None) -> dict:
-        """Coarse-to-fine warp A→B from projected pyramids ``{s: [B, h_s, w_s, C]}``.
+    def decode(self, p0: dict, p1: dict, init: dict | None = None) -> dict:
+        """Coarse-to-fine warp view 0 → view 1 from the projected pyramids ``{s: [B, h_s, w_s, C]}`` of both views.
 
         ``init`` (high-resolution mode, the official ``two_symmetric_inference_upsample``): a low-resolution
         pass's ``{'flow': [B, h, w, 2], 'certainty': [B, h, w]}``, resized to scale 8; then only refiners 8, 4,
@@ -193,28 +193,28 @@ class WarpHead(nnx.Module):
         Returns ``{s: {'flow', 'certainty', 'delta_flow', 'delta_certainty', 'refiner_input'}}`` plus
         ``'gm_cls' [B, h, w, res^2]``, ``'gm_certainty'``, ``'gp_posterior'`` at ``s = 16``.
         """
-        h1, w1 = pa[1].shape[1:3]
+        h, w = p0[1].shape[1:3]  # scale 1
         scales = SCALES if init is None else SCALES[1:]
         if init is not None:
-            size = pa[8].shape[1:3]
+            size = p0[8].shape[1:3]
             flow = resize_bilinear(init["flow"], size)
             cert = resize_bilinear(init["certainty"][..., None], size)[..., 0]
         out = {}
         for s in scales:
-            fa, fb = pa[s], pb[s]
+            f0, f1 = p0[s], p1[s]
             rec = {}
             if s == 16:
-                post = self.gp(fa, fb)
-                gm_cls, gm_cert = self.embedding_decoder(post, fa)
+                post = self.gp(f0, f1)
+                gm_cls, gm_cert = self.embedding_decoder(post, f0)
                 flow, cert = cls_to_flow_refine(gm_cls), gm_cert
                 rec.update(gm_cls=gm_cls, gm_certainty=gm_cert, gp_posterior=post)
-            delta, dcert, d = self.refiners[f"s{s}"](fa, fb, flow)
-            flow = flow + s * delta / (REFINE_INIT * jnp.array([w1, h1], jnp.float32))
+            delta, dcert, d = self.refiners[f"s{s}"](f0, f1, flow)
+            flow = flow + s * delta / (REFINE_INIT * jnp.array([w, h], jnp.float32))
             cert = cert + dcert
             rec.update(flow=flow, certainty=cert, delta_flow=delta, delta_certainty=dcert, refiner_input=d)
             out[s] = rec
             if s != 1:
-                size = pa[s // 2].shape[1:3]
+                size = p0[s // 2].shape[1:3]
                 flow = jax.lax.stop_gradient(resize_bilinear(flow, size))
                 cert = jax.lax.stop_gradient(resize_bilinear(cert[..., None], size)[..., 0])
         return out

@@ -92,15 +92,16 @@ def init_state(model, cfg: TrainConfig, tx: optax.GradientTransformation):
 
 
 def _orders(batch, key0: str, key1: str):
-    """``(a, b)`` batch fields of the ``2B`` ordered pairs: ``a = [x0; x1]``, ``b = [x1; x0]``."""
-    a = jnp.concatenate([batch[key0], batch[key1]])
-    return a, jnp.concatenate([batch[key1], batch[key0]])
+    """``(view0, view1)`` batch fields of the ``2B`` ordered pairs ``[(0, 1); (1, 0)]``: ``view0 = [x0; x1]``,
+    ``view1 = [x1; x0]``."""
+    view0 = jnp.concatenate([batch[key0], batch[key1]])
+    return view0, jnp.concatenate([batch[key1], batch[key0]])
 
 
 def forward(model, batch, head: str) -> dict:
     """The model's own :meth:`~spider_jax.models.spider.SPIDER.both_orders` pass (the one inference and the
     parity tool run) for the ``2B`` ordered pairs of ``batch``, with only ``head``'s modules: ``'warp'`` →
-    ``{'corresps': ...}``, ``'feature'`` → ``{'res_a', 'res_b'}``. The frozen backbone is not differentiated
+    ``{'corresps': ...}``, ``'feature'`` → ``{'desc_view0', 'desc_view1'}``. The frozen backbone is not differentiated
     (its state is not among the arguments ``jax.grad`` takes), so no backward pass runs through it."""
     return model.both_orders(batch["img0"], batch["img1"], heads=(FORWARD_HEADS[head],))
 
@@ -110,25 +111,25 @@ def warp_loss(model, batch, config: WarpLossConfig = ROMA_CONFIG):
     (per-scale terms, EPE, PCK)."""
     corresps = forward(model, batch, "warp")["corresps"]
     geometry = [_orders(batch, f"{k}0", f"{k}1") for k in ("depth", "cam2world", "K")]
-    (da, db), (ta, tb), (ka, kb) = geometry
-    loss, details = robust_losses(corresps, da, db, ta, tb, ka, kb, config)
+    (d0, d1), (t0, t1), (k0, k1) = geometry
+    loss, details = robust_losses(corresps, d0, d1, t0, t1, k0, k1, config)
     h, w = batch["img0"].shape[1:3]
-    x2, prob = get_gt_warp(da, db, ta, tb, ka, kb, h, w, config.rel_depth_thresh)
-    return loss, {**details, **warp_metrics(corresps[1]["flow"], x2, prob)}
+    x1, prob = get_gt_warp(d0, d1, t0, t1, k0, k1, h, w, config.rel_depth_thresh)
+    return loss, {**details, **warp_metrics(corresps[1]["flow"], x1, prob)}
 
 
 def feature_loss(model, batch):
     """Confidence-weighted InfoNCE of the symmetrised batch → ``(loss, metrics)`` (MASt3R ``ConfMatchingLoss``)."""
     out = forward(model, batch, "feature")
-    res_a, res_b = out["res_a"], out["res_b"]
-    ca, cb = _orders(batch, "corres0", "corres1")
+    res0, res1 = out["desc_view0"], out["desc_view1"]
+    c0, c1 = _orders(batch, "corres0", "corres1")
     valid = jnp.concatenate([batch["valid"], batch["valid"]])
-    da, db, conf_a, conf_b = res_a["desc"], res_b["desc"], res_a["desc_conf"], res_b["desc_conf"]
-    loss = conf_matching_loss(da, db, ca, cb, valid, conf_a, conf_b)
+    d0, d1, conf0, conf1 = res0["desc"], res1["desc"], res0["desc_conf"], res1["desc_conf"]
+    loss = conf_matching_loss(d0, d1, c0, c1, valid, conf0, conf1)
     metrics = {
         "match_loss": loss,
-        "match_acc": matching_accuracy(da, db, ca, cb, valid),
-        "desc_conf": 0.5 * (jnp.mean(conf_a) + jnp.mean(conf_b)),
+        "match_acc": matching_accuracy(d0, d1, c0, c1, valid),
+        "desc_conf": 0.5 * (jnp.mean(conf0) + jnp.mean(conf1)),
     }
     return loss, metrics
 

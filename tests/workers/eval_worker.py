@@ -16,7 +16,7 @@ from spider_jax.api import SpiderMatcher, data_mesh
 from spider_jax.data.synthetic import make_pair
 
 DATA = Path(__file__).parents[1] / "data"
-FIELDS = ("warp12", "certainty12", "warp21", "certainty21", "desc0", "desc_conf1")
+FIELDS = ("warp_0to1", "certainty_0to1", "warp_1to0", "certainty_1to0", "desc0", "desc_conf1")
 
 
 def mesh(out: str) -> None:
