@@ -150,9 +150,9 @@ def _desc_arrays(prefix: str, res: dict, out: dict) -> None:
 
 
 # The official names of the symmetric outputs (``two_symmetric_inference``'s), as the fixtures store them
-# (``sym/<name>/...``): the one place they appear. The official images are 1 and 2 (ours 0 and 1), and
-# ``resXY`` is the head-``X`` output on image ``Y``: head 1 describes the first image of an order, head 2
-# the second.
+# (``sym/<name>/...``): the one place they appear. The official images are 1 and 2 (ours 0 and 1);
+# ``corresps12`` is the warp 1 -> 2 and ``resXY`` the descriptors of image ``X`` from pass ``Y`` (pass 1:
+# the order (1, 2), pass 2: (2, 1)). Head 1 describes the first image of an order, head 2 the second.
 SYMMETRIC_FIXTURE_NAMES = {
     "warp_0to1": "corresps12",
     "warp_1to0": "corresps21",
