@@ -6,7 +6,8 @@ Symmetric inference (both orders, both heads) on one pair: compile time, median 
 ``--runs`` runs, peak RSS and achieved GFLOP/s against the official pass's 4.24 TFLOP at 384x512
 (``perf_flops_384x512.json``: FLOPs of matmuls and convolutions only). ``--stages`` also times each
 stage on its own (encoder, VGG trunks, decoders, warp head, descriptor heads) to show where the time
-goes. Prints one JSON object per line.
+goes. Prints one JSON object per line. The official PyTorch code, timed the same way in the same session:
+``bench/official/side_by_side.sh`` (only such same-run ratios mean anything on a shared machine).
 """
 
 from __future__ import annotations
@@ -28,7 +29,6 @@ from spider_jax.models.policy import PRECISIONS, apply_policy
 from spider_jax.models.spider import SPIDER, Symmetric
 
 OFFICIAL_FLOPS_384x512 = 4.244414548992e12
-OFFICIAL_CPU = {"seconds": 23.0, "peak_rss_gb": 5.2, "threads": 2}
 
 
 def peak_rss_gb() -> float:
@@ -140,7 +140,6 @@ def main(argv=None) -> int:
         "median_s": round(med, 3),
         "gflops_per_s": round(flops / med / 1e9, 1),
         "peak_rss_gb": round(peak_rss_gb(), 2),
-        "official_pytorch_cpu": OFFICIAL_CPU,
     }
     print(json.dumps(report), flush=True)
     if args.stages:
