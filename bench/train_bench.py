@@ -89,7 +89,7 @@ def bench_stages(cfg, batch, runs: int, common: dict) -> None:
         return nnx.merge(gd, s).both_orders(img0, img1, heads=())["feat16"]
 
     report("backbone_fwd", median_timed(backbone, (everything, img0, img1), runs))
-    fa16, fb16 = jax.jit(backbone)(everything, img0, img1)
+    f0_16, f1_16 = jax.jit(backbone)(everything, img0, img1)
 
     def vgg_loss(s, img):
         return sum(jnp.mean(f) for f in nnx.merge(gd_vgg, *jax.tree.map(jnp.asarray, (s,)))(img))
@@ -98,14 +98,14 @@ def bench_stages(cfg, batch, runs: int, common: dict) -> None:
     feats = jax.jit(lambda s, img: nnx.merge(gd_vgg, *jax.tree.map(jnp.asarray, (s,)))(img))(vgg, img)
     geo = [S._orders(batch, f"{k}0", f"{k}1") for k in ("depth", "cam2world", "K")]
 
-    def head_loss(s, feats, fa16, fb16):
+    def head_loss(s, feats, f0_16, f1_16):
         head = nnx.merge(gd_wh, *jax.tree.map(jnp.asarray, (s,)))
         proj = {sc: head.project(sc, f) for sc, f in zip(FINE_SCALES, feats)}
-        pa, pb = {**proj, 16: head.project(16, fa16)}, {**swap_halves(proj), 16: head.project(16, fb16)}
-        (da, db), (ta, tb), (ka, kb) = geo
-        return robust_losses(head.decode(pa, pb), da, db, ta, tb, ka, kb, cfg.warp_loss)[0]
+        p0, p1 = {**proj, 16: head.project(16, f0_16)}, {**swap_halves(proj), 16: head.project(16, f1_16)}
+        (d0, d1), (t0, t1), (k0, k1) = geo
+        return robust_losses(head.decode(p0, p1), d0, d1, t0, t1, k0, k1, cfg.warp_loss)[0]
 
-    report("warp_head_fwd_bwd", median_timed(jax.grad(head_loss), (wh, feats, fa16, fb16), runs))
+    report("warp_head_fwd_bwd", median_timed(jax.grad(head_loss), (wh, feats, f0_16, f1_16), runs))
 
 
 def main(argv=None) -> int:

@@ -141,7 +141,7 @@ def _images(args):
         from spider_jax.data.synthetic import make_pair
 
         pair = make_pair(0, H=384, W=512)
-        return pair["image1"], pair["image2"]
+        return pair["image0"], pair["image1"]
     if not (args.image0 and args.image1):
         raise ValueError("give two images, or --synthetic for a generated pair")
     return load_image(args.image0), load_image(args.image1)

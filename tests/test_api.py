@@ -32,12 +32,12 @@ def pair():
 
 @pytest.fixture(scope="module")
 def low(matcher, pair):
-    return matcher.match(pair["image1"], pair["image2"], pair["K1"], pair["K2"])
+    return matcher.match(pair["image0"], pair["image1"], pair["K0"], pair["K1"])
 
 
 @pytest.fixture(scope="module")
 def high(matcher, pair):
-    return matcher.match(pair["image1"], pair["image2"], pair["K1"], pair["K2"], res="high")
+    return matcher.match(pair["image0"], pair["image1"], pair["K0"], pair["K1"], res="high")
 
 
 def test_dense_shapes_and_conventions(low, pair):
@@ -50,7 +50,7 @@ def test_dense_shapes_and_conventions(low, pair):
     for c in (low.certainty_0to1, low.certainty_1to0):
         assert 0 <= float(c.min()) and float(c.max()) <= 1
     assert np.abs(np.asarray(low.warp_0to1)).max() <= 1
-    K = pair["K1"].copy()
+    K = pair["K0"].copy()
     K[0] *= 0.5
     K[1, 1:] *= 0.5  # per axis: fx, cx by 64/128; fy, cy by 48/96
     np.testing.assert_allclose(low.K0, K)
@@ -72,12 +72,12 @@ def test_matches_official_post_processing(matcher, micro_meta):
 
 def test_inputs_path_and_grayscale(matcher, pair, low, tmp_path):
     path = tmp_path / "a.png"
-    Image.fromarray(pair["image1"]).save(path)
-    from_path = matcher.match(path, pair["image2"], pair["K1"], pair["K2"])
+    Image.fromarray(pair["image0"]).save(path)
+    from_path = matcher.match(path, pair["image1"], pair["K0"], pair["K1"])
     np.testing.assert_array_equal(from_path.warp_0to1, low.warp_0to1)
-    gray = pair["image1"].mean(-1).astype(np.uint8)
-    r_gray = matcher.match(gray, pair["image2"])
-    r_rgb = matcher.match(np.repeat(gray[..., None], 3, -1), pair["image2"])
+    gray = pair["image0"].mean(-1).astype(np.uint8)
+    r_gray = matcher.match(gray, pair["image1"])
+    r_rgb = matcher.match(np.repeat(gray[..., None], 3, -1), pair["image1"])
     np.testing.assert_array_equal(r_gray.certainty_0to1, r_rgb.certainty_0to1)
     assert r_gray.K0 is None
     with pytest.raises(ValueError, match="res must be"):
@@ -93,14 +93,14 @@ def test_from_pretrained_and_from_config(matcher, pair, low, tmp_path):
     jax.tree.map(np.testing.assert_array_equal, nnx.state(loaded.model), nnx.state(matcher.model))
     assert loaded.bn_mode == "eval" and loaded.model.cnn1.bns[0].mode == "eval"
     random = SpiderMatcher.from_config(matcher.model.cfg, seed=1, coarse_size=64)
-    assert not np.allclose(random.match(pair["image1"], pair["image2"]).warp_0to1, low.warp_0to1)
+    assert not np.allclose(random.match(pair["image0"], pair["image1"]).warp_0to1, low.warp_0to1)
 
 
 @pytest.mark.slow  # compiles the batch-2 pass
 def test_batch_equals_single(matcher, pair, low):
     """Official-mode BatchNorm statistics are per pair, so a pair's result does not depend on its batch."""
     other = make_pair(1, H=96, W=128)
-    both = matcher.match_batch([pair["image1"], other["image1"]], [pair["image2"], other["image2"]])
+    both = matcher.match_batch([pair["image0"], other["image0"]], [pair["image1"], other["image1"]])
     np.testing.assert_allclose(both[0].warp_0to1, low.warp_0to1, atol=1e-5)
     np.testing.assert_allclose(both[0].desc1, low.desc1, atol=1e-5)
     assert not np.allclose(both[1].warp_0to1, low.warp_0to1)
@@ -130,7 +130,7 @@ def test_match_keypoints_concat_and_balanced(matcher, low):
 
 def test_high_resolution(matcher, high, pair):
     assert high.warp_shape0 == (96, 128) and high.desc_shape0 == (48, 64) and high.res == "high"
-    np.testing.assert_allclose(high.K0, pair["K1"])  # 96x128 at fine size 128: scale 1
+    np.testing.assert_allclose(high.K0, pair["K0"])  # 96x128 at fine size 128: scale 1
     m = matcher.match_keypoints(high, jax.random.key(1), num=200)
     assert high.n_crop_pairs > 0  # crop pairs of 48x64 windows of the 96x128 images
     fine0, fine1, fine_conf = high.fine_desc_matches
@@ -148,7 +148,7 @@ def test_crop_pairs_recomputed_by_hand(matcher, high, pair):
     from spider_jax.matching.crops import cut, select_crop_pairs
     from spider_jax.matching.reciprocal import fast_reciprocal_nns
 
-    big0, big1 = matcher._prepare(pair["image1"], pair["image2"], None, None, "high")["arrays"][2:]
+    big0, big1 = matcher._prepare(pair["image0"], pair["image1"], None, None, "high")["arrays"][2:]
     xy0, xy1, _ = matcher.descriptor_matches(high, subsample=8)
     c0, c1 = select_crop_pairs((96, 128), (96, 128), xy0 * 2, xy1 * 2, maxdim=64)
     assert len(c0) == high.n_crop_pairs and (c0[:, 2] - c0[:, 0] == 64).all() and (c0[:, 3] - c0[:, 1] == 48).all()
@@ -165,7 +165,7 @@ def test_crop_pairs_recomputed_by_hand(matcher, high, pair):
 
 def test_no_crops_option_uses_scaled_matches(micro_meta, pair):
     m = SpiderMatcher.from_fixture_rule(micro_meta, coarse_size=64, fine_size=128, crops=False)
-    r = m.match(pair["image1"], pair["image2"], res="high")
+    r = m.match(pair["image0"], pair["image1"], res="high")
     assert r.fine_desc_matches is None and r.n_crop_pairs == 0
 
 
@@ -186,10 +186,10 @@ def test_demo_drawings(matcher, low, pair):
     from spider_jax import demo
 
     m = matcher.match_keypoints(low, jax.random.key(0), num=100)
-    canvas = demo.draw_matches(pair["image1"], pair["image2"], m, max_draw=50)
+    canvas = demo.draw_matches(pair["image0"], pair["image1"], m, max_draw=50)
     assert canvas.shape == (96, 256, 3) and canvas.dtype == np.uint8
-    assert (canvas != demo.side_by_side(pair["image1"], pair["image2"])).any()
-    assert demo.draw_warp(pair["image1"], pair["image2"], low).shape == (48, 128, 3)
+    assert (canvas != demo.side_by_side(pair["image0"], pair["image1"])).any()
+    assert demo.draw_warp(pair["image0"], pair["image1"], low).shape == (48, 128, 3)
     assert demo.main(["--synthetic"]) == 2  # refuses random weights unless asked
 
 

@@ -28,8 +28,8 @@ def pairs():
 def _warp(d0, d1, T0, T1, K0, K1):
     """Full-resolution GT warp of view 0 into view 1 (numpy in, numpy out)."""
     args = [np.asarray(a, np.float32)[None] for a in (d0, d1, T0, T1, K0, K1)]
-    x2, prob = get_gt_warp(*args, d0.shape[0], d0.shape[1])
-    return np.asarray(x2[0]), np.asarray(prob[0])
+    x1, prob = get_gt_warp(*args, d0.shape[0], d0.shape[1])
+    return np.asarray(x1[0]), np.asarray(prob[0])
 
 
 def _view(p, v):
@@ -41,24 +41,24 @@ def _view(p, v):
 
 def test_rotate90_is_an_exact_camera_roll(pairs):
     p = pairs[0]
-    img, depth, K, T0 = _view(p, "1")
-    x2, prob = _warp(depth, p["depth2"], T0, p["cam2world2"], K, p["K2"])
+    img, depth, K, T0 = _view(p, "0")
+    x1, prob = _warp(depth, p["depth1"], T0, p["cam2world1"], K, p["K1"])
     r_img, r_depth, r_K, r_T = T.rotate90(img, depth, K, T0)
     assert r_img.shape == (W, H, 3) and np.linalg.det(r_T[:3, :3]) == pytest.approx(1.0)
-    rx2, rprob = _warp(r_depth, p["depth2"], r_T, p["cam2world2"], r_K, p["K2"])
+    rx1, rprob = _warp(r_depth, p["depth1"], r_T, p["cam2world1"], r_K, p["K1"])
     # Pixel (u, v) of the original is pixel (v, W - 1 - u) of the rotation: the warps are np.rot90 of each other.
     np.testing.assert_array_equal(rprob, np.rot90(prob))
     both = (rprob > 0) & (np.rot90(prob) > 0)
     assert both.mean() > 0.3
-    np.testing.assert_allclose(rx2[both], np.rot90(x2)[both], atol=1e-4)
+    np.testing.assert_allclose(rx1[both], np.rot90(x1)[both], atol=1e-4)
 
 
 def _photometric_error(ex, K0):
     """Mean |img0 - img1(warp)| over covisible pixels, with ``K0`` as view 0's intrinsics."""
-    x2, prob = _warp(ex["depth0"], ex["depth1"], ex["cam2world0"], ex["cam2world1"], K0, ex["K1"])
+    x1, prob = _warp(ex["depth0"], ex["depth1"], ex["cam2world0"], ex["cam2world1"], K0, ex["K1"])
     h, w = prob.shape
-    map_x = ((x2[..., 0] + 1) * w / 2 - 0.5).astype(np.float32)
-    map_y = ((x2[..., 1] + 1) * h / 2 - 0.5).astype(np.float32)
+    map_x = ((x1[..., 0] + 1) * w / 2 - 0.5).astype(np.float32)
+    map_y = ((x1[..., 1] + 1) * h / 2 - 0.5).astype(np.float32)
     warped = cv2.remap(ex["img1"], map_x, map_y, cv2.INTER_LINEAR)
     return np.abs(warped - ex["img0"])[prob > 0].mean()
 
@@ -92,8 +92,7 @@ def test_schema_names_the_bad_key(pairs):
 
 
 def _record(p):
-    out = {f"{k}{i}": p[f"{k}{j}"] for i, j in (("0", "1"), ("1", "2")) for k in ("image", "depth", "K", "cam2world")}
-    return {**out, "name": "test"}
+    return {**{k: p[k] for k in schema.RECORD_KEYS}, "name": "test"}
 
 
 def _write_view(stem, p, v, depth_ext=".npy"):
@@ -113,11 +112,11 @@ def _write_view(stem, p, v, depth_ext=".npy"):
 
 
 def _generic_layout(root, pairs, depth_ext=".npy"):
-    lines = ["# image A, image B"]
+    lines = ["# image 0, image 1"]
     for i, p in enumerate(pairs):
-        for v in ("1", "2"):
+        for v in ("0", "1"):
             _write_view(os.path.join(root, f"seq{i}", f"im{v}"), p, v, depth_ext)
-        lines.append(f"seq{i}/im1.jpg seq{i}/im2.jpg")
+        lines.append(f"seq{i}/im0.jpg seq{i}/im1.jpg")
     (root / "pairs.txt").write_text("\n".join(lines) + "\n")
 
 
@@ -127,25 +126,25 @@ def test_generic_layout_round_trip(tmp_path, pairs, depth_ext):
     src = GenericPairs(str(tmp_path))
     assert len(src) == 3 and "pairs=3" in repr(src)
     rec = src[1]
-    np.testing.assert_allclose(rec["depth1"], pairs[1]["depth2"], atol=6e-4)  # png: millimetres
-    np.testing.assert_array_equal(rec["K0"], pairs[1]["K1"])
-    err = np.abs(rec["image0"].astype(int) - pairs[1]["image1"]).mean()
-    assert err < 12 and err < np.abs(rec["image0"][..., ::-1].astype(int) - pairs[1]["image1"]).mean()  # RGB, JPEG
+    np.testing.assert_allclose(rec["depth1"], pairs[1]["depth1"], atol=6e-4)  # png: millimetres
+    np.testing.assert_array_equal(rec["K0"], pairs[1]["K0"])
+    err = np.abs(rec["image0"].astype(int) - pairs[1]["image0"]).mean()
+    assert err < 12 and err < np.abs(rec["image0"][..., ::-1].astype(int) - pairs[1]["image0"]).mean()  # RGB, JPEG
 
 
 def test_megadepth_layout(tmp_path, pairs):
     scenes = np.array(["0001 0", "0015 0"])
     images = np.array(["a", "b", "c"])
     for p, scene in zip(pairs[:2], ("0001/0", "0015/0")):
-        for name, v in (("a", "1"), ("b", "2")):
+        for name, v in (("a", "0"), ("b", "1")):
             _write_view(str(tmp_path / scene / name), p, v, ".exr" if _has_openexr() else ".npy")
     fields = [("scene_id", "i8"), ("im1_id", "i8"), ("im2_id", "i8"), ("score", "f8")]
     rows = np.array([(0, 0, 1, 0.5), (1, 0, 1, 0.7), (0, 1, 0, 0.1)], dtype=fields)
     np.savez(tmp_path / "all_metadata.npz", scenes=scenes, images=images, pairs=rows)
     src = MegaDepthPairs(str(tmp_path))  # drops scene 0015 (a MegaDepth-1500 test scene)
     assert len(src) == 2
-    np.testing.assert_allclose(src[0]["depth0"], pairs[0]["depth1"], atol=1e-6)
-    np.testing.assert_allclose(src[1]["cam2world0"], pairs[0]["cam2world2"])
+    np.testing.assert_allclose(src[0]["depth0"], pairs[0]["depth0"], atol=1e-6)
+    np.testing.assert_allclose(src[1]["cam2world0"], pairs[0]["cam2world1"])
     assert len(MegaDepthPairs(str(tmp_path), exclude_scenes=(), min_score=0.3)) == 2
 
 
@@ -159,8 +158,8 @@ def _has_openexr():
 
 def _bad_layout(tmp_path, pairs):
     _generic_layout(tmp_path, pairs)
-    (tmp_path / "seq0" / "im2.jpg").write_bytes(b"not a jpeg")
-    os.remove(tmp_path / "seq1" / "im1.npy")
+    (tmp_path / "seq0" / "im1.jpg").write_bytes(b"not a jpeg")
+    os.remove(tmp_path / "seq1" / "im0.npy")
     return DataConfig(
         sources=(SourceConfig("generic", root=str(tmp_path)),), batch_size=1, resolutions=((32, 32),), num_threads=1
     )
@@ -172,15 +171,15 @@ def test_bad_files_are_skipped_with_their_path(tmp_path, pairs, caplog):
         batches = [next(it) for it in [iter(make_dataset(cfg, 0, 1))] for _ in range(3)]
     assert all(schema.validate(b, batched=True)["H"] == 32 for b in batches)
     text = caplog.text
-    assert "seq0/im2.jpg" in text and "corrupt" in text
-    assert "seq1/im1{.exr,.npy,.png}: depth file is missing" in text
+    assert "seq0/im1.jpg" in text and "corrupt" in text
+    assert "seq1/im0{.exr,.npy,.png}: depth file is missing" in text
 
 
 def test_bad_files_raise_when_asked(tmp_path, pairs):
     cfg = _bad_layout(tmp_path, pairs)
     cfg = DataConfig(**{**cfg.__dict__, "on_error": "raise"})
     it = iter(make_dataset(cfg, 0, 1))
-    with pytest.raises(SampleError, match=r"seq(0/im2\.jpg: image file is corrupt|1/im1\{.*: depth file is missing)"):
+    with pytest.raises(SampleError, match=r"seq(0/im1\.jpg: image file is corrupt|1/im0\{.*: depth file is missing)"):
         for _ in range(3):
             next(it)
 

@@ -95,7 +95,7 @@ class GroundTruthPoseMatcher:
         out = []
         for p in pairs:
             g = self.pairs[p.name]
-            args = [g[k][None] for k in ("depth1", "depth2", "cam2world1", "cam2world2", "K1", "K2")]
+            args = [g[k][None] for k in ("depth0", "depth1", "cam2world0", "cam2world1", "K0", "K1")]
             x1, valid = get_gt_warp(*args, H // 4, W // 4)
             keep = np.asarray(valid[0]).ravel() > 0
             k0 = to_pixel_coordinates(np.asarray(normalized_grid(H // 4, W // 4)).reshape(-1, 2), H, W)[keep] - 0.5
@@ -122,7 +122,7 @@ def _write_aerial(root: Path, pairs: list[dict]) -> None:
     (root / "0015_0").mkdir(parents=True)
     images = []
     for i, pair in enumerate(pairs):
-        for view in ("1", "2"):
+        for view in ("0", "1"):
             name = f"im{i}_{view}"
             cv2.imwrite(str(root / "0015_0" / f"{name}.jpg"), pair["image" + view][..., ::-1])
             np.savez(root / "0015_0" / f"{name}.npz", intrinsics=pair["K" + view], cam2world=pair["cam2world" + view])
@@ -135,7 +135,7 @@ def test_aerial_layout_known_answer(tmp_path):
     gt = [S.make_pair(i, H, W, seed=7) for i in range(2)]
     _write_aerial(tmp_path / "ae", gt)
     pairs = aerial.load_pairs(tmp_path / "ae")
-    assert [p.name for p in pairs] == ["0015_0/im0_1-im0_2", "0015_0/im1_1-im1_2"]
+    assert [p.name for p in pairs] == ["0015_0/im0_0-im0_1", "0015_0/im1_0-im1_1"]
     summary, _ = run_pose(pairs, GroundTruthPoseMatcher({p.name: g for p, g in zip(pairs, gt)}))
     assert summary["auc20"] >= 99, summary
 
@@ -175,7 +175,7 @@ class GroundTruthHomographyMatcher:
 
 def test_homography_benchmark(tmp_path):
     rng = np.random.default_rng(0)
-    image = S.make_pair(3, H=240, W=320)["image1"]
+    image = S.make_pair(3, H=240, W=320)["image0"]
     _hpatches(tmp_path / "hp", "v_synth", image, [_random_homography(rng, 240, 320) for _ in range(2)])
     pairs = HB.load_pairs(tmp_path / "hp")
     assert [p.name for p in pairs] == ["v_synth/1-2", "v_synth/1-3"]

@@ -55,15 +55,15 @@ class ExactPoseMatcher:
         for p in pairs:
             g = self.pairs[p.name]
             v, u = np.mgrid[1 : H - 1 : 3, 1 : W - 1 : 3].reshape(2, -1)
-            z = g["depth1"][v, u].astype(np.float64)
-            X = (np.linalg.inv(g["K1"]) @ np.stack([u, v, np.ones_like(u)]) * z).T
-            X2 = (np.linalg.inv(g["cam2world2"]) @ g["cam2world1"] @ np.c_[X, np.ones(len(X))].T)[:3].T
-            x2 = (g["K2"] @ X2.T).T
-            k1 = x2[:, :2] / x2[:, 2:]
+            z = g["depth0"][v, u].astype(np.float64)
+            X = (np.linalg.inv(g["K0"]) @ np.stack([u, v, np.ones_like(u)]) * z).T
+            X1 = (np.linalg.inv(g["cam2world1"]) @ g["cam2world0"] @ np.c_[X, np.ones(len(X))].T)[:3].T
+            x1 = (g["K1"] @ X1.T).T
+            k1 = x1[:, :2] / x1[:, 2:]
             r = np.round(k1).astype(int)
-            ok = (z > 0) & (X2[:, 2] > 0) & (r[:, 0] >= 0) & (r[:, 0] < W) & (r[:, 1] >= 0) & (r[:, 1] < H)
-            d2 = np.where(ok, g["depth2"][np.clip(r[:, 1], 0, H - 1), np.clip(r[:, 0], 0, W - 1)], 0)
-            ok &= np.abs(d2 - X2[:, 2]) < 0.01 * X2[:, 2]
+            ok = (z > 0) & (X1[:, 2] > 0) & (r[:, 0] >= 0) & (r[:, 0] < W) & (r[:, 1] >= 0) & (r[:, 1] < H)
+            d1 = np.where(ok, g["depth1"][np.clip(r[:, 1], 0, H - 1), np.clip(r[:, 0], 0, W - 1)], 0)
+            ok &= np.abs(d1 - X1[:, 2]) < 0.01 * X1[:, 2]
             k0 = np.c_[u, v][ok].astype(np.float64)
             out.append(Matches(k0, k1[ok], k0, k1[ok], np.ones(ok.sum()), np.ones(ok.sum(), np.int8), p.K0, p.K1))
         return out

@@ -25,21 +25,28 @@ def _rotation(axis, deg):
     return cv2.Rodrigues(np.asarray(axis, np.float64) / np.linalg.norm(axis) * np.deg2rad(deg))[0]
 
 
+def _w2c(R, t):
+    """The 4x4 world-to-camera matrix of ``(R, t)``."""
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return T
+
+
 def _synthetic_scene(n=300, seed=0):
     """Points in front of two cameras with a known world->cam pose each; returns exact pixel matches."""
     rng = np.random.default_rng(seed)
     X = np.c_[rng.uniform(-2, 2, (n, 2)), rng.uniform(4, 8, n)]
     K0 = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
     K1 = np.array([[450.0, 0, 300], [0, 460, 250], [0, 0, 1]])
-    R1, t1 = _rotation([0, 1, 0.2], 3), np.array([0.1, 0.0, 0.2])
-    R2, t2 = _rotation([0.3, 1, 0], -8), np.array([-0.6, 0.1, 0.3])
+    R0, t0 = _rotation([0, 1, 0.2], 3), np.array([0.1, 0.0, 0.2])
+    R1, t1 = _rotation([0.3, 1, 0], -8), np.array([-0.6, 0.1, 0.3])
 
     def project(K, R, t):
         x = (X @ R.T + t) @ K.T
         return x[:, :2] / x[:, 2:]
 
-    R, t = P.compute_relative_pose(R1, t1, R2, t2)
-    return project(K0, R1, t1), project(K1, R2, t2), K0, K1, np.c_[R, t]
+    R, t = P.relative_pose_c2w(P.rigid_inverse(_w2c(R0, t0)), P.rigid_inverse(_w2c(R1, t1)))
+    return project(K0, R0, t0), project(K1, R1, t1), K0, K1, np.c_[R, t]
 
 
 # ---------------------------------------------------------------- parity with functions.npz
@@ -53,7 +60,9 @@ def test_pose_auc_and_maps(fx):
 
 
 def test_relative_pose_and_errors(fx):
-    R, t = P.compute_relative_pose(*(fx[f"relative/{k}"] for k in ("R1", "t1", "R2", "t2")))
+    # The official compute_relative_pose takes world->camera (R, t) of cameras 1 and 2 (ours 0 and 1).
+    w2c = (_w2c(fx[f"relative/R{k}"], fx[f"relative/t{k}"]) for k in (1, 2))
+    R, t = P.relative_pose_c2w(*(P.rigid_inverse(T) for T in w2c))
     np.testing.assert_allclose(R, fx["relative/R"], atol=1e-12)
     np.testing.assert_allclose(t, fx["relative/t"], atol=1e-12)
     T, R_est, t_est = fx["error/T_0to1"], fx["error/R_est"], fx["error/t_est"]
@@ -62,6 +71,23 @@ def test_relative_pose_and_errors(fx):
     assert e_R == pytest.approx(float(fx["error/e_R"]), abs=1e-9)
     assert P.angle_error_mat(R_est, T[:3, :3]) == pytest.approx(float(fx["error/angle_error_mat"]), abs=1e-9)
     assert P.angle_error_vec(t_est.ravel(), T[:3, 3]) == pytest.approx(float(fx["error/angle_error_vec"]), abs=1e-9)
+
+
+def test_relative_pose_c2w_numpy_and_jax_batched():
+    """One convention for the benchmarks (numpy, float64) and the GT warp (jax, batched, jitted)."""
+    import jax
+    import jax.numpy as jnp
+
+    w2c = _w2c(_rotation([0, 1, 0.2], 3), [0.1, 0, 0.2]), _w2c(_rotation([0.3, 1, 0], -8), [-0.6, 0.1, 0.3])
+    c2w = np.stack([P.rigid_inverse(T) for T in w2c])
+    R, t = P.relative_pose_c2w(c2w[0], c2w[1])
+    T_0to1 = np.linalg.inv(c2w[1]) @ c2w[0]
+    np.testing.assert_allclose(R, T_0to1[:3, :3], atol=1e-12)
+    np.testing.assert_allclose(t, T_0to1[:3, 3], atol=1e-12)
+    Rj, tj = jax.jit(P.relative_pose_c2w)(jnp.asarray(c2w[None, :1], jnp.float32), jnp.asarray(c2w[None, 1:]))
+    assert Rj.shape == (1, 1, 3, 3) and tj.shape == (1, 1, 3) and isinstance(Rj, jax.Array)
+    np.testing.assert_allclose(Rj[0, 0], R, atol=1e-6)
+    np.testing.assert_allclose(tj[0, 0], t, atol=1e-6)
 
 
 def test_estimate_pose_matches_official(fx):

@@ -36,6 +36,7 @@ def _nhwc(a):
 
 
 def _gt_inputs(fx):
+    """``depth0, depth1, T0_c2w, T1_c2w, K0, K1`` of the fixture (which numbers its views 1 and 2)."""
     g = lambda k: fx[f"gt_warp/in/{k}"]  # noqa: E731
     K = g("K")[None]
     return g("depth1"), g("depth2"), g("cam2world1"), g("cam2world2"), K, K
@@ -64,8 +65,8 @@ def _matching_inputs(fx):
 
 
 def test_matching_loss_parity(fx):
-    d1, d2, c1, c2, valid, _, _ = _matching_inputs(fx)
-    out = jax.jit(L.matching_loss)(d1, d2, c1, c2, valid)
+    d0, d1, c0, c1, valid, _, _ = _matching_inputs(fx)
+    out = jax.jit(L.matching_loss)(d0, d1, c0, c1, valid)
     np.testing.assert_allclose(out, fx["matching_loss/MatchingLoss_proper_T0.05"], rtol=RTOL)
 
 
@@ -76,9 +77,9 @@ def test_conf_matching_loss_parity(fx):
 
 def test_infonce_without_positives_is_zero_and_finite():
     rng = np.random.default_rng(0)
-    d1, d2 = rng.normal(size=(2, 1, 8, 4)).astype(np.float32)
+    d0, d1 = rng.normal(size=(2, 1, 8, 4)).astype(np.float32)
     valid = np.zeros((1, 8), bool)
-    loss, grad = jax.jit(jax.value_and_grad(lambda a: L.infonce(a, d2, valid)))(d1)
+    loss, grad = jax.jit(jax.value_and_grad(lambda a: L.infonce(a, d1, valid)))(d0)
     assert loss == 0 and np.all(np.isfinite(grad))
 
 
@@ -127,8 +128,8 @@ def test_regression_loss_parity(fx, config_name, scale):
 def test_gt_warp_parity(fx, scale):
     """Float32 against the reference's float64: ~3e-7 normalized (1e-5 px here); identical masks."""
     H, W = fx["gt_warp/in/depth1"].shape[1:]
-    x2, prob = G.get_gt_warp(*_gt_inputs(fx), H // scale, W // scale)
-    np.testing.assert_allclose(np.asarray(x2, np.float64), fx[f"gt_warp/s{scale}/warp"], rtol=0, atol=1e-6)
+    x1, prob = G.get_gt_warp(*_gt_inputs(fx), H // scale, W // scale)
+    np.testing.assert_allclose(np.asarray(x1, np.float64), fx[f"gt_warp/s{scale}/warp"], rtol=0, atol=1e-6)
     np.testing.assert_array_equal(prob, fx[f"gt_warp/s{scale}/prob"])
 
 
@@ -141,12 +142,12 @@ def _fixture_corresps(fx):
     return corresps
 
 
-# One compiled function for the parity and portrait tests (same shapes, portrait2 given as an array).
+# One compiled function for the parity and portrait tests (same shapes, portrait1 given as an array).
 _robust_losses = jax.jit(L.robust_losses)
 
 
 def test_robust_losses_forward_parity(fx):
-    total, details = _robust_losses(_fixture_corresps(fx), *_gt_inputs(fx), portrait2=np.array([False]))
+    total, details = _robust_losses(_fixture_corresps(fx), *_gt_inputs(fx), portrait1=np.array([False]))
     np.testing.assert_allclose(total, fx["robust_losses_forward/total"], rtol=RTOL)
     names = [k.rsplit("/", 1)[1] for k in fx if k.startswith("robust_losses_forward/details/")]
     assert sorted(details) == sorted(names)
@@ -157,18 +158,18 @@ def test_robust_losses_forward_parity(fx):
 
 def test_nearest_anchor_matches_bruteforce():
     res = 8
-    x2 = np.random.default_rng(0).uniform(-1.2, 1.2, (1000, 2)).astype(np.float32)
+    x1 = np.random.default_rng(0).uniform(-1.2, 1.2, (1000, 2)).astype(np.float32)
     c = np.linspace(-1 + 1 / res, 1 - 1 / res, res)
     anchors = np.stack(np.meshgrid(c, c, indexing="ij")[::-1], -1).reshape(-1, 2)  # (x, y), row-major
-    brute = np.argmin(np.linalg.norm(anchors[None] - x2[:, None], axis=-1), axis=1)
-    np.testing.assert_array_equal(L.nearest_anchor(x2, res), brute)
+    brute = np.argmin(np.linalg.norm(anchors[None] - x1[:, None], axis=-1), axis=1)
+    np.testing.assert_array_equal(L.nearest_anchor(x1, res), brute)
 
 
-def _random_corresps(rng, B=1, h16=2, w16=3, n_cls=64, noise=0.05, x2=None):
+def _random_corresps(rng, B=1, h16=2, w16=3, n_cls=64, noise=0.05, x1=None):
     corresps = {}
     for s in SCALES:
         h, w = h16 * 16 // s, w16 * 16 // s
-        base = x2[s] if x2 is not None else rng.uniform(-1, 1, (B, h, w, 2))
+        base = x1[s] if x1 is not None else rng.uniform(-1, 1, (B, h, w, 2))
         corresps[s] = {
             "flow": jnp.asarray(base + noise * rng.normal(size=(B, h, w, 2)), jnp.float32),
             "certainty": jnp.asarray(rng.normal(size=(B, h, w)), jnp.float32),
@@ -180,23 +181,23 @@ def _random_corresps(rng, B=1, h16=2, w16=3, n_cls=64, noise=0.05, x2=None):
 
 def test_perfect_flow_gives_minimal_regression_and_finite_grad():
     rng = np.random.default_rng(0)
-    x2 = jnp.asarray(rng.uniform(-1, 1, (2, 6, 8, 2)), jnp.float32)
+    x1 = jnp.asarray(rng.uniform(-1, 1, (2, 6, 8, 2)), jnp.float32)
     prob, cert = jnp.ones((2, 6, 8)), jnp.zeros((2, 6, 8))
-    reg = lambda flow: L.regression_loss(x2, prob, flow, cert, 1)["delta_regression_loss_1"]  # noqa: E731
-    loss, grad = jax.jit(jax.value_and_grad(reg))(x2)
+    reg = lambda flow: L.regression_loss(x1, prob, flow, cert, 1)["delta_regression_loss_1"]  # noqa: E731
+    loss, grad = jax.jit(jax.value_and_grad(reg))(x1)
     np.testing.assert_allclose(loss, (1e-4) ** 0.5, rtol=1e-5)  # the Charbonnier floor (c s)^alpha
     assert np.all(np.isfinite(grad)) and np.allclose(grad, 0)
 
 
 def test_regression_loss_gradient_matches_finite_differences():
     rng = np.random.default_rng(1)
-    x2 = jnp.asarray(rng.uniform(-0.8, 0.8, (1, 12, 16, 2)), jnp.float32)
+    x1 = jnp.asarray(rng.uniform(-0.8, 0.8, (1, 12, 16, 2)), jnp.float32)
     prob = jnp.asarray(rng.random((1, 12, 16)) > 0.3, jnp.float32)
     cert = jnp.asarray(rng.normal(size=(1, 12, 16)), jnp.float32)
-    flow = x2 + 0.05 * jnp.asarray(rng.normal(size=x2.shape), jnp.float32)
+    flow = x1 + 0.05 * jnp.asarray(rng.normal(size=x1.shape), jnp.float32)
 
     def term(name):
-        return jax.jit(lambda flow, cert: L.regression_loss(x2, prob, flow, cert, 4)[name])
+        return jax.jit(lambda flow, cert: L.regression_loss(x1, prob, flow, cert, 4)[name])
 
     # One term per input, so the finite difference is not drowned by the other term's float32 rounding.
     for i, name in ((0, "delta_regression_loss_4"), (1, "delta_certainty_loss_4")):
@@ -238,12 +239,12 @@ def test_no_valid_pixel_gives_finite_loss():
     assert all(np.all(np.isfinite(g)) for g in jax.tree_util.tree_leaves(grads))
 
 
-def test_portrait2_swaps_gt_xy(fx):
+def test_portrait1_swaps_gt_xy(fx):
     """Swapping x/y of both the flow and the GT leaves every epe, hence every regression term, unchanged."""
     corresps = _fixture_corresps(fx)
     swapped = {s: {**v, "flow": v["flow"][..., ::-1]} for s, v in corresps.items()}
-    _, ref = _robust_losses(corresps, *_gt_inputs(fx), portrait2=np.array([False]))
-    _, out = _robust_losses(swapped, *_gt_inputs(fx), portrait2=np.array([True]))
+    _, ref = _robust_losses(corresps, *_gt_inputs(fx), portrait1=np.array([False]))
+    _, out = _robust_losses(swapped, *_gt_inputs(fx), portrait1=np.array([True]))
     for s in SCALES:
         for name in (f"delta_regression_loss_{s}", f"delta_certainty_loss_{s}"):
             np.testing.assert_allclose(out[name], ref[name], rtol=1e-6, err_msg=name)
@@ -258,25 +259,25 @@ def pair():
 
 
 def test_gt_correspondences_follow_the_gt_warp(pair):
-    H, W = pair["depth1"].shape
-    args = [pair[k] for k in ("depth1", "depth2", "cam2world1", "cam2world2", "K1", "K2")]
-    c1, c2, valid = G.gt_correspondences(*args, rng=np.random.default_rng(0), n=1024, nneg=0.5)
-    assert c1.shape == c2.shape == (1024, 2) and c1.dtype == np.int32 and valid.dtype == bool
+    H, W = pair["depth0"].shape
+    args = [pair[k] for k in ("depth0", "depth1", "cam2world0", "cam2world1", "K0", "K1")]
+    c0, c1, valid = G.gt_correspondences(*args, rng=np.random.default_rng(0), n=1024, nneg=0.5)
+    assert c0.shape == c1.shape == (1024, 2) and c0.dtype == np.int32 and valid.dtype == bool
     assert valid.sum() == 512 and np.all(valid[:512])
-    x2, prob = G.get_gt_warp(*[a[None] for a in args], H, W)
+    x1, prob = G.get_gt_warp(*[a[None] for a in args], H, W)
     # GT warp is in centres-at-i+0.5 pixels; corres are OpenCV integer pixels (centre at i).
-    x2_cv = np.asarray(to_pixel_coordinates(x2[0], H, W)) - 0.5
-    p1, p2 = c1[valid], c2[valid]
-    ok = np.asarray(prob[0])[p1[:, 1], p1[:, 0]] > 0
+    x1_cv = np.asarray(to_pixel_coordinates(x1[0], H, W)) - 0.5
+    p0, p1 = c0[valid], c1[valid]
+    ok = np.asarray(prob[0])[p0[:, 1], p0[:, 0]] > 0
     assert ok.mean() > 0.9
-    assert np.abs(x2_cv[p1[:, 1], p1[:, 0]] - p2)[ok].max() <= 0.5 + 1e-3
+    assert np.abs(x1_cv[p0[:, 1], p0[:, 0]] - p1)[ok].max() <= 0.5 + 1e-3
     # Negatives are non-reciprocal pixels: none of them is a positive of the same image.
-    assert not set(map(tuple, c1[~valid])) & set(map(tuple, p1))
+    assert not set(map(tuple, c0[~valid])) & set(map(tuple, p0))
     again = G.gt_correspondences(*args, rng=np.random.default_rng(0), n=1024, nneg=0.5)
-    np.testing.assert_array_equal(again[0], c1)
+    np.testing.assert_array_equal(again[0], c0)
 
 
 def test_gt_correspondences_fill_with_positives_when_negatives_run_out(pair):
-    args = [pair[k] for k in ("depth1", "depth2", "cam2world1", "cam2world2", "K1", "K2")]
-    c1, _, valid = G.gt_correspondences(*args, rng=np.random.default_rng(0), n=64, nneg=0.0)
-    assert len(c1) == 64 and valid.all()
+    args = [pair[k] for k in ("depth0", "depth1", "cam2world0", "cam2world1", "K0", "K1")]
+    c0, _, valid = G.gt_correspondences(*args, rng=np.random.default_rng(0), n=64, nneg=0.0)
+    assert len(c0) == 64 and valid.all()

@@ -167,7 +167,7 @@ class SyntheticPairs:
         if key in _RENDERED:
             return _RENDERED[key]
         p = make_pair(key[3], self.H, self.W, self.seed)
-        views = [{k: p[k + v] for k in ("image", "depth", "K", "cam2world")} for v in ("1", "2")]
+        views = [{k: p[k + v] for k in ("image", "depth", "K", "cam2world")} for v in ("0", "1")]
         rec = _record(*views, name=f"synthetic/{self.seed}/{key[3]}")
         if self.cache:
             _RENDERED[key] = rec

@@ -210,32 +210,32 @@ def _intrinsics(rng, H, W):
 
 def _camera_pair(rng):
     """Two camera-to-world poses: a lateral baseline of 0.4-1.0 units (scene depth 3-11) and a small roll."""
-    eye1 = np.array([rng.uniform(-1, 1), rng.uniform(-0.6, 0.2), rng.uniform(0, 1)])
-    target1 = np.array([rng.uniform(-1.5, 1.5), rng.uniform(-0.5, 0.8), 8.0])
+    eye0 = np.array([rng.uniform(-1, 1), rng.uniform(-0.6, 0.2), rng.uniform(0, 1)])
+    target0 = np.array([rng.uniform(-1.5, 1.5), rng.uniform(-0.5, 0.8), 8.0])
     side = rng.choice([-1.0, 1.0])
-    eye2 = eye1 + np.array([side * rng.uniform(0.4, 1.0), rng.uniform(-0.3, 0.3), rng.uniform(-0.8, 0.8)])
-    target2 = target1 + rng.uniform(-0.8, 0.8, 3)
-    roll1, roll2 = np.deg2rad(rng.uniform(-8, 8, 2))
-    return look_at(eye1, target1, roll1), look_at(eye2, target2, roll2)
+    eye1 = eye0 + np.array([side * rng.uniform(0.4, 1.0), rng.uniform(-0.3, 0.3), rng.uniform(-0.8, 0.8)])
+    target1 = target0 + rng.uniform(-0.8, 0.8, 3)
+    roll0, roll1 = np.deg2rad(rng.uniform(-8, 8, 2))
+    return look_at(eye0, target0, roll0), look_at(eye1, target1, roll1)
 
 
 def make_pair(index, H=384, W=512, seed=0, same_intrinsics=False, supersample=3):
     """The synthetic pair number ``index``, identical for identical arguments.
 
     Returns:
-      dict with ``image1, image2 [H, W, 3]`` uint8 RGB, ``depth1, depth2 [H, W]`` float32 z-depth (0 =
-      invalid), ``K1, K2 [3, 3]`` float64 OpenCV intrinsics (equal if ``same_intrinsics``) and
-      ``cam2world1, cam2world2 [4, 4]`` float64.
+      dict with ``image0, image1 [H, W, 3]`` uint8 RGB, ``depth0, depth1 [H, W]`` float32 z-depth (0 =
+      invalid), ``K0, K1 [3, 3]`` float64 OpenCV intrinsics (equal if ``same_intrinsics``) and
+      ``cam2world0, cam2world1 [4, 4]`` float64.
     """
     rng = np.random.default_rng([seed, index])
     quads = make_scene(rng)
-    T1, T2 = _camera_pair(rng)
-    K1 = _intrinsics(rng, H, W)
-    K2 = K1.copy() if same_intrinsics else _intrinsics(rng, H, W)
+    T0, T1 = _camera_pair(rng)
+    K0 = _intrinsics(rng, H, W)
+    K1 = K0.copy() if same_intrinsics else _intrinsics(rng, H, W)
+    image0, depth0 = render(quads, K0, T0, H, W, supersample)
     image1, depth1 = render(quads, K1, T1, H, W, supersample)
-    image2, depth2 = render(quads, K2, T2, H, W, supersample)
-    geometry = dict(depth1=depth1, depth2=depth2, K1=K1, K2=K2, cam2world1=T1, cam2world2=T2)
-    return dict(image1=image1, image2=image2, **geometry)
+    geometry = dict(depth0=depth0, depth1=depth1, K0=K0, K1=K1, cam2world0=T0, cam2world1=T1)
+    return dict(image0=image0, image1=image1, **geometry)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -271,9 +271,9 @@ def _write_depth_megadepth(root, rel_stem, depth):
 
 
 def _covisible_fraction(pair):
-    """Fraction of image-1 pixels (stride 8) with a valid GT warp into image 2: the pair's overlap score."""
-    H, W = pair["depth1"].shape
-    args = [pair[k][None] for k in ("depth1", "depth2", "cam2world1", "cam2world2", "K1", "K2")]
+    """Fraction of image-0 pixels (stride 8) with a valid GT warp into image 1: the pair's overlap score."""
+    H, W = pair["depth0"].shape
+    args = [pair[k][None] for k in ("depth0", "depth1", "cam2world0", "cam2world1", "K0", "K1")]
     _, prob = get_gt_warp(*args, max(1, H // 8), max(1, W // 8))
     return float(prob.mean())
 
@@ -291,7 +291,7 @@ def write_megadepth1500_layout(root, n_pairs, H=384, W=512, seed=0, scenes=None)
     Layout (``MegaDepthPoseEstimationBenchmark`` loads ``{root}/{scene}.npz`` and ``{root}/{image_paths[i]}``):
       * ``{root}/{scene}.npz`` with object arrays ``image_paths``, ``depth_paths`` (relative to ``root``),
         ``intrinsics`` (3x3 OpenCV, at the stored image size), ``poses`` (4x4 **world->cam**) and
-        ``pair_infos`` (``((idx1, idx2), overlap_score, central_matches)``; the score is the covisible
+        ``pair_infos`` (``((idx0, idx1), overlap_score, central_matches)``; the score is the covisible
         fraction, ``central_matches`` an empty ``(0, 2)`` array);
       * ``Undistorted_SfM/{id}/images/*.jpg`` and ``phoenix/S6/zl548/MegaDepth_v1/{id}/dense0/depths/*.h5``
         (dataset ``depth``), or ``*.npy`` when h5py is not installed.
@@ -308,7 +308,7 @@ def write_megadepth1500_layout(root, n_pairs, H=384, W=512, seed=0, scenes=None)
         cols = {key: [] for key in ("image_paths", "depth_paths", "intrinsics", "poses", "pair_infos")}
         for index in range(k, n_pairs, len(scenes)):
             pair = make_pair(index, H, W, seed)
-            for view in ("1", "2"):
+            for view in ("0", "1"):
                 name = f"synth{index:05d}_{view}"
                 image_rel = f"Undistorted_SfM/{scene_id}/images/{name}.jpg"
                 _write_jpg(os.path.join(root, image_rel), pair["image" + view])
@@ -317,8 +317,8 @@ def write_megadepth1500_layout(root, n_pairs, H=384, W=512, seed=0, scenes=None)
                 cols["image_paths"].append(image_rel)
                 cols["intrinsics"].append(pair["K" + view])
                 cols["poses"].append(np.linalg.inv(pair["cam2world" + view]))
-            i1 = len(cols["image_paths"]) - 2
-            cols["pair_infos"].append(((i1, i1 + 1), _covisible_fraction(pair), np.zeros((0, 2))))
+            i0 = len(cols["image_paths"]) - 2
+            cols["pair_infos"].append(((i0, i0 + 1), _covisible_fraction(pair), np.zeros((0, 2))))
         path = os.path.join(root, f"{scene}.npz")
         os.makedirs(root, exist_ok=True)
         np.savez(path, **{key: _object_array(val) for key, val in cols.items()})
@@ -330,8 +330,8 @@ def write_scannet1500_layout(root, n_pairs, H=480, W=640, seed=0, first_scene=70
     """Write ``n_pairs`` synthetic pairs in ScanNet-1500's layout, one scene per pair (as ``ScanNetBenchmark``
     reads it).
 
-    Layout: ``{root}/test.npz`` with ``name`` int64 ``[N, 4]`` = (scene id, 0, frame A, frame B) and
-    ``rel_pose`` float64 ``[N, 12]`` = row-major 3x4 ``T_AtoB`` (world->cam_B @ cam_A->world); per scene
+    Layout: ``{root}/test.npz`` with ``name`` int64 ``[N, 4]`` = (scene id, 0, frame 0, frame 1) and
+    ``rel_pose`` float64 ``[N, 12]`` = row-major 3x4 ``T_0to1`` (world->cam_1 @ cam_0->world); per scene
     ``scannet_test_1500/scene0{id}_00/`` with ``color/{frame}.jpg``, ``intrinsic/intrinsic_color.txt`` (4x4,
     shared by the scene's frames, OpenCV convention, at the stored size), and, as in LoFTR's copy,
     ``depth/{frame}.png`` (uint16 millimetres) and ``pose/{frame}.txt`` (4x4 cam->world).
@@ -344,7 +344,7 @@ def write_scannet1500_layout(root, n_pairs, H=480, W=640, seed=0, first_scene=70
         pair = make_pair(index, H, W, seed, same_intrinsics=True)
         scene_id, frames = first_scene + index, (0, 15)
         scene_dir = os.path.join(root, "scannet_test_1500", f"scene0{scene_id}_00")
-        for view, frame in zip(("1", "2"), frames):
+        for view, frame in zip(("0", "1"), frames):
             _write_jpg(os.path.join(scene_dir, "color", f"{frame}.jpg"), pair["image" + view])
             os.makedirs(os.path.join(scene_dir, "depth"), exist_ok=True)
             depth_mm = np.clip(np.round(pair["depth" + view] * 1000), 0, 65535).astype(np.uint16)
@@ -352,12 +352,12 @@ def write_scannet1500_layout(root, n_pairs, H=480, W=640, seed=0, first_scene=70
             os.makedirs(os.path.join(scene_dir, "pose"), exist_ok=True)
             np.savetxt(os.path.join(scene_dir, "pose", f"{frame}.txt"), pair["cam2world" + view])
         K44 = np.eye(4)
-        K44[:3, :3] = pair["K1"]
+        K44[:3, :3] = pair["K0"]
         os.makedirs(os.path.join(scene_dir, "intrinsic"), exist_ok=True)
         np.savetxt(os.path.join(scene_dir, "intrinsic", "intrinsic_color.txt"), K44)
-        T_AtoB = np.linalg.inv(pair["cam2world2"]) @ pair["cam2world1"]
+        T_0to1 = np.linalg.inv(pair["cam2world1"]) @ pair["cam2world0"]
         names.append((scene_id, 0, *frames))
-        rel_poses.append(T_AtoB[:3].reshape(12))
+        rel_poses.append(T_0to1[:3].reshape(12))
     path = os.path.join(root, "test.npz")
     names, rel_poses = np.array(names, np.int64).reshape(-1, 4), np.array(rel_poses).reshape(-1, 12)
     np.savez(path, name=names, rel_pose=rel_poses)

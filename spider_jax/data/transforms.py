@@ -52,10 +52,10 @@ def rotate90(image, depth, K, cam2world):
     if abs(K[0, 1]) > 1e-6 * abs(K[0, 0]):
         raise ValueError(f"rotate90 needs zero-skew intrinsics, got K[0, 1] = {K[0, 1]}")
     W = depth.shape[1]
-    K2 = np.array([[K[1, 1], 0.0, K[1, 2]], [0.0, K[0, 0], W - 1 - K[0, 2]], [0.0, 0.0, 1.0]])
-    T2 = cam2world.copy()
-    T2[:3, :3] = cam2world[:3, :3] @ _ROT90_CAM.T
-    return np.ascontiguousarray(np.rot90(image)), np.ascontiguousarray(np.rot90(depth)), K2, T2
+    K_rot = np.array([[K[1, 1], 0.0, K[1, 2]], [0.0, K[0, 0], W - 1 - K[0, 2]], [0.0, 0.0, 1.0]])
+    T_rot = cam2world.copy()
+    T_rot[:3, :3] = cam2world[:3, :3] @ _ROT90_CAM.T
+    return np.ascontiguousarray(np.rot90(image)), np.ascontiguousarray(np.rot90(depth)), K_rot, T_rot
 
 
 def _crop(image, depth, K, x0, y0, w, h):

@@ -9,7 +9,7 @@ import os
 import numpy as np
 
 from spider_jax.eval.common import PosePair, check_image_files, dataset_error, load_npz, matrix, require_file
-from spider_jax.geometry.pose import compute_relative_pose
+from spider_jax.geometry.pose import relative_pose_c2w
 
 INDEX = "aerial_megadepth_test_scenes0015_0022.npz"
 LAYOUT = f"""\
@@ -19,10 +19,10 @@ LAYOUT = f"""\
 
 
 def _camera(npz_path):
-    """``(K [3, 3], world->cam [4, 4])`` of one image."""
+    """``(K [3, 3], camera-to-world [4, 4])`` of one image."""
     cam = load_npz(require_file(npz_path, LAYOUT), ("intrinsics", "cam2world"), LAYOUT)
     K = matrix(cam["intrinsics"], (3, 3), npz_path, "intrinsics", LAYOUT)
-    return K, np.linalg.inv(matrix(cam["cam2world"], (4, 4), npz_path, "cam2world", LAYOUT))
+    return K, matrix(cam["cam2world"], (4, 4), npz_path, "cam2world", LAYOUT)
 
 
 def load_pairs(root, max_pairs: int | None = None) -> list[PosePair]:
@@ -39,7 +39,7 @@ def load_pairs(root, max_pairs: int | None = None) -> list[PosePair]:
             ) from e
         stems = [os.path.join(root, scene, n) for n in names]
         (K0, T0), (K1, T1) = (_camera(s + ".npz") for s in stems)
-        R, t = compute_relative_pose(T0[:3, :3], T0[:3, 3], T1[:3, :3], T1[:3, 3])
+        R, t = relative_pose_c2w(T0, T1)
         pairs.append(
             PosePair(f"{scene}/{names[0]}-{names[1]}", stems[0] + ".jpg", stems[1] + ".jpg", K0, K1, np.c_[R, t])
         )

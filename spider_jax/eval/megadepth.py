@@ -8,7 +8,7 @@ import os
 import numpy as np
 
 from spider_jax.eval.common import PosePair, check_image_files, dataset_error, load_npz, matrix
-from spider_jax.geometry.pose import compute_relative_pose
+from spider_jax.geometry.pose import relative_pose_c2w, rigid_inverse
 
 SCENES = ("0015_0.1_0.3", "0015_0.3_0.5", "0022_0.1_0.3", "0022_0.3_0.5", "0022_0.5_0.7")
 """LoFTR's five MegaDepth-1500 scene-info files (scene id, overlap range)."""
@@ -39,8 +39,8 @@ def _scene_pairs(root, scene: str) -> list[PosePair]:
         except (TypeError, ValueError, IndexError) as e:
             raise dataset_error(path, f"pair_infos[{k}] is not ((idx0, idx1), ...) into image_paths", LAYOUT) from e
         K0, K1 = (matrix(info["intrinsics"][i], (3, 3), path, f"intrinsics[{i}]", LAYOUT) for i in (i0, i1))
-        T0, T1 = (matrix(info["poses"][i], (4, 4), path, f"poses[{i}]", LAYOUT) for i in (i0, i1))
-        R, t = compute_relative_pose(T0[:3, :3], T0[:3, 3], T1[:3, :3], T1[:3, 3])
+        w2c = (matrix(info["poses"][i], (4, 4), path, f"poses[{i}]", LAYOUT) for i in (i0, i1))
+        R, t = relative_pose_c2w(*(rigid_inverse(T) for T in w2c))
         image0, image1 = (os.path.join(root, str(n)) for n in names)
         pairs.append(PosePair(f"{scene}/{k}", image0, image1, K0, K1, np.c_[R, t]))
     return pairs

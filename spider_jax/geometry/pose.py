@@ -1,7 +1,9 @@
 """Relative-pose estimation and metrics of the official benchmarks (``spider/utils/utils.py``,
 ``spider/benchmarks.py``).
 
-Conventions: poses are world->camera ``(R, t)``; ``T_0to1`` is ``[3, 4]`` (or ``[4, 4]``) and maps camera-0
+Conventions: absolute poses are 4x4 **camera-to-world** (``T_c2w``, the training data's ``cam2world0/1``),
+the one convention of :func:`relative_pose_c2w`; world-to-camera poses of a benchmark file are inverted
+(:func:`rigid_inverse`) where they are read. ``T_0to1`` is ``[3, 4]`` (or ``[4, 4]``) and maps camera-0
 coordinates to camera-1 coordinates. Keypoints are pixels of the (resized) images the intrinsics ``K0``,
 ``K1`` belong to. Errors are in degrees.
 
@@ -20,6 +22,8 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import cv2
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 OPENCV_VERSION: str = cv2.__version__
@@ -27,10 +31,29 @@ FAILURE_ERROR_DEG = 90.0
 _METHODS = {"ransac": cv2.RANSAC, "usac_magsac": cv2.USAC_MAGSAC}
 
 
-def compute_relative_pose(R1, t1, R2, t2):
-    """Relative pose of two world->camera poses: ``R = R2 R1^T``, ``t = t2 - R t1`` (maps cam 1 -> cam 2)."""
-    R = R2 @ R1.T
-    return R, t2 - R @ t1
+def relative_pose_c2w(T0_c2w, T1_c2w):
+    """``T_0to1 = T1_c2w^-1 T0_c2w`` of two **camera-to-world** poses ``[..., 4, 4]`` (or ``[..., 3, 4]``), as
+    ``(R [..., 3, 3], t [..., 3])``: it maps camera-0 coordinates to camera-1 coordinates.
+
+    numpy in, numpy out (float64 for the benchmarks); jax arrays in (also traced), jax arrays out (the
+    jitted GT warp). The rigid inverse ``(R^T, -R^T t)`` replaces a general 4x4 inverse, which keeps float32
+    accurate: ``R = R1^T R0``, ``t = R1^T (t0 - t1)``.
+    """
+    xp = jnp if isinstance(T0_c2w, jax.Array) or isinstance(T1_c2w, jax.Array) else np
+    R0, t0 = T0_c2w[..., :3, :3], T0_c2w[..., :3, 3]
+    R1, t1 = T1_c2w[..., :3, :3], T1_c2w[..., :3, 3]
+    R1t = xp.swapaxes(R1, -1, -2)
+    return R1t @ R0, xp.einsum("...ij,...j->...i", R1t, t0 - t1)
+
+
+def rigid_inverse(T) -> np.ndarray:
+    """Inverse ``[4, 4]`` of a rigid ``[4, 4]`` (or ``[3, 4]``) transform ``(R, t)``: ``(R^T, -R^T t)``;
+    e.g. a world-to-camera pose to camera-to-world."""
+    T = np.asarray(T, np.float64)
+    out = np.eye(4)
+    out[:3, :3] = T[:3, :3].T
+    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return out
 
 
 def angle_error_mat(R1, R2) -> float:

@@ -135,7 +135,7 @@ class OracleMatcher:
         h, w = H // self.stride, W // self.stride
         i0 = [self.index[os.path.basename(p.image0)] for p in pairs]
         i1 = [self.index[os.path.basename(p.image1)] for p in pairs]
-        x2, prob = get_gt_warp(
+        x1, prob = get_gt_warp(
             s.depths[i0],
             s.depths[i1],
             s.cam2world[i0],
@@ -144,7 +144,7 @@ class OracleMatcher:
             h,
             w,
         )
-        x2, prob = np.asarray(x2), np.asarray(prob) > 0
+        x1, prob = np.asarray(x1), np.asarray(prob) > 0
         ys, xs = np.mgrid[:h, :w]
         grid = np.stack([(xs + 0.5) * W / w, (ys + 0.5) * H / h], -1).astype(np.float32)
         out = []
@@ -153,7 +153,7 @@ class OracleMatcher:
             if self.keep < 1:
                 valid = valid & (self.rng.random(valid.shape) < self.keep)
             k0 = grid[valid]
-            k1 = ((x2[b][valid] + 1) / 2 * np.array([W, H])).astype(np.float32)
+            k1 = ((x1[b][valid] + 1) / 2 * np.array([W, H])).astype(np.float32)
             if self.noise_px:
                 k1 = k1 + self.rng.normal(0, self.noise_px, k1.shape).astype(np.float32)
             conf, src = np.ones(len(k0), np.float32), np.ones(len(k0), np.int8)

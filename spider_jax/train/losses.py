@@ -56,28 +56,28 @@ def _bce_with_logits(logits, target):
     return jnp.mean(per_pixel)
 
 
-def nearest_anchor(x2, res):
-    """Index (``row * res + col``) of the nearest of the ``res x res`` anchor centres to ``x2 [..., 2]``.
+def nearest_anchor(x1, res):
+    """Index (``row * res + col``) of the nearest of the ``res x res`` anchor centres to ``x1 [..., 2]``.
 
     The anchors form a regular grid, so the Euclidean argmin separates per axis: ``floor((x + 1) res / 2)``.
     """
-    ix = jnp.clip(jnp.floor((x2[..., 0] + 1) * res / 2), 0, res - 1).astype(jnp.int32)
-    iy = jnp.clip(jnp.floor((x2[..., 1] + 1) * res / 2), 0, res - 1).astype(jnp.int32)
+    ix = jnp.clip(jnp.floor((x1[..., 0] + 1) * res / 2), 0, res - 1).astype(jnp.int32)
+    iy = jnp.clip(jnp.floor((x1[..., 1] + 1) * res / 2), 0, res - 1).astype(jnp.int32)
     return iy * res + ix
 
 
-def gm_cls_loss(x2, prob, gm_cls, gm_certainty, scale=16):
+def gm_cls_loss(x1, prob, gm_cls, gm_certainty, scale=16):
     """Coarse anchor classification loss.
 
     Args:
-      x2: ``[B, h, w, 2]`` GT warp (normalized); prob: ``[B, h, w]`` 0/1 GT validity.
+      x1: ``[B, h, w, 2]`` GT warp (normalized); prob: ``[B, h, w]`` 0/1 GT validity.
       gm_cls: ``[B, h, w, C]`` logits over ``C = res^2`` anchors; gm_certainty: ``[B, h, w]`` logits.
 
     Returns:
       ``{gm_certainty_loss_{s}: BCE over all pixels, gm_cls_loss_{s}: CE over prob > 0.99 (0 if none)}``.
     """
     res = round(gm_cls.shape[-1] ** 0.5)
-    gt_cls = jax.lax.stop_gradient(nearest_anchor(x2, res))
+    gt_cls = jax.lax.stop_gradient(nearest_anchor(x1, res))
     logp = jax.nn.log_softmax(gm_cls, axis=-1)
     ce = -jnp.take_along_axis(logp, gt_cls[..., None], axis=-1)[..., 0]
     return {
@@ -86,19 +86,19 @@ def gm_cls_loss(x2, prob, gm_cls, gm_certainty, scale=16):
     }
 
 
-def regression_loss(x2, prob, flow, certainty, scale, alpha=0.5, c=1e-4):
+def regression_loss(x1, prob, flow, certainty, scale, alpha=0.5, c=1e-4):
     """Generalised-Charbonnier flow loss plus certainty BCE at one scale.
 
     Args:
-      x2: ``[B, h, w, 2]`` GT warp; prob: ``[B, h, w]``; flow: ``[B, h, w, 2]`` predicted warp (normalized);
+      x1: ``[B, h, w, 2]`` GT warp; prob: ``[B, h, w]``; flow: ``[B, h, w, 2]`` predicted warp (normalized);
       certainty: ``[B, h, w]`` logits; scale: stride ``s`` of this level; ``cs = c * s``.
 
     Returns:
       ``{delta_certainty_loss_{s}: BCE, delta_regression_loss_{s}: mean over prob > 0.99 of
-      cs^a ((epe / cs)^2 + 1)^(a/2)}`` with ``epe = ||flow - x2||`` in normalized units.
+      cs^a ((epe / cs)^2 + 1)^(a/2)}`` with ``epe = ||flow - x1||`` in normalized units.
     """
     # Only epe^2 is needed, so skip the sqrt: its gradient is NaN at a perfect prediction.
-    epe_sq = jnp.sum((flow - x2) ** 2, axis=-1)
+    epe_sq = jnp.sum((flow - x1) ** 2, axis=-1)
     cs = c * scale
     reg = cs**alpha * (epe_sq / cs**2 + 1) ** (alpha / 2)
     return {
@@ -107,9 +107,9 @@ def regression_loss(x2, prob, flow, certainty, scale, alpha=0.5, c=1e-4):
     }
 
 
-def _epe(flow, x2):
+def _epe(flow, x1):
     """Stop-gradient end-point error ``[B, h, w]`` in normalized units."""
-    return jnp.linalg.norm(jax.lax.stop_gradient(flow) - x2, axis=-1)
+    return jnp.linalg.norm(jax.lax.stop_gradient(flow) - x1, axis=-1)
 
 
 def warp_loss_from_gt(corresps, gt, config=ROMA_CONFIG):
@@ -118,7 +118,7 @@ def warp_loss_from_gt(corresps, gt, config=ROMA_CONFIG):
     Args:
       corresps: ``{s: {'flow': [B, h, w, 2], 'certainty': [B, h, w], ('gm_cls': [B, h, w, C],
         'gm_certainty': [B, h, w])}}``; ``gm_*`` only at the coarsest scale.
-      gt: ``{s: (x2 [B, h, w, 2], prob [B, h, w])}`` for the same scales (portrait swap already applied).
+      gt: ``{s: (x1 [B, h, w, 2], prob [B, h, w])}`` for the same scales (portrait swap already applied).
       config: :class:`WarpLossConfig`.
 
     Returns:
@@ -129,31 +129,31 @@ def warp_loss_from_gt(corresps, gt, config=ROMA_CONFIG):
     # Scales are visited from coarse to fine; jax pytrees sort dict keys, so order explicitly.
     for s in sorted(corresps, reverse=True):
         out = corresps[s]
-        x2, prob = gt[s]
+        x1, prob = gt[s]
         h, w = prob.shape[1:]
         if prev_epe is not None and s <= config.local_largest_scale:
             up = resize_nearest_exact(prev_epe[..., None], (h, w))[..., 0]
             prob = prob * (up < (2 / 512) * local_dist[s] * s)
         if "gm_cls" in out:
-            gm = gm_cls_loss(x2, prob, out["gm_cls"], out["gm_certainty"], s)
+            gm = gm_cls_loss(x1, prob, out["gm_cls"], out["gm_certainty"], s)
             total = total + config.ce_weight * gm[f"gm_certainty_loss_{s}"] + gm[f"gm_cls_loss_{s}"]
             details.update(gm)
-        reg = regression_loss(x2, prob, out["flow"], out["certainty"], s, config.alpha, config.c)
+        reg = regression_loss(x1, prob, out["flow"], out["certainty"], s, config.alpha, config.c)
         reg_term = config.ce_weight * reg[f"delta_certainty_loss_{s}"] + reg[f"delta_regression_loss_{s}"]
         total = total + reg_term
         details.update(reg)
-        prev_epe = _epe(out["flow"], x2)
+        prev_epe = _epe(out["flow"], x1)
     return total, {"warp_loss": total, **details}
 
 
-def robust_losses(corresps, depth1, depth2, T1_c2w, T2_c2w, K1, K2, config=ROMA_CONFIG, portrait2=None):
+def robust_losses(corresps, depth0, depth1, T0_c2w, T1_c2w, K0, K1, config=ROMA_CONFIG, portrait1=None):
     """Full warp-head loss: GT warp per scale (:func:`get_gt_warp`) then :func:`warp_loss_from_gt`.
 
     Args:
       corresps: model outputs, see :func:`warp_loss_from_gt`.
-      depth1, depth2, T1_c2w, T2_c2w, K1, K2: as in :func:`get_gt_warp` (OpenCV intrinsics).
+      depth0, depth1, T0_c2w, T1_c2w, K0, K1: as in :func:`get_gt_warp` (OpenCV intrinsics).
       config: :class:`WarpLossConfig`.
-      portrait2: optional ``[B]`` bool; where view 2 is portrait the predicted flow is in its real
+      portrait1: optional ``[B]`` bool; where view 1 is portrait the predicted flow is in its real
         orientation, so x and y of the GT warp are swapped (``RobustLosses.forward``, ``spider/losses.py``).
 
     Returns:
@@ -162,10 +162,10 @@ def robust_losses(corresps, depth1, depth2, T1_c2w, T2_c2w, K1, K2, config=ROMA_
     gt = {}
     for s, out in corresps.items():
         h, w = out["certainty"].shape[1:]
-        x2, prob = get_gt_warp(depth1, depth2, T1_c2w, T2_c2w, K1, K2, h, w, config.rel_depth_thresh)
-        if portrait2 is not None:
-            x2 = jnp.where(portrait2[:, None, None, None], x2[..., ::-1], x2)
-        gt[s] = (x2, prob)
+        x1, prob = get_gt_warp(depth0, depth1, T0_c2w, T1_c2w, K0, K1, h, w, config.rel_depth_thresh)
+        if portrait1 is not None:
+            x1 = jnp.where(portrait1[:, None, None, None], x1[..., ::-1], x1)
+        gt[s] = (x1, prob)
     return warp_loss_from_gt(corresps, gt, config)
 
 
@@ -174,11 +174,11 @@ def robust_losses(corresps, depth1, depth2, T1_c2w, T2_c2w, K1, K2, config=ROMA_
 # ----------------------------------------------------------------------------------------------------------
 
 
-def infonce(desc1, desc2, valid=None, mode="proper", temperature=0.05, reduction="mean", eps=1e-8):
+def infonce(desc0, desc1, valid=None, mode="proper", temperature=0.05, reduction="mean", eps=1e-8):
     """MASt3R's ``InfoNCE`` with the positives on the diagonal.
 
     Args:
-      desc1, desc2: ``[B, N, D]`` descriptors; row ``i`` of both is a (putative) match.
+      desc0, desc1: ``[B, N, D]`` descriptors; row ``i`` of both is a (putative) match.
       valid: ``[B, N]`` bool, True for positives. Invalid rows and columns stay in the denominators
         (distractors) but return no loss. ``None`` = all valid.
       mode: ``'proper'`` (symmetric: column and row softmax), ``'all'`` (softmax over all N^2 pairs) or
@@ -189,7 +189,7 @@ def infonce(desc1, desc2, valid=None, mode="proper", temperature=0.05, reduction
     Returns:
       the reduced loss (a mean over no positive is 0).
     """
-    sim = jnp.einsum("bnd,bmd->bnm", desc1.astype(jnp.float32), desc2.astype(jnp.float32)) / temperature
+    sim = jnp.einsum("bnd,bmd->bnm", desc0.astype(jnp.float32), desc1.astype(jnp.float32)) / temperature
     pos = jnp.diagonal(sim, axis1=-2, axis2=-1)
     # log(S_ii / sum S) = s_ii - logsumexp(s): the same ratio without overflowing exp.
     lse_col = jax.nn.logsumexp(sim, axis=-2)  # sum over k of S_ki
@@ -222,29 +222,29 @@ def _gather_xy(fmap, corres):
     return jax.vmap(lambda f, i: f[i])(flat, idx)
 
 
-def matching_loss(desc1, desc2, corres1, corres2, valid, mode="proper", temperature=0.05, reduction="mean"):
+def matching_loss(desc0, desc1, corres0, corres1, valid, mode="proper", temperature=0.05, reduction="mean"):
     """MASt3R ``MatchingLoss`` (one block: ``N <= blocksize``, no negative padding).
 
     Args:
-      desc1, desc2: ``[B, H, W, D]`` dense descriptors of view 1 / view 2.
-      corres1, corres2: ``[B, N, 2]`` integer ``(x, y)`` pixel indices of the GT correspondences.
+      desc0, desc1: ``[B, H, W, D]`` dense descriptors of view 0 / view 1.
+      corres0, corres1: ``[B, N, 2]`` integer ``(x, y)`` pixel indices of the GT correspondences.
       valid: ``[B, N]`` bool, True for positives (negatives act as distractors only).
 
     Returns:
       InfoNCE over the ``N`` gathered pairs of each image pair, reduced over all positives of the batch.
     """
-    d1, d2 = _gather_xy(desc1, corres1), _gather_xy(desc2, corres2)
-    return infonce(d1, d2, valid, mode, temperature, reduction)
+    d0, d1 = _gather_xy(desc0, corres0), _gather_xy(desc1, corres1)
+    return infonce(d0, d1, valid, mode, temperature, reduction)
 
 
 def conf_matching_loss(
+    desc0,
     desc1,
-    desc2,
+    corres0,
     corres1,
-    corres2,
     valid,
+    conf0,
     conf1,
-    conf2,
     alpha=10.0,
     confmode="mean",
     mode="proper",
@@ -253,19 +253,19 @@ def conf_matching_loss(
     """MASt3R ``ConfMatchingLoss``: ``mean over positives of (l_i c_i - alpha log c_i)``.
 
     Args:
-      desc1, desc2, corres1, corres2, valid: as in :func:`matching_loss`.
-      conf1, conf2: ``[B, H, W]`` positive descriptor confidences; ``c_i`` aggregates them at the match
-        (``'mean'``: ``(c1 + c2) / 2``; ``'prod'``: ``c1 c2``).
+      desc0, desc1, corres0, corres1, valid: as in :func:`matching_loss`.
+      conf0, conf1: ``[B, H, W]`` positive descriptor confidences; ``c_i`` aggregates them at the match
+        (``'mean'``: ``(c0 + c1) / 2``; ``'prod'``: ``c0 c1``).
 
     Returns:
       scalar loss (0 when there is no positive).
     """
-    loss = matching_loss(desc1, desc2, corres1, corres2, valid, mode, temperature, reduction="none")
-    c1, c2 = _gather_xy(conf1, corres1), _gather_xy(conf2, corres2)
+    loss = matching_loss(desc0, desc1, corres0, corres1, valid, mode, temperature, reduction="none")
+    c0, c1 = _gather_xy(conf0, corres0), _gather_xy(conf1, corres1)
     if confmode == "mean":
-        conf = 0.5 * (c1 + c2)
+        conf = 0.5 * (c0 + c1)
     elif confmode == "prod":
-        conf = c1 * c2
+        conf = c0 * c1
     else:
         raise ValueError(f"unknown confmode {confmode!r}")
     # Invalid rows may carry arbitrary confidences; keep their log finite before masking.

@@ -19,18 +19,18 @@ import numpy as np
 PCK_THRESHOLDS_PX = (1, 3, 5)
 
 
-def warp_metrics(flow, x2, prob) -> dict:
+def warp_metrics(flow, x1, prob) -> dict:
     """EPE (px) and PCK@1/3/5 px of a full-resolution warp over the GT-valid pixels.
 
     Args:
-      flow, x2: ``[B, H, W, 2]`` predicted / GT warps (normalized); prob: ``[B, H, W]`` GT validity (0/1).
+      flow, x1: ``[B, H, W, 2]`` predicted / GT warps (normalized); prob: ``[B, H, W]`` GT validity (0/1).
 
     Returns:
       ``{'epe_px', 'pck1', 'pck3', 'pck5', 'valid_frac'}`` scalars (0 when no pixel is valid).
     """
     h, w = prob.shape[1:]
     scale = jnp.array([w / 2, h / 2], jnp.float32)
-    epe = jnp.linalg.norm((jax.lax.stop_gradient(flow) - x2) * scale, axis=-1)
+    epe = jnp.linalg.norm((jax.lax.stop_gradient(flow) - x1) * scale, axis=-1)
     mask = prob > 0.5
     n = jnp.maximum(jnp.sum(mask), 1)
     out = {"epe_px": jnp.sum(jnp.where(mask, epe, 0.0)) / n, "valid_frac": jnp.mean(mask)}
@@ -46,11 +46,11 @@ def _gather(fmap, corres):
     return jnp.take_along_axis(fmap.reshape(b, h * w, -1), idx[..., None], axis=1)
 
 
-def matching_accuracy(desc1, desc2, corres1, corres2, valid):
+def matching_accuracy(desc0, desc1, corres0, corres1, valid):
     """Fraction of positives whose nearest neighbour among the ``N`` sampled descriptors of the other
     image (both directions averaged) is their GT match. ``desc [B, H, W, D]``, ``corres [B, N, 2]``."""
-    d1, d2 = _gather(jax.lax.stop_gradient(desc1), corres1), _gather(jax.lax.stop_gradient(desc2), corres2)
-    sim = jnp.einsum("bnd,bmd->bnm", d1, d2)
+    d0, d1 = _gather(jax.lax.stop_gradient(desc0), corres0), _gather(jax.lax.stop_gradient(desc1), corres1)
+    sim = jnp.einsum("bnd,bmd->bnm", d0, d1)
     diag = jnp.arange(sim.shape[1])
     hit = 0.5 * ((jnp.argmax(sim, -1) == diag) + (jnp.argmax(sim, -2) == diag))
     return jnp.sum(jnp.where(valid, hit, 0.0)) / jnp.maximum(jnp.sum(valid), 1)

@@ -23,7 +23,7 @@ def mesh(out: str) -> None:
     assert jax.local_device_count() == 4, jax.devices()
     meta = json.loads((DATA / "micro.json").read_text())
     pairs = [make_pair(i, H=96, W=128) for i in range(3)]  # 3 pairs on 4 devices: one padded slot
-    images0, images1 = [p["image1"] for p in pairs], [p["image2"] for p in pairs]
+    images0, images1 = [p["image0"] for p in pairs], [p["image1"] for p in pairs]
     results = {}
     for name, m in (("single", None), ("mesh", data_mesh())):
         matcher = SpiderMatcher.from_fixture_rule(meta, coarse_size=64, fine_size=128, mesh=m)
