@@ -238,7 +238,7 @@ def _check_policy(precision: str, remat: str) -> None:
     from spider_jax.models import policy
 
     try:
-        policy.check(precision, remat)
+        policy.validate(precision, remat)
     except ValueError as err:
         raise AotError(f"--precision / --remat: {err}") from None
 

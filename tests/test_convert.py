@@ -279,7 +279,7 @@ def test_full_manifests_map_onto_the_released_configuration(variant):
             "features.41.running_var": (512,),
             "classifier.6.bias": (1000,),
         }
-    recipe, report = conv.check(shapes, ctor=ctor)
+    recipe, report = conv.dry_run(shapes, ctor=ctor)
     assert recipe.cfg == SpiderConfig()
     assert (report.mapped, len(report.ignored), len(report.unmapped)) == (mapped, ignored, 0)
     assert {p.split("/")[0] for p in report.initialised} == init

@@ -19,7 +19,7 @@ from flax import nnx
 
 from spider_jax.data.pipeline import DataConfig, SourceConfig, fixed_batches, put_batch
 from spider_jax.models.layers import _einsum_attention
-from spider_jax.models.policy import check, set_precision
+from spider_jax.models.policy import set_precision, validate
 from spider_jax.train import step as S
 from spider_jax.train.config import TINY_MODEL, TrainConfig
 from spider_jax.train.optim import make_optimizer
@@ -95,7 +95,7 @@ def test_policy_names_are_checked(micro_model):
     with pytest.raises(ValueError, match="unknown precision 'fp16'"):
         set_precision(micro_model, "fp16")
     with pytest.raises(ValueError, match="unknown remat policy"):
-        check(remat="all")
+        validate(remat="all")
     with pytest.raises(ValueError, match="unknown precision"):
         TrainConfig(head="warp", model=TINY_MODEL, data=DataConfig(sources=()), eval_source=None, precision="x")
 
@@ -108,9 +108,9 @@ def test_dot_product_attention_is_the_einsum_attention():
 
 def _tiny_cfg(remat: str) -> tuple[TrainConfig, dict]:
     source = SourceConfig("synthetic", length=1, render_hw=(48, 64))
-    data = DataConfig(sources=(source,), batch_size=1, resolutions=((64, 48),))
+    data = DataConfig(sources=(source,), batch_size=1, resolutions=((48, 64),))
     cfg = TrainConfig(head="warp", model=TINY_MODEL, data=data, eval_source=source, remat=remat)
-    return cfg, put_batch(fixed_batches(source, 1, (64, 48), 1)[0])
+    return cfg, put_batch(fixed_batches(source, 1, (48, 64), 1)[0])
 
 
 def test_remat_keeps_gradients():

@@ -246,7 +246,7 @@ def _shapes(state: Mapping[str, np.ndarray]) -> dict[str, tuple]:
     return {k: tuple(v.shape) for k, v in state.items()}
 
 
-def check(
+def dry_run(
     shapes: Mapping[str, tuple],
     *,
     kind: str | None = None,
@@ -330,7 +330,7 @@ def convert(
         backbone = read_state_dict(backbone_from) if backbone_from else None
     with _timed(timings, "plan"):  # every check on shapes first: fail before any tensor is touched
         b_shapes = (_shapes(backbone[0]), backbone[1]) if backbone else None
-        recipe, _ = check(
+        recipe, _ = dry_run(
             _shapes(state), kind=kind, ctor=ctor, config=config, vgg_into=vgg_into, backbone=b_shapes, **opts
         )
     with _timed(timings, "convert"):

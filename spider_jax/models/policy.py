@@ -53,7 +53,7 @@ _REMAT_TYPES = {
 }
 
 
-def check(precision: str | None = None, remat: str | None = None) -> None:
+def validate(precision: str | None = None, remat: str | None = None) -> None:
     """Raise ``ValueError`` naming the choices for an unknown policy name."""
     if precision is not None and precision not in PRECISIONS:
         raise ValueError(f"unknown precision {precision!r}; expected one of {PRECISIONS}")
@@ -71,7 +71,7 @@ def set_compute_dtype(module: nnx.Module, dtype) -> None:
 
 def set_precision(model: nnx.Module, precision: str) -> None:
     """Apply a precision policy (module docstring) to a :class:`~spider_jax.models.spider.SPIDER`."""
-    check(precision=precision)
+    validate(precision=precision)
     set_compute_dtype(model, None)
     for name in _BF16_PARTS[precision]:
         set_compute_dtype(getattr(model, name), jnp.bfloat16)
@@ -79,7 +79,7 @@ def set_precision(model: nnx.Module, precision: str) -> None:
 
 def set_remat(model: nnx.Module, remat: str) -> None:
     """Apply a rematerialisation policy (module docstring) to a SPIDER model."""
-    check(remat=remat)
+    validate(remat=remat)
     for _, m in nnx.iter_graph(model):
         if isinstance(m, _REMAT_TYPES["full"]):
             m.remat = isinstance(m, _REMAT_TYPES[remat])

@@ -60,8 +60,9 @@ class TrainConfig:
     ``'none'``, ``'heads'`` or ``'full'`` (:mod:`spider_jax.models.policy`). ``grad_accum``: run each batch
     of ``data.batch_size`` pairs as that many micro-batches, one optimizer update per batch (the batch must
     split into micro-batches that are a multiple of the devices). ``eval_bn_mode``: BatchNorm mode
-    of periodic evaluation (``'official'`` = released inference). ``warp_loss``: the warp head's
-    ``RobustLosses`` settings (default RoMa's training config, :data:`spider_jax.train.losses.ROMA_CONFIG`)."""
+    of periodic evaluation (``'official'`` = released inference), ``eval_size`` its image size ``(h, w)``.
+    ``warp_loss``: the warp head's ``RobustLosses`` settings (default RoMa's training config,
+    :data:`spider_jax.train.losses.ROMA_CONFIG`)."""
 
     head: str
     model: SpiderConfig
@@ -82,14 +83,14 @@ class TrainConfig:
     keep_ckpts: int = 3
     eval_every: int = 1000
     eval_pairs: int = 16
-    eval_size: tuple[int, int] = (512, 384)
+    eval_size: tuple[int, int] = (384, 512)
     eval_batch: int = 4
     eval_bn_mode: str = "official"
 
     def __post_init__(self):
         if self.head not in HEADS:
             raise ValueError(f"head must be one of {HEADS}, got {self.head!r}")
-        policy.check(self.precision, self.remat)
+        policy.validate(self.precision, self.remat)
         if self.grad_accum < 1 or self.data.batch_size % self.grad_accum:
             raise ValueError(
                 f"grad_accum={self.grad_accum} must be >= 1 and divide data.batch_size={self.data.batch_size}"
@@ -98,12 +99,19 @@ class TrainConfig:
             raise ValueError("the feature head needs data.n_corres > 0 correspondences per pair")
 
 
+SIZE_ORDER = "hw"
+"""The order of every image size in a config (``data.resolutions``, ``eval_size``, ``render_hw``): ``(h, w)``.
+:func:`to_json` writes it as ``size_order``; a ``config.json`` without that key was written when
+``data.resolutions`` and ``eval_size`` were ``(w, h)``, and :func:`from_json` swaps them."""
+
+
 def to_json(cfg: TrainConfig) -> str:
-    return json.dumps(dataclasses.asdict(cfg), indent=1, sort_keys=True)
+    return json.dumps({**dataclasses.asdict(cfg), "size_order": SIZE_ORDER}, indent=1, sort_keys=True)
 
 
 def from_json(text: str) -> TrainConfig:
-    """Inverse of :func:`to_json` (a workdir's ``config.json``): JSON lists become tuples again."""
+    """Inverse of :func:`to_json` (a workdir's ``config.json``): JSON lists become tuples again, and the
+    ``(w, h)`` sizes of a file written before :data:`SIZE_ORDER` become ``(h, w)``."""
 
     def tup(v):
         return tuple(tup(x) for x in v) if isinstance(v, list) else v
@@ -114,6 +122,13 @@ def from_json(text: str) -> TrainConfig:
     d = json.loads(text)
     if "compute_dtype" in d:  # workdirs written before the precision policies: backbone dtype only
         d.setdefault("precision", d.pop("compute_dtype"))
+    size_order = d.pop("size_order", "wh")
+    if size_order not in ("wh", SIZE_ORDER):
+        raise ValueError(f"unknown size_order {size_order!r} in config.json (expected {SIZE_ORDER!r})")
+    if size_order == "wh":  # written when resolutions and eval_size were (w, h); render_hw always was (h, w)
+        d = {**d, "data": {**d["data"], "resolutions": [r[::-1] for r in d["data"]["resolutions"]]}}
+        if "eval_size" in d:
+            d["eval_size"] = d["eval_size"][::-1]
     data = {**d["data"], "sources": tuple(build(SourceConfig, s) for s in d["data"]["sources"])}
     return build(
         TrainConfig,

@@ -24,7 +24,7 @@ import orbax.checkpoint as ocp
 from flax import nnx
 
 from spider_jax import checkpoint
-from spider_jax.data.pipeline import describe, fixed_batches, make_dataset, put_batch
+from spider_jax.data.pipeline import describe, describe_before_hw, fixed_batches, make_dataset, put_batch
 from spider_jax.models.spider import SPIDER
 from spider_jax.train import sharding as sh
 from spider_jax.train.config import TrainConfig, to_json
@@ -146,7 +146,7 @@ def checkpoint_manager(workdir: str, keep: int) -> ocp.CheckpointManager:
     )
 
 
-def save(mgr: ocp.CheckpointManager, state: dict, data_state: dict) -> None:
+def save_train_state(mgr: ocp.CheckpointManager, state: dict, data_state: dict) -> None:
     tree = {k: state[k] for k in CHECKPOINTED}
     args = ocp.args.Composite(state=ocp.args.StandardSave(tree), data=ocp.args.JsonSave(data_state))
     mgr.save(int(state["step"]), args=args, force=True)
@@ -168,13 +168,16 @@ def restore_state(mgr: ocp.CheckpointManager, state: dict, step: int, *, with_da
     return (out, restored.data) if with_data else out
 
 
-def restore_latest(mgr: ocp.CheckpointManager, state: dict, pipeline: str):
-    """``(state, iterator_state)`` of the latest checkpoint, or ``(state, None)`` when there is none."""
+def restore_latest(mgr: ocp.CheckpointManager, state: dict, pipeline: str, same: tuple[str, ...] = ()):
+    """``(state, iterator_state)`` of the latest checkpoint, or ``(state, None)`` when there is none.
+
+    The checkpoint's pipeline description must be ``pipeline`` or one of ``same`` (other descriptions of
+    the same pipeline: :func:`~spider_jax.data.pipeline.describe_before_hw`)."""
     step = mgr.latest_step()
     if step is None:
         return state, None
     state, data = restore_state(mgr, state, step, with_data=True)
-    if data["pipeline"] != pipeline:
+    if data["pipeline"] != pipeline and data["pipeline"] not in same:
         raise ValueError(
             f"checkpoint {step} was written by a different input pipeline; resuming would change the data.\n"
             f"  saved:   {data['pipeline']}\n  current: {pipeline}"
@@ -276,7 +279,7 @@ def train(
 
     # ---- Load checkpoint
     mgr = checkpoint_manager(workdir, cfg.keep_ckpts)
-    state, iterator_state = restore_latest(mgr, state, pipeline)
+    state, iterator_state = restore_latest(mgr, state, pipeline, same=(describe_before_hw(cfg.data),))
     if mesh is None:
         # Commit every leaf to the device, as a restored checkpoint is: fresh and resumed runs then share
         # one compiled step (jit keys on committedness).
@@ -309,7 +312,7 @@ def train(
             row = metrics_log.write(step, "eval", held_out_metrics(eval_step, state, eval_sets, to_device))
             progress.line(step, row, "eval")
         if do_save:
-            save(mgr, state, {"iterator": data_iter.get_state(), "pipeline": pipeline})
+            save_train_state(mgr, state, {"iterator": data_iter.get_state(), "pipeline": pipeline})
             last_saved = step
     mgr.wait_until_finished()
     mgr.close()
