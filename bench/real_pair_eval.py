@@ -1,12 +1,12 @@
 """Warp EPE / PCK of a trained warp head on the real Middlebury *motorcycle* stereo pair (REAL_DATA.md).
 
-    PYTHONPATH=. python bench/real_pair_eval.py --workdir runs/tiny [--size 64x48] [--steps 0 1000 3000]
+    PYTHONPATH=. python bench/real_pair_eval.py --workdir runs/tiny [--size 48x64] [--steps 0 1000 3000]
 
 Evaluates the model of ``DIR/config.json`` at its initialisation (step 0: the config's seed, as training
 starts) and at every given checkpoint step (default: all in ``DIR/checkpoints``). The pair comes with
 scikit-image (``skimage/data/motorcycle_{left,right}.png`` and ``motorcycle_disp.npz``: the left image's
-disparity at 741 x 500); set ``SPIDER_TEST_DATA`` to a folder holding ``scikit-image/`` (``.ci/run``
-installs it) or install scikit-image. Both images are resized to ``--size`` (WxH, default the config's
+disparity at 500x741, HxW); set ``SPIDER_TEST_DATA`` to a folder holding ``scikit-image/`` (``.ci/run``
+installs it) or install scikit-image. Both images are resized to ``--size`` (HxW, default the config's
 first training resolution) and the ground-truth warp of each left pixel centre is ``x - disparity``
 (rectified: same row). Prints one JSON object per step: ``epe_px``, ``pck1/3/5`` (pixels of ``--size``)
 and the fraction of pixels with ground truth; first the identity warp as a reference.
@@ -51,7 +51,7 @@ def find_motorcycle() -> Path:
     raise SystemExit("motorcycle pair not found: set SPIDER_TEST_DATA (see .ci/run) or pip install scikit-image")
 
 
-def load_pair(d: Path, w: int, h: int):
+def load_pair(d: Path, h: int, w: int):
     """``(img0, img1 [1, h, w, 3] in [-1, 1], gt [1, h, w, 2] normalized, valid [1, h, w])``."""
     imgs = []
     for name in ("motorcycle_left.png", "motorcycle_right.png"):
@@ -75,14 +75,14 @@ def load_pair(d: Path, w: int, h: int):
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--workdir", required=True)
-    p.add_argument("--size", help="WxH (multiples of 16); default: the config's first training resolution")
+    p.add_argument("--size", help="HxW (multiples of 16); default: the config's first training resolution")
     p.add_argument("--steps", type=int, nargs="*", help="checkpoint steps (default: all); 0 = initialisation")
     args = p.parse_args(argv)
     cfg: TrainConfig = from_json((Path(args.workdir) / "config.json").read_text())
     if cfg.head != "warp":
         raise SystemExit(f"{args.workdir} trains the {cfg.head!r} head; this evaluates warp heads")
-    w, h = (int(v) for v in args.size.split("x")) if args.size else cfg.data.resolutions[0]
-    img0, img1, gt, valid = (jnp.asarray(a) for a in load_pair(find_motorcycle(), w, h))
+    h, w = (int(v) for v in args.size.split("x")) if args.size else cfg.data.resolutions[0]
+    img0, img1, gt, valid = (jnp.asarray(a) for a in load_pair(find_motorcycle(), h, w))
 
     tx = make_optimizer(cfg.optim, cfg.steps)
     graphdef, eval_graphdef, state = S.init_state(build_model(cfg), cfg, tx)

@@ -46,7 +46,7 @@ def _workload(model: str, pairs: int, size: int):
     from spider_jax.train import workloads as w
 
     if model in ("auto", "real"):
-        train_step, state, batches = w.build_real(batch_size=pairs, size_wh=(size, size), steps=1)
+        train_step, state, batches = w.build_real(batch_size=pairs, size_hw=(size, size), steps=1)
         return "warp_head (tiny config)", train_step, state, batches[0]
     graphdef, tx, state = w.build_standin()
     return "stand-in", w.standin_train_step(graphdef, tx), state, w.standin_batch(0, n=pairs, hw=size)

@@ -120,7 +120,7 @@ def main(argv=None) -> int:
     h, w = (int(v) for v in args.size.split("x"))
     cfg = dataclasses.replace(load_config("warp_head"), precision=args.precision, remat=args.remat)
     source = SourceConfig("synthetic", length=args.batch, render_hw=(h, w))
-    batch = put_batch(fixed_batches(source, args.batch, (w, h), args.batch)[0])
+    batch = put_batch(fixed_batches(source, args.batch, (h, w), args.batch)[0])
     common = dict(size=args.size, batch=args.batch, precision=args.precision, remat=args.remat)
     common["device"] = str(jax.devices()[0])
     if args.stages:

@@ -63,11 +63,11 @@ def _photometric_error(ex, K0):
     return np.abs(warped - ex["img0"])[prob > 0].mean()
 
 
-@pytest.mark.parametrize("size_wh", [(32, 32), (48, 16), (16, 48)])
-def test_crop_resize_keeps_intrinsics_exact(pairs, size_wh):
+@pytest.mark.parametrize("size_hw", [(32, 32), (16, 48), (48, 16)])
+def test_crop_resize_keeps_intrinsics_exact(pairs, size_hw):
     rec = _record(pairs[1])
-    ex = T.make_example(rec, size_wh, np.random.default_rng(0))
-    assert ex["img0"].shape == (size_wh[1], size_wh[0], 3) and ex["depth1"].shape == size_wh[::-1]
+    ex = T.make_example(rec, size_hw, np.random.default_rng(0))
+    assert ex["img0"].shape == (*size_hw, 3) and ex["depth1"].shape == size_hw
     right = _photometric_error(ex, ex["K0"])
     shifted = ex["K0"].copy()
     shifted[0, 2] += 1.5  # a 1.5 px error in the principal point must be visible
@@ -191,7 +191,7 @@ def _synthetic_cfg(**kw):
     base = dict(
         sources=(SourceConfig("synthetic", length=4, seed=5, render_hw=(H, W), cache=True),),
         batch_size=2,
-        resolutions=((32, 32), (48, 32)),
+        resolutions=((32, 32), (32, 48)),
         p_portrait=0.5,
         jitter=(0.3, 0.3, 0.3, 0.05),
         n_corres=32,

@@ -4,6 +4,7 @@ the run. One warp-head run (compiled once, shared through ``jitted_steps``) serv
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
@@ -14,6 +15,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
+from spider_jax.data.pipeline import describe, describe_before_hw
 from spider_jax.models.params import abstract_model
 from spider_jax.train import trainer
 from spider_jax.train.config import TrainConfig, apply_overrides, config_names, from_json, load_config, to_json
@@ -169,6 +171,24 @@ def test_config_json_of_an_older_run_loads():
     d["compute_dtype"] = "bfloat16"
     cfg = from_json(json.dumps(d))
     assert (cfg.precision, cfg.remat) == ("bfloat16", "none")
+
+
+def test_config_json_with_wh_sizes_loads_as_hw():
+    """config.json files written while ``data.resolutions`` and ``eval_size`` were ``(w, h)`` (no
+    ``size_order`` key) load with the same sizes as ``(h, w)``; ``render_hw`` always was ``(h, w)``."""
+    cfg = apply_overrides(load_config("warp_head_tiny"), ["data.resolutions=((48, 64), (64, 32))"])
+    d = json.loads(to_json(cfg))
+    assert d.pop("size_order") == "hw"
+    d["data"]["resolutions"] = [[64, 48], [32, 64]]
+    d["eval_size"] = [64, 48]
+    old = from_json(json.dumps(d))
+    assert old == cfg and old.data.resolutions == ((48, 64), (64, 32)) and old.eval_size == (48, 64)
+    assert old.data.sources[0].render_hw == (72, 96)
+    with pytest.raises(ValueError, match="size_order"):
+        from_json(json.dumps({**d, "size_order": "xy"}))
+    # the checkpoints of such a run recorded the pipeline with (w, h) resolutions: the same pipeline
+    legacy = dataclasses.replace(cfg.data, resolutions=((64, 48), (32, 64)))
+    assert describe_before_hw(cfg.data) == describe(legacy) != describe(cfg.data)
 
 
 def test_warp_loss_settings_are_part_of_the_config():

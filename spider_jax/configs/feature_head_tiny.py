@@ -1,4 +1,4 @@
-"""Descriptor heads, tiny: the micro widths on synthetic ray-cast scenes at 64 x 48, on a CPU.
+"""Descriptor heads, tiny: the micro widths on synthetic ray-cast scenes at 48x64 (HxW), on a CPU.
 
 Command::
 
@@ -21,7 +21,7 @@ def get_config() -> TrainConfig:
     data = DataConfig(
         sources=(SourceConfig("synthetic", length=64, render_hw=(72, 96), cache=True),),
         batch_size=2,
-        resolutions=((64, 48),),
+        resolutions=((48, 64),),
         p_portrait=0.0,
         jitter=(0.2, 0.2, 0.2, 0.05),
         n_corres=256,
@@ -39,5 +39,5 @@ def get_config() -> TrainConfig:
         ckpt_every=100,
         eval_every=100,
         eval_pairs=8,
-        eval_size=(64, 48),
+        eval_size=(48, 64),
     )

@@ -10,7 +10,8 @@
 Every random choice is a function of ``(seed, position in the stream)`` only, so the iterator state is
 a single position (``{'next_index': n}``) and a resumed run sees exactly the batches it would have seen.
 The state is saved with each checkpoint together with :func:`describe` of the pipeline, and a resume
-with a different pipeline is refused. Batches are numpy dicts of the schema in
+with a different pipeline is refused (:func:`describe_before_hw`: the same pipeline as checkpoints
+written while the resolutions were ``(w, h)`` describe it). Batches are numpy dicts of the schema in
 :mod:`spider_jax.data.schema`; :func:`put_batch` is the single host-to-device step.
 """
 
@@ -29,8 +30,9 @@ from spider_jax.data.transforms import choose_bucket, make_example
 
 log = logging.getLogger(__name__)
 
-MAST3R_RESOLUTIONS = ((512, 384), (512, 336), (512, 288), (512, 256), (512, 160))
-"""Landscape ``(w, h)`` aspect buckets of MASt3R's training (``resolution=`` in its README's train commands)."""
+MAST3R_RESOLUTIONS = ((384, 512), (336, 512), (288, 512), (256, 512), (160, 512))
+"""Landscape ``(h, w)`` aspect buckets of MASt3R's training (``resolution=`` in its README's train commands,
+which writes them ``(w, h)``: ``(512, 384)``, ...)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,7 +55,7 @@ class SourceConfig:
 
 @dataclasses.dataclass(frozen=True)
 class DataConfig:
-    """Input pipeline settings. ``resolutions``: landscape ``(w, h)`` buckets; ``jitter``: ColorJitter
+    """Input pipeline settings. ``resolutions``: landscape ``(h, w)`` buckets; ``jitter``: ColorJitter
     ``(brightness, contrast, saturation, hue)``; ``n_corres``: descriptor-loss correspondences per pair
     (0 = none); ``on_error``: ``'skip'`` a bad record (the next one of its source is used) or ``'raise'``."""
 
@@ -124,6 +126,12 @@ def describe(cfg: DataConfig) -> str:
     return f"{sources} {transform}"
 
 
+def describe_before_hw(cfg: DataConfig) -> str:
+    """:func:`describe` of ``cfg`` as checkpoints written before sizes were ``(h, w)`` recorded it: the
+    resolutions as ``(w, h)``, so that such a run resumes."""
+    return describe(dataclasses.replace(cfg, resolutions=tuple(r[::-1] for r in cfg.resolutions)))
+
+
 def index_stream(cfg: DataConfig, lengths, process_index: int, process_count: int):
     """The infinite, mixed stream of ``(source k, record i)`` of one process (a grain ``MapDataset``)."""
     parts = []
@@ -150,10 +158,11 @@ def make_dataset(cfg: DataConfig, process_index: int | None = None, process_coun
     return ds.to_iter_dataset(grain.ReadOptions(num_threads=cfg.num_threads, prefetch_buffer_size=cfg.prefetch))
 
 
-def fixed_batches(source: SourceConfig, n: int, size_wh, batch_size: int, n_corres: int = 0, seed: int = 0):
-    """``ceil(n / batch_size)`` deterministic batches of records ``0..n-1`` at one size, no jitter (evaluation)."""
+def fixed_batches(source: SourceConfig, n: int, size_hw, batch_size: int, n_corres: int = 0, seed: int = 0):
+    """``ceil(n / batch_size)`` deterministic batches of records ``0..n-1`` at one size ``(h, w)``, no jitter
+    (evaluation)."""
     src = build_source(source)
-    examples = [make_example(src[i], size_wh, np.random.default_rng([seed, 2, i]), n_corres=n_corres) for i in range(n)]
+    examples = [make_example(src[i], size_hw, np.random.default_rng([seed, 2, i]), n_corres=n_corres) for i in range(n)]
     return [schema.stack(examples[i : i + batch_size]) for i in range(0, n, batch_size)]
 
 

@@ -19,7 +19,7 @@ refuses a different pipeline):
 
 * :class:`GenericPairs` — the layout for your own data::
 
-      ROOT/pairs.txt            one pair per line: "<image A> <image B>", paths relative to ROOT
+      ROOT/pairs.txt            one pair per line: "<image 0> <image 1>", paths relative to ROOT
                                 (blank lines and lines starting with '#' are ignored)
       ROOT/<dir>/<stem>.<ext>   the image (any format Pillow/OpenCV reads)
       ROOT/<dir>/<stem>.npz     camera: intrinsics [3, 3] float (OpenCV convention: centre of pixel (i, j)
@@ -238,7 +238,7 @@ class GenericPairs:
                     continue
                 parts = line.split()
                 if len(parts) != 2:
-                    raise ValueError(f"{path}:{n}: expected '<image A> <image B>', got {line!r}")
+                    raise ValueError(f"{path}:{n}: expected '<image 0> <image 1>', got {line!r}")
                 self.pairs.append(tuple(parts))
 
     def __len__(self) -> int:

@@ -2,8 +2,9 @@
 
 Geometry follows dust3r's ``BaseStereoViewDataset._crop_resize_if_necessary`` with the intrinsics kept exact:
 
-1. **Bucket.** Every batch has one target size ``(w, h)``: a landscape resolution from the config
-   (MASt3R's ``(512, 384), (512, 336), (512, 288), (512, 256), (512, 160)``), or its transpose for a
+1. **Bucket.** Every batch has one target size ``(h, w)``: a landscape resolution from the config
+   (MASt3R's 512x384, 512x336, 512x288, 512x256 and 512x160 (w x h), i.e. ``(384, 512), (336, 512), ...``
+   as ``(h, w)``), or its transpose for a
    *portrait batch* (probability ``p_portrait``). Both views of every pair in the batch get that size,
    so a batch is rectangular and the model runs on images in their real orientation.
 2. **Portrait handling.** A view whose orientation disagrees with its batch's is rotated by +-90 degrees
@@ -16,7 +17,7 @@ Geometry follows dust3r's ``BaseStereoViewDataset._crop_resize_if_necessary`` wi
 
 Intrinsics use the OpenCV convention (centre of pixel ``(i, j)`` at ``(i, j)``): resizing an axis by
 ``s`` maps ``c -> (c + 0.5) s - 0.5`` and ``f -> f s``; cropping at ``x0`` maps ``cx -> cx - x0``.
-Batch symmetrisation (every ``(A, B)`` also trained as ``(B, A)``) happens inside the train step, where
+Batch symmetrisation (every pair ``(0, 1)`` also trained as ``(1, 0)``) happens inside the train step, where
 each image is encoded once for both orders (:mod:`spider_jax.train.step`).
 """
 
@@ -65,8 +66,8 @@ def _crop(image, depth, K, x0, y0, w, h):
     return image[y0 : y0 + h, x0 : x0 + w], depth[y0 : y0 + h, x0 : x0 + w], K
 
 
-def _resize(image, depth, K, w, h):
-    """Resize to exactly ``w x h``; ``K`` follows the pixel-centre mapping of each axis."""
+def _resize(image, depth, K, h, w):
+    """Resize to exactly ``h x w``; ``K`` follows the pixel-centre mapping of each axis."""
     H, W = depth.shape
     sx, sy = w / W, h / H
     resample = Image.Resampling.LANCZOS if sx * sy < 1 else Image.Resampling.BICUBIC
@@ -85,13 +86,13 @@ def _centred_start(c: float, size: int, total: int) -> int:
     return int(np.clip(round(c + 0.5 - size / 2), 0, total - size))
 
 
-def crop_resize(image, depth, K, size_wh):
-    """Principal-point crop, covering resize and exact crop to ``size_wh = (w, h)`` (steps 3 above).
+def crop_resize(image, depth, K, size_hw):
+    """Principal-point crop, covering resize and exact crop to ``size_hw = (h, w)`` (steps 3 above).
 
     Returns:
       ``(image [h, w, 3] uint8, depth [h, w] float32, K [3, 3])``.
     """
-    w, h = size_wh
+    h, w = size_hw
     H, W = depth.shape
     mx = min(K[0, 2] + 0.5, W - 0.5 - K[0, 2])
     my = min(K[1, 2] + 0.5, H - 0.5 - K[1, 2])
@@ -100,9 +101,9 @@ def crop_resize(image, depth, K, size_wh):
     wc, hc = max(1, int(2 * mx)), max(1, int(2 * my))
     image, depth, K = _crop(image, depth, K, _centred_start(K[0, 2], wc, W), _centred_start(K[1, 2], hc, H), wc, hc)
     scale = max(w / wc, h / hc)
-    W2, H2 = max(w, round(wc * scale)), max(h, round(hc * scale))
-    image, depth, K = _resize(image, depth, K, W2, H2)
-    x0, y0 = _centred_start(K[0, 2], w, W2), _centred_start(K[1, 2], h, H2)
+    Wr, Hr = max(w, round(wc * scale)), max(h, round(hc * scale))
+    image, depth, K = _resize(image, depth, K, Hr, Wr)
+    x0, y0 = _centred_start(K[0, 2], w, Wr), _centred_start(K[1, 2], h, Hr)
     return _crop(image, depth, K, x0, y0, w, h)
 
 
@@ -132,30 +133,30 @@ def color_jitter(image, rng, strength):
 
 
 def choose_bucket(rng, resolutions, p_portrait: float) -> tuple[int, int]:
-    """``(w, h)`` of one batch: a landscape resolution, transposed with probability ``p_portrait``."""
-    w, h = resolutions[rng.integers(len(resolutions))]
-    return (h, w) if rng.random() < p_portrait else (w, h)
+    """``(h, w)`` of one batch: a landscape ``(h, w)`` resolution, transposed with probability ``p_portrait``."""
+    h, w = resolutions[rng.integers(len(resolutions))]
+    return (w, h) if rng.random() < p_portrait else (h, w)
 
 
-def prepare_view(record, view: str, size_wh, rng, jitter):
+def prepare_view(record, view: str, size_hw, rng, jitter):
     """One view of a raw record (:mod:`spider_jax.data.schema`) → ``(img, depth, K, cam2world)``."""
     image, depth = record["image" + view], record["depth" + view].astype(np.float32)
     K, T = np.asarray(record["K" + view], np.float64), np.asarray(record["cam2world" + view], np.float64)
     if image.shape[:2] != depth.shape:
         raise ValueError(f"view {view}: image {image.shape[:2]} and depth {depth.shape} sizes differ")
-    if is_portrait(*depth.shape) != is_portrait(size_wh[1], size_wh[0]) and depth.shape[0] != depth.shape[1]:
+    if is_portrait(*depth.shape) != is_portrait(*size_hw) and depth.shape[0] != depth.shape[1]:
         for _ in range(1 if rng.random() < 0.5 else 3):
             image, depth, K, T = rotate90(image, depth, K, T)
-    image, depth, K = crop_resize(image, depth, K, size_wh)
+    image, depth, K = crop_resize(image, depth, K, size_hw)
     img = color_jitter(image, rng, jitter) if any(jitter) else image.astype(np.float32) / 255.0
     return (img - 0.5) / 0.5, depth, K, T
 
 
-def make_example(record, size_wh, rng, jitter=(0.0, 0.0, 0.0, 0.0), n_corres: int = 0):
-    """A raw record → one example of the batch schema at ``size_wh = (w, h)``."""
+def make_example(record, size_hw, rng, jitter=(0.0, 0.0, 0.0, 0.0), n_corres: int = 0):
+    """A raw record → one example of the batch schema at ``size_hw = (h, w)``."""
     out = {}
     for view in ("0", "1"):
-        img, depth, K, T = prepare_view(record, view, size_wh, rng, jitter)
+        img, depth, K, T = prepare_view(record, view, size_hw, rng, jitter)
         out.update({f"img{view}": img, f"depth{view}": depth, f"K{view}": K, f"cam2world{view}": T})
     if n_corres:
         c0, c1, valid = gt_correspondences(

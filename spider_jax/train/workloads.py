@@ -104,8 +104,9 @@ def standin_batch(i: int, n: int = BATCH, hw: int = HW) -> dict[str, np.ndarray]
     }
 
 
-def build_real(batch_size: int = 8, size_wh=(64, 64), steps: int = 2):
-    """The real warp-head train step on the ``TINY_MODEL`` config: ``(train_step, state, batches)``."""
+def build_real(batch_size: int = 8, size_hw=(64, 64), steps: int = 2):
+    """The real warp-head train step on the ``TINY_MODEL`` config at ``size_hw = (h, w)``:
+    ``(train_step, state, batches)``."""
     from flax import nnx
 
     from spider_jax.data.pipeline import DataConfig, SourceConfig, fixed_batches
@@ -114,11 +115,11 @@ def build_real(batch_size: int = 8, size_wh=(64, 64), steps: int = 2):
     from spider_jax.train.optim import make_optimizer
     from spider_jax.train.step import init_state, make_train_step
 
-    source = SourceConfig("synthetic", length=batch_size * steps, render_hw=size_wh[::-1])
-    data = DataConfig(sources=(source,), batch_size=batch_size, resolutions=(size_wh,))
+    source = SourceConfig("synthetic", length=batch_size * steps, render_hw=size_hw)
+    data = DataConfig(sources=(source,), batch_size=batch_size, resolutions=(size_hw,))
     cfg = TrainConfig(head="warp", model=TINY_MODEL, data=data, eval_source=source, steps=100,
                       optim=OptimConfig(lr=1e-3, warmup_steps=1))  # fmt: skip
     tx = make_optimizer(cfg.optim, cfg.steps)
     graphdef, _, state = init_state(SPIDER(TINY_MODEL, rngs=nnx.Rngs(0)), cfg, tx)
-    batches = fixed_batches(source, batch_size * steps, size_wh, batch_size)
+    batches = fixed_batches(source, batch_size * steps, size_hw, batch_size)
     return make_train_step(graphdef, tx, cfg), state, batches
