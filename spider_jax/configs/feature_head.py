@@ -9,8 +9,10 @@ Command::
 
 Paper: 50 epochs x 400 K pairs, AdamW 1e-4 with warm-up + cosine, 4 x H200, batch not stated. Here: batch
 32 (per process), 625 K steps = 20 M pairs, warm-up 5 %, the VGG trunk at lr / 20; bfloat16 matmuls and
-convolutions, the heads' blocks rematerialised. Memory (``python -m spider_jax.aot --config feature_head
---batch 32 --target tpu:v5e:2x4``): 14.45 GiB per v5e chip, fits a v5e-8 slice with 9.7 % headroom.
+convolutions, the heads' blocks rematerialised, each batch as ``grad_accum=2`` micro-batches of 16. Memory
+(``python -m spider_jax.aot --program train --config feature_head --size 384x512 --batch 32 --target
+tpu:v5e:2x4``, docs/SCALING.md): 12.94 GiB per v5e chip (2.65 arguments + 10.28 temporaries), 19 %
+headroom on a v5e-8 slice; without accumulation 14.45 GiB, 9.7 % headroom.
 Expected time: not measured (no accelerator was available). Expected result: the released checkpoint's
 descriptor matching.
 """
@@ -44,6 +46,7 @@ def get_config() -> TrainConfig:
         train_fine_encoder=True,
         precision="bfloat16",
         remat="heads",
+        grad_accum=2,
         log_every=100,
         ckpt_every=5000,
         eval_every=5000,
