@@ -330,6 +330,7 @@ def lower_infer(cfg, devices, mesh_spec: str, batch: int, size, *, precision: st
 
         model = SPIDER(cfg.model, rngs=nnx.Rngs(0))
         set_bn_mode(model, "official")
+        model.head_group = data  # as SpiderMatcher(mesh=...) sets it
         return apply_policy(model, precision=precision, remat=remat)
 
     model = nnx.eval_shape(build)

@@ -238,6 +238,7 @@ class SpiderMatcher:
                 raise ValueError(f"the matcher's mesh must have the single axis {DATA_AXIS!r}, got {mesh.axis_names}")
             replicated = NamedSharding(mesh, PartitionSpec())
             nnx.update(model, jax.device_put(nnx.state(model), replicated))
+            model.head_group = mesh.size  # the descriptor heads step through each device's own pairs
 
     @classmethod
     def from_pretrained(cls, path, **kwargs) -> SpiderMatcher:

@@ -171,9 +171,12 @@ def test_cpu_memory_grows_with_batch_and_fsdp_shrinks_the_state():
         k: dp16["collectives"][k] for k in ("all-gather", "all-to-all", "collective-permute")
     }
     # Inference: replicated weights (never gathered; a few collectives move the swapped halves of the
-    # both-orders batch), pairs split: activations grow with the pairs.
+    # both-orders batch), pairs split: activations grow with the pairs. The one all-gather is XLA:CPU's
+    # alone: spd_solve walks the GP's batch with lax.map there (a LAPACK deadlock workaround; GPUs and
+    # TPUs keep the batched solve). The descriptor heads, which also step through the batch, add none
+    # (SPIDER.head_group = the device count).
     assert inf16["per_device_bytes"]["temp"] > inf8["per_device_bytes"]["temp"]
-    assert inf8["collectives"]["all-gather"] == 0 and inf8["per_device_bytes"]["alias"] == 0
+    assert inf8["collectives"]["all-gather"] == 1 and inf8["per_device_bytes"]["alias"] == 0
 
 
 # -- deviceless TPU ------------------------------------------------------------------------------------

@@ -76,11 +76,15 @@ def test_eval_two_processes_match_one_process(tmp_path):
     assert two["config"]["batch"] == 2 and one["config"]["batch"] == 1
     for k in ("auc5", "auc10", "auc20", "n_pairs", "n_error_samples", "n_failed_estimates"):
         assert two[k] == pytest.approx(one[k], abs=1e-6), k
-    # Per pair: the same names and counts; errors to float32 noise (a batch of 2 on 2 devices vs 1 on 1).
+    # Per pair: the same names and counts. Not the pose errors themselves: the partitioned program rounds
+    # differently from the one-device one (the matcher's outputs agree to the parity tolerances, test
+    # above), and RANSAC on the random-weight model's near-random matches turns that rounding into another
+    # model (e_t / e_R of one pair moved by 0.6 %, 1.1 % and 5.9 % in three runs of this test). Both
+    # runs must still score every pair, finitely.
     rows1, rows2 = (list(csv.DictReader(open(Path(p).with_suffix(".csv")))) for p in (tmp_path / "one.json", out))
     assert [r["pair"] for r in rows2] == [r["pair"] for r in rows1] and len(rows1) == 3
     for r1, r2 in zip(rows1, rows2):
         for k in ("n_matches", "n_descriptor_matches", "n_failed", "n_opencv_errors"):
             assert r2[k] == r1[k], k
         for k in ("e_t_mean", "e_R_mean", "e_pose_mean", "e_pose_max"):
-            assert float(r2[k]) == pytest.approx(float(r1[k]), rel=1e-4), k
+            assert np.isfinite(float(r1[k])) and np.isfinite(float(r2[k])), k

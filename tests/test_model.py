@@ -203,14 +203,20 @@ def test_batched_pairs_equal_single_pairs(micro_model, sym_fn, mode):
         _assert_close_to_scale(pick(out), alone, 1e-4)
 
 
-@pytest.mark.parametrize("mode", ["eval", "official"])
-def test_heads_image_by_image_equal_the_batched_heads(micro_model, sym_fn, mode):
-    """Outside training the descriptor heads run one image at a time (``lax.map``, to hold one image's
-    full-resolution maps): the same descriptors as the batched heads the parity tool runs (``collect``)."""
-    micro_model.set_bn_mode(mode)
-    a, b = _images(2, 48, 64, 8), _images(2, 48, 64, 9)
-    mapped = sym_fn(micro_model, a, b)
-    batched = nnx.jit(lambda m, x, y: m.symmetric(x, y, collect=True))(micro_model, a, b)
+@pytest.mark.parametrize("group", [1, 2])
+def test_heads_image_by_image_equal_the_batched_heads(micro_model, sym_fn, group):
+    """Outside training the descriptor heads run ``head_group`` images at a time (``lax.map``, to hold
+    few full-resolution maps; 2 = one image per device of a 2-device mesh): the same descriptors, in the
+    same rows, as the batched heads the parity tool runs (``collect``). BatchNorm ``'official'``, whose
+    statistics are per image: the mode in which the grouping could matter."""
+    micro_model.set_bn_mode("official")
+    micro_model.head_group = group
+    try:
+        a, b = _images(2, 48, 64, 8), _images(2, 48, 64, 9)
+        mapped = sym_fn(micro_model, a, b)
+        batched = nnx.jit(lambda m, x, y: m.symmetric(x, y, collect=True))(micro_model, a, b)
+    finally:
+        micro_model.head_group = 1
     for key in ("desc0_0to1", "desc1_0to1", "desc1_1to0", "desc0_1to0"):
         one, all_maps = getattr(mapped, key), getattr(batched, key)
         assert set(one) == {"desc", "desc_conf"} and "fuse2_1/y" in all_maps

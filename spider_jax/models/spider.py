@@ -76,26 +76,34 @@ def _half(x, i: int):
     return jax.tree.map(lambda v: jnp.split(v, 2)[i], x)
 
 
-def _run_head(head: DescriptorHead, pyramid: dict, collect: bool) -> dict:
-    """``head(pyramid)``; outside training, one image at a time (``lax.map``) with only ``desc`` and
-    ``desc_conf`` kept, unless ``collect`` asks for every stage's map.
+def _run_head(head: DescriptorHead, pyramid: dict, collect: bool, group: int = 1) -> dict:
+    """``head(pyramid)``; outside training, ``group`` images at a time (``lax.map``) with only ``desc``
+    and ``desc_conf`` kept, unless ``collect`` asks for every stage's map.
 
-    The head's full-resolution stages dominate inference memory (0.66 GB of temporaries per 384x512
-    image): run image by image, the both-orders pass holds one image's instead of four. Outside
-    ``'train'`` BatchNorm the result is the same (``'eval'`` uses running statistics, ``'official'``
-    statistics per image); training batches keep batch statistics and run batched.
+    The head's full-resolution stages dominate inference memory (0.56 GB of temporaries per 384x512
+    image on XLA:CPU): run image by image, the both-orders pass holds one image's instead of four.
+    Outside ``'train'`` BatchNorm the result is the same (``'eval'`` uses running statistics,
+    ``'official'`` statistics per image); training batches keep batch statistics and run batched.
+
+    ``group`` is :attr:`SPIDER.head_group`: with the batch split over ``D`` devices in contiguous blocks,
+    ``group = D`` makes step ``k`` take row ``k`` of every device's block (rows ``k, k + n/D, ...``), so
+    every device works on its own images and nothing is gathered; with ``group = 1`` on a mesh every step
+    would gather one image to all devices.
     """
     n = jax.tree.leaves(pyramid)[0].shape[0]
     training = any(isinstance(m, BatchNorm) and m.mode == "train" for _, m in nnx.iter_graph(head))
-    if collect or training or n == 1:
+    if collect or training or n <= group or n % group:
         return head(pyramid)
     graphdef, state = nnx.split(head)
+    steps = n // group
 
-    def one(p):
-        res = nnx.merge(graphdef, state)(jax.tree.map(lambda x: x[None], p))
-        return {k: res[k][0] for k in ("desc", "desc_conf")}
+    def chunk(p):
+        res = nnx.merge(graphdef, state)(p)
+        return {k: res[k] for k in ("desc", "desc_conf")}
 
-    return jax.lax.map(one, pyramid)
+    chunks = jax.tree.map(lambda x: jnp.swapaxes(x.reshape(group, steps, *x.shape[1:]), 0, 1), pyramid)
+    out = jax.lax.map(chunk, chunks)  # [steps, group, ...] -> rows back in their order
+    return jax.tree.map(lambda y: jnp.swapaxes(y, 0, 1).reshape(n, *y.shape[2:]), out)
 
 
 class SPIDER(nnx.Module):
@@ -107,6 +115,9 @@ class SPIDER(nnx.Module):
         self.warp_head = WarpHead(cfg, rngs=rngs)
         self.head1 = DescriptorHead(cfg, rngs=rngs)
         self.head2 = DescriptorHead(cfg, rngs=rngs)
+        # Images per step of the descriptor heads outside training (``_run_head``): 1 on one device; the
+        # device count when the batch is split over a data mesh (``SpiderMatcher(mesh=...)`` sets it).
+        self.head_group = 1
 
     def set_bn_mode(self, mode: str) -> None:
         """``'official'`` (default: per-call statistics, as the released evaluation), ``'eval'``
@@ -167,8 +178,9 @@ class SPIDER(nnx.Module):
             p1 = {**e1["warp_proj"], 16: self.warp_head.project(16, f1)}
             out.update(corresps=self.warp_head.decode(p0, p1), warp_proj=(p0, p1))
         if "desc" in heads:
-            out["desc_view0"] = _run_head(self.head1, {**dict(zip(FINE_SCALES, e0["vgg_desc"])), 16: f0}, collect)
-            out["desc_view1"] = _run_head(self.head2, {**dict(zip(FINE_SCALES, e1["vgg_desc"])), 16: f1}, collect)
+            p0, p1 = ({**dict(zip(FINE_SCALES, e["vgg_desc"])), 16: f} for e, f in ((e0, f0), (e1, f1)))
+            out["desc_view0"] = _run_head(self.head1, p0, collect, self.head_group)
+            out["desc_view1"] = _run_head(self.head2, p1, collect, self.head_group)
         return out
 
     def __call__(self, img0, img1, *, collect: bool = False) -> dict:
