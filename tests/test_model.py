@@ -203,7 +203,7 @@ def test_batched_pairs_equal_single_pairs(micro_model, sym_fn, mode):
         _assert_close_to_scale(pick(out), alone, 1e-4)
 
 
-@pytest.mark.parametrize("group", [1, 2])
+@pytest.mark.parametrize("group", [1, pytest.param(2, marks=pytest.mark.slow)])  # 2: extra compiles
 def test_heads_image_by_image_equal_the_batched_heads(micro_model, sym_fn, group):
     """Outside training the descriptor heads run ``head_group`` images at a time (``lax.map``, to hold
     few full-resolution maps; 2 = one image per device of a 2-device mesh): the same descriptors, in the
