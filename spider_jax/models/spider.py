@@ -76,6 +76,26 @@ def _half(x, i: int):
     return jax.tree.map(lambda v: jnp.split(v, 2)[i], x)
 
 
+def micro_batches(batch, n: int):
+    """``batch`` (leading axis ``B``) as ``n`` micro-batches stacked on a new leading axis: micro-batch ``k``
+    holds rows ``k, k + n, k + 2n, ...``. With the rows split over ``D`` devices in ``D`` contiguous blocks
+    (``sharding.batch_sharding``) and ``B`` a multiple of ``n * D``, every device keeps its own rows: the split
+    moves no data between devices. Training splits its batch with it (``grad_accum``), the descriptor heads
+    their images (:func:`_run_head`); :func:`merge_micro_batches` is its inverse."""
+
+    def split(x):
+        if x.shape[0] % n:
+            raise ValueError(f"a batch of {x.shape[0]} pairs cannot be split into {n} equal micro-batches")
+        return jnp.swapaxes(x.reshape(x.shape[0] // n, n, *x.shape[1:]), 0, 1)
+
+    return jax.tree.map(split, batch)
+
+
+def merge_micro_batches(stacked):
+    """Inverse of :func:`micro_batches`: ``[n, B / n, ...]`` back to ``[B, ...]`` in the original row order."""
+    return jax.tree.map(lambda y: jnp.swapaxes(y, 0, 1).reshape(-1, *y.shape[2:]), stacked)
+
+
 def _run_head(head: DescriptorHead, pyramid: dict, collect: bool, group: int = 1) -> dict:
     """``head(pyramid)``; outside training, ``group`` images at a time (``lax.map``) with only ``desc``
     and ``desc_conf`` kept, unless ``collect`` asks for every stage's map.
@@ -101,9 +121,8 @@ def _run_head(head: DescriptorHead, pyramid: dict, collect: bool, group: int = 1
         res = nnx.merge(graphdef, state)(p)
         return {k: res[k] for k in ("desc", "desc_conf")}
 
-    chunks = jax.tree.map(lambda x: jnp.swapaxes(x.reshape(group, steps, *x.shape[1:]), 0, 1), pyramid)
-    out = jax.lax.map(chunk, chunks)  # [steps, group, ...] -> rows back in their order
-    return jax.tree.map(lambda y: jnp.swapaxes(y, 0, 1).reshape(n, *y.shape[2:]), out)
+    # step k: rows k, k + steps, ... (row k of every device's block of ``steps`` rows)
+    return merge_micro_batches(jax.lax.map(chunk, micro_batches(pyramid, steps)))
 
 
 class SPIDER(nnx.Module):

@@ -34,6 +34,7 @@ from flax import nnx
 from spider_jax.geometry.gt import get_gt_warp
 from spider_jax.models.layers import set_bn_mode
 from spider_jax.models.policy import apply_policy
+from spider_jax.models.spider import micro_batches
 from spider_jax.train.config import TrainConfig
 from spider_jax.train.losses import ROMA_CONFIG, WarpLossConfig, conf_matching_loss, robust_losses
 from spider_jax.train.metrics import matching_accuracy, warp_metrics
@@ -150,20 +151,6 @@ def loss_function(cfg: TrainConfig):
 def step_fields(cfg: TrainConfig) -> tuple:
     """The :class:`TrainConfig` fields the steps depend on (two configs equal here share compiled steps)."""
     return cfg.head, cfg.optim, cfg.steps, cfg.warp_loss, cfg.grad_accum  # precision and remat travel in the graphdef
-
-
-def micro_batches(batch, n: int):
-    """``batch`` (leading axis ``B``) as ``n`` micro-batches stacked on a new leading axis: micro-batch ``k``
-    holds rows ``k, k + n, k + 2n, ...``. With the rows split over ``D`` devices in ``D`` contiguous blocks
-    (``sharding.batch_sharding``) and ``B`` a multiple of ``n * D``, every device keeps its own rows: the split
-    moves no data between devices."""
-
-    def split(x):
-        if x.shape[0] % n:
-            raise ValueError(f"a batch of {x.shape[0]} pairs cannot be split into {n} equal micro-batches")
-        return jnp.swapaxes(x.reshape(x.shape[0] // n, n, *x.shape[1:]), 0, 1)
-
-    return jax.tree.map(split, batch)
 
 
 def make_train_step(graphdef, tx: optax.GradientTransformation, cfg: TrainConfig):
