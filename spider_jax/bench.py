@@ -197,7 +197,7 @@ def _swap_batch(x):
 def _model_config(name: str) -> SpiderConfig:
     if name == "full":
         return SpiderConfig()
-    from spider_jax.train.config import TINY_MODEL  # the micro fixture's widths
+    from spider_jax.config import TINY_MODEL  # the micro fixture's widths
 
     return TINY_MODEL
 

@@ -12,6 +12,7 @@ import dataclasses
 import json
 import re
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 
 SCALES = (16, 8, 4, 2, 1)  # warp-head scales, coarse to fine
 
@@ -72,6 +73,29 @@ class SpiderConfig:
         if unknown:
             raise ValueError(f"unknown SpiderConfig fields: {sorted(unknown)}")
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+
+
+TINY_MODEL = SpiderConfig(
+    enc_dim=64, enc_depth=2, enc_heads=4, dec_dim=48, dec_depth=2, dec_heads=4,
+    vgg_widths=(8, 16, 32, 64), gp_dim=32, tf_depth=2, cls_res=8,
+    proj_dims=(32, 32, 16, 8, 3), disp_dims=(16, 8, 4, 2, 2), hidden_blocks=1,
+    msfr_proj_dims=(32, 16, 16, 8, 8), msfr_hidden=16,
+)  # fmt: skip
+"""The widths of the ``micro`` parity fixture (``tests/data/micro.json``, 1.2 M parameters): CPU training,
+random-weight smoke runs of the matchers and the benchmarks."""
+
+
+def config_from_meta(meta: Mapping) -> SpiderConfig:
+    """The :class:`SpiderConfig` of a JSON object: ``SpiderConfig.to_json``'s fields, or a fixture's
+    ``{"config": <official constructor string>, "manifest": {key: [shape, ...]}}``."""
+    if "manifest" in meta:
+        return config_from_shapes({k: v[0] for k, v in meta["manifest"].items()}, meta.get("config"))
+    return SpiderConfig.from_json(json.dumps(dict(meta)))
+
+
+def load_model_config(path) -> SpiderConfig:
+    """:func:`config_from_meta` of a JSON file (``--config`` of ``eval.py``, ``calibrate.py``, the demo)."""
+    return config_from_meta(json.loads(Path(path).read_text()))
 
 
 def _count(shapes: Mapping[str, Sequence[int]], pattern: str) -> int:

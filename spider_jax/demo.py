@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from spider_jax.api import Matches, MatchResult, SpiderMatcher
-from spider_jax.eval import load_model_config
+from spider_jax.config import load_model_config
 from spider_jax.ops.sampling import grid_sample
 from spider_jax.preprocess import load_image
 

@@ -9,21 +9,16 @@ from __future__ import annotations
 import jax
 import numpy as np
 
-from spider_jax.config import SpiderConfig, config_from_shapes
+from spider_jax.config import config_from_meta
 from spider_jax.convert.load import torch_to_pure_dict
 from spider_jax.convert.rule import rule_state_dict
 from spider_jax.models.params import model_from_pure_dict
 from spider_jax.models.spider import SPIDER
 
 
-def fixture_config(meta: dict) -> SpiderConfig:
-    """The :class:`SpiderConfig` of a fixture's JSON ``meta`` (its ``config`` and ``manifest``)."""
-    return config_from_shapes({k: v[0] for k, v in meta["manifest"].items()}, meta["config"])
-
-
 def fixture_model(meta: dict, x64: bool = False) -> SPIDER:
     """SPIDER of a fixture's JSON ``meta`` with the fixture rule's weights (``x64``: float64 parameters)."""
-    cfg = fixture_config(meta)
+    cfg = config_from_meta(meta)
     pure, _ = torch_to_pure_dict(cfg, rule_state_dict(meta["manifest"], meta["kinds"]))
     if x64:
         pure = jax.tree.map(lambda a: a.astype(np.float64) if a.dtype == np.float32 else a, pure)

@@ -88,7 +88,8 @@ import jax
 import numpy as np
 from flax import nnx
 
-from spider_jax.fixtures import fixture_config, fixture_model
+from spider_jax.config import config_from_meta
+from spider_jax.fixtures import fixture_model
 from spider_jax.matching.dense import match_single
 from spider_jax.matching.reciprocal import extract_correspondences, fast_reciprocal_nns
 from spider_jax.models.spider import Symmetric
@@ -232,7 +233,7 @@ def _model(meta: dict, weights: str | None = None, x64: bool = False):
     if weights:
         from spider_jax import checkpoint
 
-        model = checkpoint.load(weights, expect_config=fixture_config(meta))
+        model = checkpoint.load(weights, expect_config=config_from_meta(meta))
         if x64:
             raise ValueError("--x64 works with the fixture weight rule only")
         return model

@@ -20,11 +20,12 @@ import numpy as np
 import pytest
 from flax import nnx
 
+from spider_jax.config import TINY_MODEL
 from spider_jax.data.pipeline import DataConfig, SourceConfig, fixed_batches, put_batch
 from spider_jax.models.layers import Conv2d, _einsum_attention
 from spider_jax.models.policy import set_precision, set_remat, store_weights_in_compute_dtype, validate
 from spider_jax.train import step as S
-from spider_jax.train.config import TINY_MODEL, TrainConfig
+from spider_jax.train.config import TrainConfig
 from spider_jax.train.optim import make_optimizer
 from spider_jax.train.trainer import build_model
 

@@ -13,8 +13,9 @@ the 256 sampled descriptors of the other image; chance 1/256) 0.004 at initialis
 train accuracy 0.43.
 """
 
+from spider_jax.config import TINY_MODEL
 from spider_jax.data.pipeline import DataConfig, SourceConfig
-from spider_jax.train.config import TINY_MODEL, OptimConfig, TrainConfig
+from spider_jax.train.config import OptimConfig, TrainConfig
 
 
 def get_config() -> TrainConfig:

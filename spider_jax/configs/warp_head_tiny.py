@@ -31,8 +31,9 @@ PCK@3 0.18, PCK@5 0.44) — trained on synthetic scenes only, it matches a real 
 "no motion". Still a toy (1.2 M parameters, random backbone), not a stereo matcher.
 """
 
+from spider_jax.config import TINY_MODEL
 from spider_jax.data.pipeline import DataConfig, SourceConfig
-from spider_jax.train.config import TINY_MODEL, OptimConfig, TrainConfig
+from spider_jax.train.config import OptimConfig, TrainConfig
 
 
 def get_config() -> TrainConfig:

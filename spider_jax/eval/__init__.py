@@ -6,11 +6,8 @@ is ``eval.py`` at the repository root."""
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
-
 from spider_jax.api import SpiderMatcher
-from spider_jax.config import SpiderConfig, config_from_shapes
+from spider_jax.config import load_model_config
 from spider_jax.eval import aerial, homography, megadepth, scannet, zeb
 from spider_jax.eval.common import SiftPairMatcher, SpiderPairMatcher, run_pose
 
@@ -21,14 +18,6 @@ BENCHMARKS = {
     "zeb": zeb,
     "hpatches": homography,
 }
-
-
-def load_model_config(path) -> SpiderConfig:
-    """A :class:`SpiderConfig` from its JSON (``SpiderConfig.to_json``) or from a fixture JSON (manifest)."""
-    meta = json.loads(Path(path).read_text())
-    if "manifest" in meta:
-        return config_from_shapes({k: v[0] for k, v in meta["manifest"].items()}, meta.get("config"))
-    return SpiderConfig.from_json(json.dumps(meta))
 
 
 def make_matcher(name="spider", weights=None, random_weights=False, config=None, res="low", **spider_kw):

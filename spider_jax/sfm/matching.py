@@ -57,7 +57,7 @@ def make_calibration_matcher(name="spider", weights=None, random_weights=False, 
                              num=5000, coarse_size=512, n_devices=1):  # fmt: skip
     """The matcher of ``calibrate.py`` and its cache-key entries: SIFT, or SPIDER with its batches split
     over the first ``n_devices`` local devices (:func:`spider_jax.api.data_mesh`). ``config='tiny'`` is
-    the tiny CPU architecture (:data:`spider_jax.train.config.TINY_MODEL`) for ``random_weights`` runs."""
+    the tiny CPU architecture (:data:`spider_jax.config.TINY_MODEL`) for ``random_weights`` runs."""
     if name == "sift":
         return CachedSiftMatcher(), {}
     import json
@@ -71,7 +71,7 @@ def make_calibration_matcher(name="spider", weights=None, random_weights=False, 
 
     config_path = config
     if config == "tiny":
-        from spider_jax.train.config import TINY_MODEL
+        from spider_jax.config import TINY_MODEL
 
         config_path = os.path.join(tempfile.mkdtemp(prefix="spider_tiny_"), "tiny.json")
         with open(config_path, "w") as f:

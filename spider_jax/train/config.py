@@ -23,14 +23,6 @@ from spider_jax.train.losses import ROMA_CONFIG, WarpLossConfig
 
 HEADS = ("warp", "feature")
 
-TINY_MODEL = SpiderConfig(
-    enc_dim=64, enc_depth=2, enc_heads=4, dec_dim=48, dec_depth=2, dec_heads=4,
-    vgg_widths=(8, 16, 32, 64), gp_dim=32, tf_depth=2, cls_res=8,
-    proj_dims=(32, 32, 16, 8, 3), disp_dims=(16, 8, 4, 2, 2), hidden_blocks=1,
-    msfr_proj_dims=(32, 16, 16, 8, 8), msfr_hidden=16,
-)  # fmt: skip
-"""The widths of the ``micro`` parity fixture (``tests/data/micro.json``, 1.2 M parameters): CPU training."""
-
 
 @dataclasses.dataclass(frozen=True)
 class OptimConfig:

@@ -109,9 +109,10 @@ def build_real(batch_size: int = 8, size_hw=(64, 64), steps: int = 2):
     ``(train_step, state, batches)``."""
     from flax import nnx
 
+    from spider_jax.config import TINY_MODEL
     from spider_jax.data.pipeline import DataConfig, SourceConfig, fixed_batches
     from spider_jax.models.spider import SPIDER
-    from spider_jax.train.config import TINY_MODEL, OptimConfig, TrainConfig
+    from spider_jax.train.config import OptimConfig, TrainConfig
     from spider_jax.train.optim import make_optimizer
     from spider_jax.train.step import init_state, make_train_step
 
