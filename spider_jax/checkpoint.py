@@ -29,6 +29,7 @@ import orbax.checkpoint as ocp
 from flax import nnx
 
 from spider_jax.config import SpiderConfig
+from spider_jax.io import atomic_write_json
 from spider_jax.models.params import DTYPES, flatten, merge, nest, shape_table, storage_dtype
 
 FORMAT = "spider_jax-checkpoint"
@@ -82,10 +83,6 @@ def _checkpointer() -> ocp.Checkpointer:
     return ocp.Checkpointer(handler)
 
 
-def _write_json(path: Path, data: dict) -> None:
-    path.write_text(json.dumps(data, indent=1, default=str) + "\n")
-
-
 def save(
     path: str | Path,
     model_or_pure_dict,
@@ -117,7 +114,7 @@ def save(
         (tmp / CONFIG).write_text(cfg.to_json() + "\n")
         created = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
         info = {"format": FORMAT, "format_version": FORMAT_VERSION, "dtype": dtype, "created": created}
-        _write_json(tmp / METADATA, {**info, "versions": versions(), **(metadata or {})})
+        atomic_write_json(tmp / METADATA, {**info, "versions": versions(), **(metadata or {})}, default=str)
         _move_into_place(tmp, path, overwrite)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)  # only left when something above failed

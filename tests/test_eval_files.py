@@ -1,4 +1,4 @@
-"""The benchmark files in the forms their owners distribute (spider_jax.eval.files): LoFTR's MegaDepth-1500
+"""The benchmark files in the forms their owners distribute (spider_jax.io): LoFTR's MegaDepth-1500
 scene info as a bare pickle of a dict written by numpy 1.x, zip ``.npz`` archives (ScanNet-1500, Aerial,
 dust3r), and the allow-listed unpickler that refuses files which would run code.
 
@@ -21,7 +21,7 @@ import pytest
 from spider_jax.data import synthetic as S
 from spider_jax.eval import megadepth, scannet
 from spider_jax.eval.common import DatasetError, load_npz
-from spider_jax.eval.files import FileFormatError, UnsafePickleError, load_arrays, save_pickled_dict
+from spider_jax.io import FileFormatError, UnsafePickleError, load_arrays, save_pickled_dict
 
 eval_cli = importlib.import_module("eval")
 H, W, N = 96, 128, 3

@@ -21,7 +21,8 @@ the mapping open exactly as long as an array is alive; no explicit close is need
 while arrays exist). Storage CRCs are not
 checked, since that would mean reading every byte.
 
-Only an allow-list of globals may be named by the pickle (tensor rebuilders, storage dtype markers,
+Only an allow-list of globals may be named by the pickle (read with a subclass of
+:class:`spider_jax.io.AllowListUnpickler`: tensor rebuilders, storage dtype markers,
 ``OrderedDict``, ``argparse.Namespace``, ``torch.Size``, numpy scalars/arrays/dtypes and a few inert
 builtins); anything else raises :class:`PthError` before it is imported. ``BUILD`` (``__setstate__``)
 is only honoured on instances of the few types that need it, so a file cannot set attributes on an
@@ -37,7 +38,6 @@ tensor data, so the slower pure-Python pickle costs milliseconds.
 from __future__ import annotations
 
 import argparse
-import builtins
 import io
 import math
 import mmap
@@ -54,7 +54,9 @@ from typing import Any
 import ml_dtypes
 import numpy as np
 
-__all__ = ["NUMPY_GLOBALS", "LazyTensor", "PthError", "iter_tensors", "load_pth", "save_pth"]
+from spider_jax.io import NUMPY_GLOBALS, AllowListUnpickler
+
+__all__ = ["LazyTensor", "PthError", "iter_tensors", "load_pth", "save_pth"]
 
 _ALIGN = 64  # torch.save starts every record on a 64-byte boundary
 _CHUNK = 64 << 20  # bytes per write call when streaming a blob
@@ -116,29 +118,7 @@ class _Storage:
     array: np.ndarray
 
 
-def _latin1_encode(text: str, encoding: str = "utf-8") -> bytes:
-    """``_codecs.encode`` as protocol-2 pickles use it for bytes; other codecs (zlib, ...) are refused."""
-    if encoding.lower().replace("-", "").replace("_", "") not in ("latin1", "utf8"):
-        raise ValueError(f"_codecs.encode with codec {encoding!r} is not allowed")
-    return text.encode(encoding)
-
-
-# numpy's own reduce callables, taken from numpy so the names match whatever numpy wrote the file.
-_NP_RECONSTRUCT = np.empty(0).__reduce__()[0]
-_NP_SCALAR = np.float64(0).__reduce__()[0]
-
-# What a pickle of plain numpy values names: arrays (object arrays included), dtypes, scalars, under
-# numpy 1.x (numpy.core) and 2.x (numpy._core) module names; protocol-2 bytes; inert builtins. Also the
-# allow-list of the benchmark-file reader (spider_jax.eval.files).
-NUMPY_GLOBALS: dict[tuple[str, str], Any] = {
-    ("_codecs", "encode"): _latin1_encode,
-    ("numpy", "dtype"): np.dtype,
-    ("numpy", "ndarray"): np.ndarray,
-    **{(m, "scalar"): _NP_SCALAR for m in ("numpy.core.multiarray", "numpy._core.multiarray")},
-    **{(m, "_reconstruct"): _NP_RECONSTRUCT for m in ("numpy.core.multiarray", "numpy._core.multiarray")},
-    **{("builtins", n): getattr(builtins, n) for n in ("set", "frozenset", "slice", "complex")},
-}
-
+# io.NUMPY_GLOBALS plus what a torch checkpoint names besides its tensor rebuilders.
 _SAFE_GLOBALS: dict[tuple[str, str], Any] = {
     ("collections", "OrderedDict"): OrderedDict,
     ("argparse", "Namespace"): argparse.Namespace,
@@ -169,63 +149,53 @@ def _data_offset(mm: mmap.mmap, info: zipfile.ZipInfo) -> int:
     return info.header_offset + _LOCAL_HEADER + name_len + extra_len
 
 
-class _Unpickler(pickle._Unpickler):
-    """Allow-list unpickler for one checkpoint; storages are mapped lazily and cached by key.
+class _Unpickler(AllowListUnpickler):
+    """:class:`spider_jax.io.AllowListUnpickler` for one checkpoint, plus what torch needs: storages as
+    persistent ids (mapped lazily, cached by key), the tensor rebuilders, torch's allowed globals and
+    :class:`PthError` for every refusal.
 
     The tensor rebuilders are bound methods (they need the file name for errors); bound methods
     accept no attributes, and ``BUILD`` is refused on them anyway.
     """
 
-    dispatch = pickle._Unpickler.dispatch.copy()
+    allowed = _SAFE_GLOBALS
+    buildable = _BUILDABLE
+    own_errors = (PthError,)
 
     def __init__(self, file: Any, zf: zipfile.ZipFile, mm: mmap.mmap, prefix: str, name: str):
-        super().__init__(file)
-        self._zf, self._mm, self._prefix, self._name = zf, mm, prefix, name
+        super().__init__(file, name)
+        self._zf, self._mm, self._prefix = zf, mm, prefix
         self._storages: dict[str, _Storage] = {}
-        self._globals = {
-            **_SAFE_GLOBALS,
+        self.globals |= {
             ("torch._utils", "_rebuild_tensor_v2"): self._rebuild_tensor_v2,
             ("torch._utils", "_rebuild_parameter"): self._rebuild_parameter,
             ("torch._tensor", "_rebuild_from_type_v2"): self._rebuild_from_type_v2,
         }
 
-    def load(self) -> Any:
-        try:
-            return super().load()
-        except PthError:
-            raise
-        except Exception as e:  # any failure inside a corrupt pickle becomes one clear error
-            raise PthError(f"{self._name}: corrupt or unsupported data.pkl ({type(e).__name__}: {e})") from e
+    def refuse_global(self, module: str, name: str) -> Exception:
+        return PthError(
+            f"blocked global {module}.{name} in {self.name}: this file wants to execute code "
+            "outside the allow-list (tensors, dicts, Namespace, numpy values); refusing"
+        )
 
-    def find_class(self, module: str, name: str) -> Any:
-        try:
-            return self._globals[(module, name)]
-        except KeyError:
-            raise PthError(
-                f"blocked global {module}.{name} in {self._name}: this file wants to execute code "
-                "outside the allow-list (tensors, dicts, Namespace, numpy values); refusing"
-            ) from None
+    def refuse_build(self, target: Any) -> Exception:
+        return PthError(f"{self.name}: refusing to set state on {type(target).__name__} {target!r}")
 
-    def _load_build(self) -> None:
-        target = self.stack[-2]
-        if not isinstance(target, _BUILDABLE):
-            raise PthError(f"{self._name}: refusing to set state on {type(target).__name__} {target!r}")
-        pickle._Unpickler.load_build(self)
-
-    dispatch[pickle.BUILD[0]] = _load_build
+    def corrupt(self, e: Exception) -> Exception:  # any failure inside a corrupt pickle becomes one clear error
+        return PthError(f"{self.name}: corrupt or unsupported data.pkl ({type(e).__name__}: {e})")
 
     def persistent_load(self, pid: Any) -> _Storage:
         if not (isinstance(pid, tuple) and len(pid) == 5 and pid[0] == "storage"):
-            raise PthError(f"{self._name}: unsupported persistent id {pid!r}")
+            raise PthError(f"{self.name}: unsupported persistent id {pid!r}")
         _, storage_type, key, _location, numel = pid  # location ('cpu', 'cuda:0') is irrelevant here
         if not isinstance(storage_type, _TorchGlobal) or storage_type.dtype is None:
-            raise PthError(f"{self._name}: storage {key!r} has no storage type ({storage_type!r})")
+            raise PthError(f"{self.name}: storage {key!r} has no storage type ({storage_type!r})")
         storage = self._storages.get(key)
         if storage is None:
             storage = self._storages[key] = self._map_storage(str(key), storage_type.dtype, numel)
         elif storage.array.dtype != storage_type.dtype:
             raise PthError(
-                f"{self._name}: storage {key!r} is read as both {storage.array.dtype} and {storage_type.dtype}"
+                f"{self.name}: storage {key!r} is read as both {storage.array.dtype} and {storage_type.dtype}"
             )
         return storage
 
@@ -234,20 +204,20 @@ class _Unpickler(pickle._Unpickler):
         try:
             info = self._zf.getinfo(member)
         except KeyError:
-            raise PthError(f"{self._name}: storage record points at missing member {member}") from None
+            raise PthError(f"{self.name}: storage record points at missing member {member}") from None
         if info.compress_type != zipfile.ZIP_STORED:
             raise PthError(
-                f"{self._name}: member {member} is compressed (zip method {info.compress_type}); "
+                f"{self.name}: member {member} is compressed (zip method {info.compress_type}); "
                 "torch stores storages uncompressed, so re-save it with torch.save or `zip -0`"
             )
         numel = operator.index(numel)
         if not 0 <= numel * dtype.itemsize <= info.file_size:
             raise PthError(
-                f"{self._name}: storage {key} claims {numel} x {dtype} but member {member} has {info.file_size} bytes"
+                f"{self.name}: storage {key} claims {numel} x {dtype} but member {member} has {info.file_size} bytes"
             )
         start = _data_offset(self._mm, info)
         if start + info.file_size > len(self._mm):
-            raise PthError(f"{self._name}: member {member} runs past the end of the file (truncated)")
+            raise PthError(f"{self.name}: member {member} runs past the end of the file (truncated)")
         return _Storage(key, np.frombuffer(self._mm, dtype, count=numel, offset=start))
 
     def _rebuild_tensor_v2(
@@ -262,14 +232,14 @@ class _Unpickler(pickle._Unpickler):
     ) -> np.ndarray:
         """A strided read-only view of the storage; autograd flags, hooks and metadata are dropped."""
         if not isinstance(storage, _Storage):
-            raise PthError(f"{self._name}: _rebuild_tensor_v2 got a {type(storage).__name__}, not a storage")
+            raise PthError(f"{self.name}: _rebuild_tensor_v2 got a {type(storage).__name__}, not a storage")
         offset = operator.index(storage_offset)
         size, stride = tuple(map(operator.index, size)), tuple(map(operator.index, stride))
         flat = storage.array
         valid = len(size) == len(stride) and min((offset, *size, *stride)) >= 0
         if not valid or _extent(offset, size, stride) > flat.size:
             raise PthError(
-                f"{self._name}: tensor of size {size}, stride {stride} at offset {offset} "
+                f"{self.name}: tensor of size {size}, stride {stride} at offset {offset} "
                 f"overruns storage {storage.key} ({flat.size} elements)"
             )
         # np.ndarray(buffer=...) rather than as_strided: `.base` stays the storage array, which keeps
@@ -285,7 +255,7 @@ class _Unpickler(pickle._Unpickler):
     def _rebuild_from_type_v2(self, func: Any, new_type: Any, args: Any, state: Any) -> Any:
         """A plain tensor carrying python attributes (``state``, dropped); tensor subclasses are refused."""
         if new_type is not _TENSOR_TYPE:
-            raise PthError(f"{self._name}: tensor subclass {new_type!r} is not supported")
+            raise PthError(f"{self.name}: tensor subclass {new_type!r} is not supported")
         return func(*args)
 
 

@@ -42,6 +42,7 @@ import cv2
 import numpy as np
 
 from spider_jax.data.synthetic import make_pair
+from spider_jax.io import load_arrays
 
 IMAGE_EXTS = (".jpg", ".jpeg", ".png")
 DEPTH_EXTS = (".exr", ".npy", ".png")
@@ -190,9 +191,8 @@ class MegaDepthPairs:
         path = os.path.join(root, index)
         if not os.path.isfile(path):
             raise FileNotFoundError(f"pair index {path} not found (expected dust3r's preprocessed layout)")
-        from spider_jax.eval.files import load_arrays  # allow-listed: an index file cannot run code
-
-        data = load_arrays(path)  # dust3r's zip .npz (Aerial-MegaDepth's may hold object arrays)
+        # allow-listed: an index file cannot run code; dust3r's zip .npz (Aerial-MegaDepth's may hold object arrays)
+        data = load_arrays(path)
         self.scenes, self.images, pairs = data["scenes"], data["images"], data["pairs"]
         if pairs.dtype.names:
             pairs = np.stack([pairs[n].astype(np.float64) for n in pairs.dtype.names[:4]], -1)

@@ -21,8 +21,8 @@ import numpy as np
 from spider_jax.api import Matches, SpiderMatcher
 from spider_jax.eval.estimators import Estimator, make_estimator
 from spider_jax.eval.estimators import eval_pair_pose as estimator_eval_pair_pose
-from spider_jax.eval.files import FileFormatError, UnsafePickleError, load_arrays
 from spider_jax.geometry.pose import OPENCV_VERSION, benchmark_maps, pose_auc
+from spider_jax.io import FileFormatError, UnsafePickleError, load_arrays
 from spider_jax.preprocess import load_image
 
 POSE_THRESHOLDS = (5, 10, 20)
@@ -66,7 +66,7 @@ def require_file(path, layout: str) -> str:
 
 def load_npz(path, keys, layout: str) -> dict:
     """The values ``keys`` (all if ``None``) of an ``.npz``: a zip archive or a pickled dict (LoFTR's
-    MegaDepth-1500 scene info), read with an allow-listed unpickler (:mod:`spider_jax.eval.files`): a
+    MegaDepth-1500 scene info), read with an allow-listed unpickler (:mod:`spider_jax.io`): a
     file that would run code is refused, naming the file and the global."""
     require_file(path, layout)
     try:
