@@ -27,6 +27,7 @@ from spider_jax.eval.common import HomographyPair, PosePair, SiftPairMatcher, ru
 from spider_jax.geometry.coords import normalized_grid, to_pixel_coordinates
 from spider_jax.geometry.gt import get_gt_warp
 from spider_jax.geometry.homography import warp_points
+from spider_jax.testing import layouts as L
 
 from .conftest import DATA
 from .test_eval_files import to_loftr_layout
@@ -38,8 +39,8 @@ eval_cli = importlib.import_module("eval")
 @pytest.fixture(scope="module")
 def roots(tmp_path_factory):
     base = tmp_path_factory.mktemp("bench")
-    S.write_megadepth1500_layout(str(base / "md"), N, H=H, W=W, seed=0)
-    S.write_scannet1500_layout(str(base / "sn"), N, H=H, W=W, seed=0)
+    L.write_megadepth1500_layout(str(base / "md"), N, H=H, W=W, seed=0)
+    L.write_scannet1500_layout(str(base / "sn"), N, H=H, W=W, seed=0)
     shutil.copytree(base / "md", base / "md_loftr")
     to_loftr_layout(base / "md_loftr")  # the form LoFTR distributes: pickled dicts, numpy.core names
     return base

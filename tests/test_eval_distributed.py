@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from spider_jax.data import synthetic as S
+from spider_jax.testing import layouts as S
 
 from .conftest import DATA
 from .workers.processes import free_port, run_processes

@@ -12,9 +12,9 @@ import sys
 import numpy as np
 import pytest
 
-from spider_jax.data import synthetic as S
 from spider_jax.eval import estimators as E
 from spider_jax.geometry import pose as P
+from spider_jax.testing import layouts as S
 
 eval_cli = importlib.import_module("eval")
 H, W = 96, 128

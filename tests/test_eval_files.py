@@ -18,10 +18,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from spider_jax.data import synthetic as S
 from spider_jax.eval import megadepth, scannet
 from spider_jax.eval.common import DatasetError, load_npz
 from spider_jax.io import FileFormatError, UnsafePickleError, load_arrays, save_pickled_dict
+from spider_jax.testing import layouts as L
 
 eval_cli = importlib.import_module("eval")
 H, W, N = 96, 128, 3
@@ -85,7 +85,7 @@ def _globals(data: bytes) -> set[tuple[str, str]]:
 @pytest.fixture(scope="module")
 def md(tmp_path_factory):
     root = tmp_path_factory.mktemp("md") / "zip"
-    S.write_megadepth1500_layout(str(root), N, H=H, W=W, seed=0)
+    L.write_megadepth1500_layout(str(root), N, H=H, W=W, seed=0)
     return root
 
 
@@ -143,7 +143,7 @@ def test_scannet_real_dtypes_and_loftr_intrinsics(tmp_path):
     """``name`` is uint16 in the real ``test.npz``; scenes without ``intrinsic_color.txt`` use LoFTR's
     ``intrinsics.npz`` (one 3x3 per scene)."""
     root = tmp_path / "sn"
-    S.write_scannet1500_layout(str(root), 2, H=H, W=W, seed=0)
+    L.write_scannet1500_layout(str(root), 2, H=H, W=W, seed=0)
     with np.load(root / "test.npz") as f:
         name, rel = f["name"], f["rel_pose"]
     np.savez(root / "test.npz", name=name.astype(np.uint16), rel_pose=rel)

@@ -12,6 +12,7 @@ import numpy as np
 from spider_jax.data import synthetic as S
 from spider_jax.eval import report
 from spider_jax.eval.zeb import DATASETS as ZEB
+from spider_jax.testing import layouts as L
 
 eval_cli = importlib.import_module("eval")
 
@@ -82,7 +83,7 @@ def test_real_results_files(tmp_path, capsys):
     Aerial-MegaDepth says it evaluates all pairs rather than the official 300."""
     from .test_eval import _write_aerial
 
-    S.write_megadepth1500_layout(str(tmp_path / "md"), 2, H=96, W=128, seed=0)
+    L.write_megadepth1500_layout(str(tmp_path / "md"), 2, H=96, W=128, seed=0)
     _write_aerial(tmp_path / "ae", [S.make_pair(i, 96, 128, seed=7) for i in range(2)])
     files = []
     for bench, root in (("megadepth1500", "md"), ("aerialmega", "ae")):

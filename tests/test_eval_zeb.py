@@ -20,6 +20,7 @@ from spider_jax.data import synthetic as S
 from spider_jax.eval import megadepth, run_benchmark, zeb
 from spider_jax.eval.common import SiftPairMatcher, run_pose
 from spider_jax.preprocess import load_image
+from spider_jax.testing import layouts as L
 
 from .test_eval import H, W
 
@@ -86,7 +87,7 @@ def layouts(tmp_path_factory):
     both in gl3d (in MegaDepth-1500's order) and one in each other dataset. Images are the
     MegaDepth JPEGs decoded once, so both layouts hold the same pixels."""
     base = tmp_path_factory.mktemp("zeb")
-    S.write_megadepth1500_layout(str(base / "md"), N_MD, H=H, W=W, seed=0)
+    L.write_megadepth1500_layout(str(base / "md"), N_MD, H=H, W=W, seed=0)
     md = megadepth.load_pairs(base / "md")
     images = [(load_image(p.image0), load_image(p.image1)) for p in md]
     T44 = [np.r_[p.T_0to1, [[0, 0, 0, 1]]] for p in md]

@@ -16,6 +16,7 @@ from spider_jax.geometry import gt as G
 from spider_jax.geometry import pose as P
 from spider_jax.geometry.coords import normalized_grid, opencv_to_colmap_intrinsics, to_pixel_coordinates
 from spider_jax.ops.sampling import grid_sample
+from spider_jax.testing import layouts as L
 
 H, W = 96, 128
 GEOM = ("depth0", "depth1", "cam2world0", "cam2world1", "K0", "K1")
@@ -99,7 +100,7 @@ def _read_depth(path):
 
 
 def test_megadepth1500_layout(tmp_path):
-    paths = S.write_megadepth1500_layout(str(tmp_path), n_pairs=2, H=24, W=32)
+    paths = L.write_megadepth1500_layout(str(tmp_path), n_pairs=2, H=24, W=32)
     assert [os.path.basename(p) for p in paths] == [f"{s}.npz" for s in megadepth.SCENES]
     scene = np.load(tmp_path / "0015_0.1_0.3.npz", allow_pickle=True)
     assert {"image_paths", "depth_paths", "intrinsics", "poses", "pair_infos"} <= set(scene.files)
@@ -122,7 +123,7 @@ def test_megadepth1500_layout(tmp_path):
 
 
 def test_scannet1500_layout(tmp_path):
-    S.write_scannet1500_layout(str(tmp_path), n_pairs=2, H=24, W=32)
+    L.write_scannet1500_layout(str(tmp_path), n_pairs=2, H=24, W=32)
     test = np.load(tmp_path / "test.npz")
     assert test["name"].shape == (2, 4) and test["rel_pose"].shape == (2, 12)
     scene_id, _, frame0, frame1 = test["name"][1]
