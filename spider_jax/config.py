@@ -103,30 +103,75 @@ def _count(shapes: Mapping[str, Sequence[int]], pattern: str) -> int:
     return len({m.group(1) for k in shapes if (m := rx.match(k))})
 
 
-def _head_dim_from_ctor(ctor: str | None, name: str) -> int | None:
-    if not ctor:
-        return None
-    m = re.search(rf"\b{name}\s*=\s*(\d+)", ctor)
-    return int(m.group(1)) if m else None
+def _shape(shapes: Mapping[str, Sequence[int]], key: str, what: str) -> tuple[int, ...]:
+    if key not in shapes:
+        raise KeyError(f"expected checkpoint key {key!r} is missing; is this a {what} checkpoint?")
+    return tuple(shapes[key])
 
 
-def config_from_shapes(shapes: Mapping[str, Sequence[int]], ctor: str | None = None) -> SpiderConfig:
-    """Derive the architecture from a SPIDER_two state_dict's ``key -> shape`` table.
+_CTOR_VALUES = {int: r"(\d+)", str: r"['\"]([^'\"]*)['\"]"}
 
-    Head counts are not visible in shapes: they come from the constructor string ``ctor``
-    (``enc_num_heads``/``dec_num_heads``) when given, else from ``head_dim = 64`` (CroCo's).
-    Raises ``KeyError`` naming the first missing key when the table is not a SPIDER checkpoint.
+
+def ctor_value(ctor: str | None, name: str, kind: type = int):
+    """The value of the keyword ``name`` in an official constructor string (``args.model`` of a checkpoint,
+    e.g. ``SPIDER_two(enc_num_heads=16, pos_embed='RoPE100', ...)``) as ``kind``: ``int`` (digits) or
+    ``str`` (a quoted string); ``None`` when ``ctor`` is ``None`` or does not set it."""
+    m = re.search(rf"\b{name}\s*=\s*{_CTOR_VALUES[kind]}", ctor or "")
+    return kind(m[1]) if m else None
+
+
+def rope_base(ctor: str | None, default: float) -> float:
+    """The RoPE base of ``pos_embed='RoPE<base>'`` in ``ctor`` (``default`` when unset). ``ValueError`` for
+    any other position encoding: spider_jax implements RoPE2D only."""
+    pos_embed = ctor_value(ctor, "pos_embed", str)
+    if pos_embed is None:
+        return default
+    rope = re.fullmatch(r"RoPE(\d+(?:\.\d+)?)", pos_embed)
+    if rope is None:
+        raise ValueError(
+            f"pos_embed={pos_embed!r}: spider_jax implements only RoPE2D ('RoPE<base>') position encodings"
+        )
+    return float(rope[1])
+
+
+def backbone_config(base: SpiderConfig, shapes: Mapping[str, Sequence[int]], ctor: str | None) -> SpiderConfig:
+    """``base`` with the ViT backbone fields taken from a CroCo / MASt3R / SPIDER state_dict's ``key -> shape``
+    table and its constructor string ``ctor``.
+
+    Head counts are not visible in shapes: they come from ``enc_num_heads`` / ``dec_num_heads`` in ``ctor``
+    when given, else from ``head_dim = 64`` (CroCo's); the RoPE base from ``pos_embed`` (:func:`rope_base`).
+    Raises ``KeyError`` naming the first missing key, ``ValueError`` for a position encoding other than RoPE.
     """
 
     def shape(key: str) -> tuple[int, ...]:
-        if key not in shapes:
-            raise KeyError(f"expected checkpoint key {key!r} is missing; is this a SPIDER_two checkpoint?")
-        return tuple(shapes[key])
+        return _shape(shapes, key, "MASt3R / SPIDER")
 
-    enc_dim = shape("patch_embed.proj.weight")[0]
-    dec_dim = shape("decoder_embed.weight")[0]
-    enc_heads = _head_dim_from_ctor(ctor, "enc_num_heads") or max(enc_dim // 64, 1)
-    dec_heads = _head_dim_from_ctor(ctor, "dec_num_heads") or max(dec_dim // 64, 1)
+    enc_dim, dec_dim = shape("patch_embed.proj.weight")[0], shape("decoder_embed.weight")[0]
+    return dataclasses.replace(
+        base,
+        patch_size=shape("patch_embed.proj.weight")[-1],
+        enc_dim=enc_dim,
+        enc_depth=_count(shapes, r"enc_blocks\.(\d+)\."),
+        enc_heads=ctor_value(ctor, "enc_num_heads") or max(enc_dim // 64, 1),
+        dec_dim=dec_dim,
+        dec_depth=_count(shapes, r"dec_blocks\.(\d+)\."),
+        dec_heads=ctor_value(ctor, "dec_num_heads") or max(dec_dim // 64, 1),
+        mlp_ratio=shape("enc_blocks.0.mlp.fc1.weight")[0] // enc_dim,
+        rope_base=rope_base(ctor, base.rope_base),
+    )
+
+
+def config_from_shapes(shapes: Mapping[str, Sequence[int]], ctor: str | None = None) -> SpiderConfig:
+    """Derive the architecture from a SPIDER_two state_dict's ``key -> shape`` table: the backbone with
+    :func:`backbone_config` (head counts and RoPE base from the constructor string ``ctor``), the VGG
+    trunks and both heads from their shapes. Raises ``KeyError`` naming the first missing key when the
+    table is not a SPIDER checkpoint, ``ValueError`` for shapes or a ``ctor`` spider_jax cannot build.
+    """
+
+    def shape(key: str) -> tuple[int, ...]:
+        return _shape(shapes, key, "SPIDER_two")
+
+    backbone = backbone_config(SpiderConfig(), shapes, ctor)
     w = "downstream_headwarp.decoder."
     to_out = shape(w + "embedding_decoder.to_out.weight")
     cls_res = round((to_out[0] - 1) ** 0.5)
@@ -141,15 +186,8 @@ def config_from_shapes(shapes: Mapping[str, Sequence[int]], ctor: str | None = N
         corr.append(r)
     vgg = tuple(shape(f"cnn1.layers.{i}.weight")[0] for i in (0, 7, 14, 27))
     msfr = tuple(shape(f"downstream_head1.proj_blocks.{i}.conv2.weight")[0] for i in range(5))
-    return SpiderConfig(
-        patch_size=shape("patch_embed.proj.weight")[-1],
-        enc_dim=enc_dim,
-        enc_depth=_count(shapes, r"enc_blocks\.(\d+)\."),
-        enc_heads=enc_heads,
-        dec_dim=dec_dim,
-        dec_depth=_count(shapes, r"dec_blocks\.(\d+)\."),
-        dec_heads=dec_heads,
-        mlp_ratio=shape("enc_blocks.0.mlp.fc1.weight")[0] // enc_dim,
+    return dataclasses.replace(
+        backbone,
         vgg_widths=vgg,
         gp_dim=shape(w + "gps.16.pos_conv.weight")[0],
         tf_depth=_count(shapes, re.escape(w) + r"embedding_decoder\.blocks\.(\d+)\."),

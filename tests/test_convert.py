@@ -298,7 +298,7 @@ def test_save_is_atomic_and_never_overwrites(micro, tmp_path, monkeypatch):
         raise OSError("disk full (simulated)")
 
     with monkeypatch.context() as m:
-        m.setattr(checkpoint, "_write_json", fail)
+        m.setattr(checkpoint, "atomic_write_json", fail)
         with pytest.raises(OSError, match="simulated"):
             checkpoint.save(target, model, cfg)
     assert list(tmp_path.iterdir()) == []  # no output, no leftover temp directory

@@ -32,7 +32,7 @@ import jax
 import numpy as np
 
 from spider_jax import checkpoint
-from spider_jax.config import SpiderConfig, config_from_shapes
+from spider_jax.config import SpiderConfig, backbone_config, config_from_shapes, rope_base
 from spider_jax.convert.load import (
     MODULES,
     LoadReport,
@@ -155,59 +155,26 @@ def detect_kind(keys, args=None) -> str:
                        f"pass kind= / --kind one of {', '.join(KINDS)}")  # fmt: skip
 
 
-def _ctor_int(ctor: str | None, name: str) -> int | None:
-    m = re.search(rf"\b{name}\s*=\s*(\d+)", ctor or "")
-    return int(m[1]) if m else None
-
-
-def _rope_base(ctor: str | None, default: float) -> float:
-    """``pos_embed='RoPE100'`` → 100; spider_jax implements RoPE2D only."""
-    m = re.search(r"\bpos_embed\s*=\s*['\"]([^'\"]*)['\"]", ctor or "")
-    if m is None:
-        return default
-    rope = re.fullmatch(r"RoPE(\d+(?:\.\d+)?)", m[1])
-    if rope is None:
-        raise MappingError(f"pos_embed={m[1]!r}: spider_jax implements only RoPE2D ('RoPE<base>') position encodings")
-    return float(rope[1])
-
-
-def backbone_config(base: SpiderConfig, shapes: Mapping[str, tuple], ctor: str | None) -> SpiderConfig:
-    """``base`` with the ViT backbone fields taken from a CroCo/MASt3R state_dict's shapes and constructor."""
-
-    def shape(key: str) -> tuple:
-        if key not in shapes:
-            raise MappingError(f"expected backbone key {key!r} is missing; is this a MASt3R / SPIDER checkpoint?")
-        return tuple(shapes[key])
-
-    def depth(prefix: str) -> int:
-        return len({k.split(".")[1] for k in shapes if k.startswith(prefix + ".")})
-
-    enc_dim, dec_dim = shape("patch_embed.proj.weight")[0], shape("decoder_embed.weight")[0]
-    return dataclasses.replace(
-        base,
-        patch_size=shape("patch_embed.proj.weight")[-1],
-        enc_dim=enc_dim,
-        enc_depth=depth("enc_blocks"),
-        enc_heads=_ctor_int(ctor, "enc_num_heads") or max(enc_dim // 64, 1),
-        dec_dim=dec_dim,
-        dec_depth=depth("dec_blocks"),
-        dec_heads=_ctor_int(ctor, "dec_num_heads") or max(dec_dim // 64, 1),
-        mlp_ratio=shape("enc_blocks.0.mlp.fc1.weight")[0] // enc_dim,
-        rope_base=_rope_base(ctor, base.rope_base),
-    )
+def _architecture(shapes: Mapping[str, tuple], ctor: str | None, base: SpiderConfig | None = None) -> SpiderConfig:
+    """``config.config_from_shapes`` (``base`` None) or ``config.backbone_config(base, ...)``; a checkpoint
+    they cannot read (a missing key, a position encoding other than RoPE) is a :class:`MappingError`."""
+    try:
+        rope_base(ctor, 0.0)
+    except ValueError as e:
+        raise MappingError(str(e)) from None
+    try:
+        return config_from_shapes(shapes, ctor) if base is None else backbone_config(base, shapes, ctor)
+    except KeyError as e:
+        raise MappingError(str(e.args[0])) from None
 
 
 def _config(kind: str, shapes: Mapping, ctor: str | None, config: SpiderConfig | None) -> SpiderConfig:
     if kind == "spider_two":
         if config is not None:
             raise ValueError("a SPIDER_two checkpoint defines its own configuration; config is for mast3r / vgg19_bn")
-        try:
-            cfg = config_from_shapes(shapes, ctor)
-        except KeyError as e:
-            raise MappingError(str(e.args[0])) from None
-        return dataclasses.replace(cfg, rope_base=_rope_base(ctor, cfg.rope_base))
+        return _architecture(shapes, ctor)
     base = config or SpiderConfig()
-    return backbone_config(base, shapes, ctor) if kind == "mast3r" else base
+    return _architecture(shapes, ctor, base) if kind == "mast3r" else base
 
 
 def make_recipe(
@@ -231,7 +198,7 @@ def make_recipe(
     if backbone is not None:
         if kind == "mast3r":
             raise ValueError("backbone_from is for spider_two / vgg19_bn sources; a MASt3R checkpoint is a backbone")
-        cfg, filled = backbone_config(cfg, *backbone), filled | {"backbone"}
+        cfg, filled = _architecture(*backbone, cfg), filled | {"backbone"}
         notes += [
             "backbone taken from the backbone_from checkpoint",
             *_dec_blocks2_note(backbone[0], "backbone_from: "),
