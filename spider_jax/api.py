@@ -47,7 +47,7 @@ from spider_jax.matching.crops import cut, select_crop_pairs
 from spider_jax.matching.dense import match_single, sample_threshold_balanced
 from spider_jax.matching.ensemble import ENSEMBLES, EnsembleMatches
 from spider_jax.matching.reciprocal import extract_correspondences, fast_reciprocal_nns
-from spider_jax.models.params import model_from_pure_dict
+from spider_jax.models.params import random_model
 from spider_jax.models.policy import set_precision, store_weights_in_compute_dtype
 from spider_jax.models.spider import SPIDER
 from spider_jax.preprocess import load_image, resize_image_with_intrinsics
@@ -259,7 +259,7 @@ class SpiderMatcher:
     def from_config(cls, cfg: SpiderConfig | None = None, seed: int = 0, **kwargs) -> SpiderMatcher:
         """Random initialisation of ``cfg`` (default: the released architecture): flax's default
         initialisers drawn with numpy (``models.params.init_leaves``), which needs no XLA compilation."""
-        return cls(model_from_pure_dict(cfg or SpiderConfig(), {}, seed=seed), **{"compact_weights": True, **kwargs})
+        return cls(random_model(cfg or SpiderConfig(), seed=seed), **{"compact_weights": True, **kwargs})
 
     @classmethod
     def from_fixture_rule(cls, meta: dict | str | Path, **kwargs) -> SpiderMatcher:

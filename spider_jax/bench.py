@@ -34,8 +34,9 @@ import numpy as np
 from flax import nnx
 
 from spider_jax.config import SpiderConfig
+from spider_jax.models.params import random_model
 from spider_jax.models.policy import PRECISIONS, apply_policy, store_weights_in_compute_dtype
-from spider_jax.models.spider import SPIDER, Symmetric
+from spider_jax.models.spider import Symmetric
 
 OFFICIAL_FLOPS_384x512 = 4.244414548992e12
 
@@ -147,7 +148,7 @@ def make_model(
 ) -> tuple[nnx.GraphDef, nnx.State]:
     """``config`` (default: the released architecture; random weights, BatchNorm eval) under ``precision``;
     ``compact_weights`` stores the kernels it computes in bfloat16 in bfloat16, as the matcher does."""
-    model = SPIDER(config or SpiderConfig(), rngs=nnx.Rngs(0))
+    model = random_model(config or SpiderConfig())
     model.set_bn_mode("eval")
     apply_policy(model, precision=precision)
     if compact_weights:

@@ -26,7 +26,15 @@ from spider_jax.convert.load import MappingError, torch_to_pure_dict
 from spider_jax.convert.mapping import Target, map_key, torch_key
 from spider_jax.convert.pth import load_pth, save_pth
 from spider_jax.convert.rule import rule_state_dict
-from spider_jax.models.params import abstract_model, flatten, init_leaves, is_stacked, nest, shape_table
+from spider_jax.models.params import (
+    abstract_model,
+    flatten,
+    init_leaves,
+    is_stacked,
+    nest,
+    random_model,
+    shape_table,
+)
 from spider_jax.models.spider import SPIDER
 
 from .conftest import DATA, shared_fixture
@@ -189,6 +197,15 @@ def test_init_leaves_follows_flax_defaults(micro):
     assert not leaves[paths[2]].any() and (leaves[paths[3]] == 1).all() and (leaves[paths[4]] == 1).all()
     again = dict(flatten(init_leaves(cfg, paths[:1], seed=3)))
     assert np.array_equal(again[paths[0]], stacked)
+
+
+def test_random_model_is_init_leaves_of_every_parameter(micro):
+    cfg = micro[0]
+    have = _params(random_model(cfg, seed=3))
+    want = dict(flatten(init_leaves(cfg, list(shape_table(cfg)), seed=3)))
+    assert have.keys() == want.keys()
+    for path, value in want.items():
+        np.testing.assert_array_equal(have[path], value, err_msg=str(path))
 
 
 # ------------------------------------------------------------------------------------- other sources

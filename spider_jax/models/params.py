@@ -1,11 +1,19 @@
 """SPIDER's parameters as data: the abstract model and its shape table, pure-dict helpers, storage dtypes
-and a fresh numpy initialisation. The checkpoint module, the weight converter and the API build models
+and random initialisation. The checkpoint module, the weight converter and the API build models
 through these.
 
-The abstract model is built with :class:`_KeyCounter` instead of ``nnx.Rngs``: with flax 0.12.8 every
-``nnx.Rngs`` draw under a trace probes ``tracer.sharding``, whose error message walks the whole jaxpr
-so far, which makes ``nnx.eval_shape(SPIDER)`` quadratic (about 60 s for the released model on
-2 cores, 2.5 s with the counter). Only shapes come out of it, so the keys do not matter.
+Two ways to get random weights, which draw *different* weights for the same seed:
+
+* :func:`random_model` / :func:`init_leaves` (the product's path: ``SpiderMatcher.from_config``, the
+  converter's initialised modules, the inference benchmark): flax's default initialisers drawn with
+  numpy, one generator per parameter, concrete arrays and no XLA compilation;
+* ``SPIDER(cfg, rngs=nnx.Rngs(seed))``, flax's own initialisation: traceable, so it is what builds a
+  model under ``jax.eval_shape`` / ``jit`` (the trainer's ``build_model``, ahead-of-time compiles) and
+  what tests of nnx itself use.
+
+The abstract model is built with :class:`_KeyCounter` instead of ``nnx.Rngs`` (an ``nnx.Rngs`` draw under
+a trace is slow in flax 0.12.8; docs/SCALING.md, "Measurements behind code choices"). Only shapes come
+out of it, so the keys do not matter.
 """
 
 from __future__ import annotations
@@ -127,8 +135,9 @@ def init_leaves(cfg: SpiderConfig, paths: Iterable[tuple], *, seed: int = 0, dty
     """A fresh initialisation of the parameters ``paths`` of SPIDER(cfg), as a nested dict of numpy arrays.
 
     Draws flax's default initialisers with numpy, one generator per parameter (seeded by ``seed`` and
-    the path), so no XLA compilation is needed: ``SPIDER(cfg, rngs=nnx.Rngs(seed))`` compiles a
-    truncated-normal kernel per distinct shape, 40-60 s on 2 cores even for the micro model.
+    the path), so no XLA compilation is needed (``SPIDER(cfg, rngs=nnx.Rngs(seed))`` compiles a
+    truncated-normal kernel per distinct shape). A parameter's value depends only on ``seed`` and its
+    path, not on which other paths are asked for.
     """
     table, out = shape_table(cfg), {}
     for path in paths:
@@ -147,3 +156,11 @@ def model_from_pure_dict(cfg: SpiderConfig, pure: dict, *, seed: int = 0) -> SPI
     missing = [p for p in shape_table(cfg) if p not in have]
     leaves = {**have, **dict(flatten(init_leaves(cfg, missing, seed=seed)))}
     return merge(cfg, jax.device_put(nest(leaves)))
+
+
+def random_model(cfg: SpiderConfig, *, seed: int = 0) -> SPIDER:
+    """A concrete SPIDER(cfg) with random weights from ``seed``: every parameter from :func:`init_leaves`.
+
+    Not traceable (it builds numpy arrays); under ``jax.eval_shape`` / ``jit`` use
+    ``SPIDER(cfg, rngs=nnx.Rngs(seed))``, which draws other weights (module docstring)."""
+    return model_from_pure_dict(cfg, {}, seed=seed)
