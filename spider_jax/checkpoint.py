@@ -36,8 +36,8 @@ FORMAT = "spider_jax-checkpoint"
 FORMAT_VERSION = 1
 STATE, CONFIG, METADATA = "state", "config.json", "metadata.json"
 _COMMIT_MARKER = "_CHECKPOINT_METADATA"  # orbax writes it once the state is fully saved
-# GB orbax may have in flight: its default (96) stages host copies of the whole tree at once, which
-# raised the converter's peak RSS from 1.0x to 1.9x of the released checkpoint; 1 GB costs no time.
+# GB orbax may have in flight; its default (96) stages host copies of the whole tree at once
+# (peak memory measured in docs/SCALING.md, "Measurements behind code choices").
 _CONCURRENT_GB = 1
 
 

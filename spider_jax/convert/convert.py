@@ -267,6 +267,7 @@ def _timed(timings: dict, phase: str):
     timings[phase] = time.perf_counter() - start
 
 
+# size: the source and output, then keyword-only options: one per convert_weights.py flag, and the init seed
 def convert(
     pth_path: str | Path,
     out_dir: str | Path,

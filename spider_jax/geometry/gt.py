@@ -69,6 +69,7 @@ def warp_points(x0, depth0, depth1, R_0to1, t_0to1, K0_colmap, K1_colmap, rel_de
 
 # Jitted here (h, w static) because data pipelines and tests call it eagerly, where op-by-op dispatch of
 # its ~100 primitives costs seconds on first use.
+# size: RoMa's get_gt_warp signature: two views' depth, pose and intrinsics, the grid size and the threshold
 @functools.partial(jax.jit, static_argnames=("h", "w", "rel_depth_thresh"))
 def get_gt_warp(depth0, depth1, T0_c2w, T1_c2w, K0, K1, h, w, rel_depth_thresh=0.05):
     """Dense GT warp of the ``h x w`` pixel-centre grid of image 0 into image 1 (RoMa ``get_gt_warp``), float32.
@@ -129,6 +130,7 @@ def _reciprocal(c_ab, c_ba):
     return (c_ab >= 0) & (c_ba[safe] == np.arange(len(c_ab)))
 
 
+# size: get_gt_warp's two views (depth, pose, intrinsics each) plus the sampler's rng, count and negative share
 def gt_correspondences(depth0, depth1, T0_c2w, T1_c2w, K0, K1, rng, n=8192, nneg=0.5):
     """MASt3R-style reciprocal GT correspondences with negatives, for one pair (numpy, host side).
 

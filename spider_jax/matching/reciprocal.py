@@ -4,9 +4,9 @@
 Outputs are integer pixel indices ``(x, y)`` (column, row), **not** ``+0.5``-centred.
 
 Speed: every nearest-neighbour query is an exact brute-force scan of the other image's descriptors, jitted
-with static shapes. The scan keeps only each block's maximum score (a plain max-reduce fuses with the matmul
-on XLA:CPU; a variadic argmax over every block is ~6x slower) and re-scores only the winning block to find
-the index. Unlike MASt3R, each query step runs only the seeds that have not converged, de-duplicated and
+with static shapes. The scan keeps only each block's maximum score (a plain max-reduce, which fuses with
+the matmul on XLA:CPU, unlike a variadic argmax over every block) and re-scores only the winning block to
+find the index. Unlike MASt3R, each query step runs only the seeds that have not converged, de-duplicated and
 padded to a size bucket (16, 24, 32, 48, 64, ...), so that only a handful of shapes get compiled. The work
 is still ~Q x N x D multiply-adds per step (29 GFLOP for 3072 seeds at 384x512x24); see the tests' timing.
 """
@@ -18,8 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 _HIGHEST = jax.lax.Precision.HIGHEST
-# Database rows per scan step. Measured on 2 CPU cores at 384x512x24: 256 is the fastest, or within a few
-# per cent of it, for every query count from 16 to 3072 (1024-8192 are up to 2.5x slower; L2 locality).
+# Database rows per scan step (chosen by measurement: docs/SCALING.md, "Measurements behind code choices").
 _BLOCK = 256
 
 
@@ -144,6 +143,7 @@ def fast_reciprocal_nns(desc0, desc1, subsample: int = 8, max_iter: int = 10, di
     return _to_xy(idx0, w0), _to_xy(idx1, w1)
 
 
+# size: MASt3R's extract_correspondences(feats, qonfs, subsample): its 4 descriptor and 4 confidence maps
 def extract_correspondences(
     desc0_0to1,
     desc1_0to1,
