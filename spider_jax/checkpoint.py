@@ -29,14 +29,15 @@ import orbax.checkpoint as ocp
 from flax import nnx
 
 from spider_jax.config import SpiderConfig
+from spider_jax.io import atomic_write_json
 from spider_jax.models.params import DTYPES, flatten, merge, nest, shape_table, storage_dtype
 
 FORMAT = "spider_jax-checkpoint"
 FORMAT_VERSION = 1
 STATE, CONFIG, METADATA = "state", "config.json", "metadata.json"
 _COMMIT_MARKER = "_CHECKPOINT_METADATA"  # orbax writes it once the state is fully saved
-# GB orbax may have in flight: its default (96) stages host copies of the whole tree at once, which
-# raised the converter's peak RSS from 1.0x to 1.9x of the released checkpoint; 1 GB costs no time.
+# GB orbax may have in flight; its default (96) stages host copies of the whole tree at once
+# (peak memory measured in docs/SCALING.md, "Measurements behind code choices").
 _CONCURRENT_GB = 1
 
 
@@ -82,10 +83,6 @@ def _checkpointer() -> ocp.Checkpointer:
     return ocp.Checkpointer(handler)
 
 
-def _write_json(path: Path, data: dict) -> None:
-    path.write_text(json.dumps(data, indent=1, default=str) + "\n")
-
-
 def save(
     path: str | Path,
     model_or_pure_dict,
@@ -117,7 +114,7 @@ def save(
         (tmp / CONFIG).write_text(cfg.to_json() + "\n")
         created = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
         info = {"format": FORMAT, "format_version": FORMAT_VERSION, "dtype": dtype, "created": created}
-        _write_json(tmp / METADATA, {**info, "versions": versions(), **(metadata or {})})
+        atomic_write_json(tmp / METADATA, {**info, "versions": versions(), **(metadata or {})}, default=str)
         _move_into_place(tmp, path, overwrite)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)  # only left when something above failed
