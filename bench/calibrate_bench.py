@@ -5,7 +5,7 @@
     PYTHONPATH=. python bench/calibrate_bench.py --views 20 50 --matchers spider-tiny --coarse-size 256
 
 Each (matcher, number of views) runs in its own process (so its peak RSS is its own) on a synthetic
-arc of views (:func:`spider_jax.sfm.synthetic.make_multiview_scene`, rendered once per size and kept in
+arc of views (:func:`spider_jax.testing.scenes.make_multiview_scene`, rendered once per size and kept in
 ``--workdir``), with the true model as ``--gt``. ``spider-tiny`` is the tiny architecture with random
 weights: it measures matching speed only (random matches do not register, so its mapping stage fails
 and is reported as such). Prints one JSON line per run and a Markdown table at the end.
@@ -23,7 +23,7 @@ import time
 
 
 def _scene(workdir, n, H, W):
-    from spider_jax.sfm.synthetic import make_multiview_scene, write_scene
+    from spider_jax.testing.scenes import make_multiview_scene, write_scene
 
     root = os.path.join(workdir, f"scene_{n}_{H}x{W}")
     if not os.path.exists(os.path.join(root, "gt", "images.txt")):

@@ -103,7 +103,7 @@ def test_scores():
 # ---------------------------------------------------------------------------------------------- scenes
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
-    from spider_jax.sfm.synthetic import make_multiview_scene, write_scene
+    from spider_jax.testing.scenes import make_multiview_scene, write_scene
 
     root = tmp_path_factory.mktemp("scene")
     s = make_multiview_scene(8, H=96, W=128, seed=0)
@@ -126,7 +126,7 @@ def _model_checks(out_dir, n_images):
 @needs_pycolmap
 def test_oracle_calibration_registers_every_view(scene, tmp_path):
     from spider_jax.sfm.pipeline import calibrate
-    from spider_jax.sfm.synthetic import OracleMatcher
+    from spider_jax.testing.scenes import OracleMatcher
 
     s, root = scene
     out = tmp_path / "out"
@@ -153,7 +153,7 @@ def test_oracle_calibration_registers_every_view(scene, tmp_path):
 def test_sampled_noisy_dense_matches_form_tracks(scene, tmp_path):
     """SPIDER-like matches: 4 % of the dense warp per pair, 0.5 px noise. Cells merge them into tracks."""
     from spider_jax.sfm.pipeline import calibrate
-    from spider_jax.sfm.synthetic import OracleMatcher
+    from spider_jax.testing.scenes import OracleMatcher
 
     s, root = scene
     kw = dict(camera_model="PINHOLE", single_camera=True, gt_dir=root / "gt", progress=False)
@@ -169,7 +169,7 @@ def test_sampled_noisy_dense_matches_form_tracks(scene, tmp_path):
 @pytest.mark.parametrize("mapper", ["global"])
 def test_oracle_global_mapper_and_resume(scene, tmp_path, mapper):
     from spider_jax.sfm.pipeline import calibrate
-    from spider_jax.sfm.synthetic import OracleMatcher
+    from spider_jax.testing.scenes import OracleMatcher
 
     s, root = scene
     out = tmp_path / "out"
@@ -208,7 +208,7 @@ def test_oracle_global_mapper_and_resume(scene, tmp_path, mapper):
 def test_pair_without_matches_is_skipped(scene, tmp_path):
     from spider_jax.api import Matches
     from spider_jax.sfm.pipeline import calibrate
-    from spider_jax.sfm.synthetic import OracleMatcher
+    from spider_jax.testing.scenes import OracleMatcher
 
     s, root = scene
 
@@ -229,7 +229,7 @@ def test_pair_without_matches_is_skipped(scene, tmp_path):
 @needs_pycolmap
 def test_oracle_retrieval_pairs(scene, tmp_path):
     from spider_jax.sfm.pipeline import calibrate
-    from spider_jax.sfm.synthetic import OracleMatcher
+    from spider_jax.testing.scenes import OracleMatcher
 
     s, root = scene
     summary = calibrate(root / "images", tmp_path / "out", OracleMatcher(s, stride=2), pairs="retrieval:2", cell=2.0,
@@ -243,7 +243,7 @@ def test_oracle_retrieval_pairs(scene, tmp_path):
 @needs_pycolmap
 def test_sift_calibration_via_cli(tmp_path):
     import calibrate as cli
-    from spider_jax.sfm.synthetic import make_multiview_scene, write_scene
+    from spider_jax.testing.scenes import make_multiview_scene, write_scene
 
     # SIFT needs more pixels than the oracle: 8 views at 192x256.
     s = make_multiview_scene(8, H=192, W=256, seed=0)

@@ -1,0 +1,1 @@
+"""code only tests and benchmarks use; no product module imports it"""
