@@ -30,10 +30,12 @@ import argparse
 import sys
 
 from spider_jax import distributed
-from spider_jax.eval import BENCHMARKS, make_matcher, run_benchmark
+from spider_jax.eval import BENCHMARKS, run_benchmark
 from spider_jax.eval.common import DatasetError, write_outputs
-from spider_jax.eval.estimators import CHOICES as ESTIMATORS
-from spider_jax.eval.estimators import make_estimator
+from spider_jax.eval.homography import homography_method
+from spider_jax.geometry.estimators import CHOICES as ESTIMATORS
+from spider_jax.geometry.estimators import make_estimator
+from spider_jax.matchers import make_matcher
 from spider_jax.models.policy import PRECISIONS
 
 MULTIHOST = ("coordinator", "num_processes", "process_id", "distributed")
@@ -100,8 +102,7 @@ def main(argv=None) -> int:
             if getattr(args, flag) is not None and getattr(args, flag) < 1:
                 raise ValueError(f"--{flag.replace('_', '-')} must be at least 1")
         if args.bench == "hpatches":
-            if args.estimator not in ("opencv", "ransac", "usac_magsac"):
-                raise ValueError(f"--estimator {args.estimator}: hpatches uses OpenCV (opencv or usac_magsac)")
+            homography_method(args.estimator)  # refused before the data is read
             estimator = args.estimator
         else:
             estimator = make_estimator(args.estimator, args.ransac_thresh, args.ransac_conf)

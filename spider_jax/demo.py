@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from spider_jax.api import Matches, MatchResult, SpiderMatcher
-from spider_jax.config import load_model_config
+from spider_jax.matchers import make_matcher
 from spider_jax.ops.sampling import grid_sample
 from spider_jax.preprocess import load_image
 
@@ -148,11 +148,9 @@ def _images(args):
 
 
 def _matcher(args) -> SpiderMatcher:
-    if args.weights:
-        return SpiderMatcher.from_pretrained(args.weights)
-    if not args.random_weights:
+    if not args.weights and not args.random_weights:
         raise ValueError("--weights DIR is required (random weights draw noise); --random-weights forces them")
-    return SpiderMatcher.from_config(load_model_config(args.config) if args.config else None)
+    return make_matcher("spider", args.weights, args.random_weights, args.config, args.res).matcher
 
 
 def main(argv=None) -> int:

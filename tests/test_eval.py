@@ -23,10 +23,11 @@ from spider_jax.api import Matches
 from spider_jax.data import synthetic as S
 from spider_jax.eval import aerial, megadepth, run_benchmark, scannet
 from spider_jax.eval import homography as HB
-from spider_jax.eval.common import HomographyPair, PosePair, SiftPairMatcher, run_pose
+from spider_jax.eval.common import HomographyPair, PosePair, run_pose
 from spider_jax.geometry.coords import normalized_grid, to_pixel_coordinates
 from spider_jax.geometry.gt import get_gt_warp
 from spider_jax.geometry.homography import warp_points
+from spider_jax.matchers import SiftPairMatcher
 
 from .conftest import DATA
 from .test_eval_files import to_loftr_layout

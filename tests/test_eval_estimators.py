@@ -1,4 +1,4 @@
-"""The robust estimators of ``eval.py --estimator`` (spider_jax.eval.estimators): OpenCV (the paper's
+"""The robust estimators of ``eval.py --estimator`` (spider_jax.geometry.estimators): OpenCV (the paper's
 protocol, unchanged), PoseLib and pycolmap on exact correspondences, the SIFT baseline on a mini
 MegaDepth-1500 with each, and what every results file records. PoseLib / pycolmap tests skip when the
 ``estimators`` extra is not installed."""
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from spider_jax.data import synthetic as S
-from spider_jax.eval import estimators as E
+from spider_jax.geometry import estimators as E
 from spider_jax.geometry import pose as P
 
 eval_cli = importlib.import_module("eval")
@@ -39,18 +39,17 @@ def _installed(name):
 
 
 def test_opencv_is_the_official_protocol():
-    """``opencv`` (and its old name ``ransac``) is exactly geometry.pose.eval_pair_pose, and the generic
-    loop used by the other estimators reproduces that loop bit for bit around OpenCV."""
+    """``opencv`` (and its old name ``ransac``) in the protocol loop is exactly the loop around
+    geometry.pose.estimate_pose's official settings (its default), bit for bit."""
     k0, k1, K0, K1, T = _scene(noise=0.3)
-    ref = P.eval_pair_pose(k0, k1, K0, K1, T, rng=np.random.default_rng(7))
+    ref = P.repeated_pose_errors(k0, k1, K0, K1, T, rng=np.random.default_rng(7))
     for name in ("opencv", "ransac"):
         est = E.make_estimator(name)
         assert est.name == "opencv" and (est.threshold, est.confidence, est.max_iterations) == (0.5, 0.99999, 1000)
-        got = E.eval_pair_pose(k0, k1, K0, K1, T, est, rng=np.random.default_rng(7))
+        got = P.repeated_pose_errors(k0, k1, K0, K1, T, est, rng=np.random.default_rng(7))
         assert np.array_equal(got.e_pose, ref.e_pose)
-    loop = E.repeated_pose_errors(k0, k1, K0, K1, T, E.make_estimator("opencv"), rng=np.random.default_rng(7))
-    assert np.array_equal(loop.e_pose, ref.e_pose) and ref.e_pose.max() < 2
-    magsac = E.eval_pair_pose(k0, k1, K0, K1, T, E.make_estimator("usac_magsac"), rng=0)
+    assert ref.e_pose.max() < 2 and E.opencv_method("ransac") == "ransac" and E.opencv_method("poselib") is None
+    magsac = P.repeated_pose_errors(k0, k1, K0, K1, T, E.make_estimator("usac_magsac"), rng=0)
     assert magsac.n_failed == 0 and magsac.e_pose.max() < 2
 
 
@@ -64,9 +63,9 @@ def test_lo_ransac_estimators_on_exact_matches(name):
     assert pose.ok and pose.inliers[60:].mean() > 0.99 and pose.inliers[:60].mean() < 0.2
     e_t, e_R = P.compute_pose_error(T, pose.R, pose.t)
     assert max(e_t, e_R) < 0.5, (e_t, e_R)  # one outlier lands within 1 px of its epipolar line
-    errors = E.eval_pair_pose(k0, k1, K0, K1, T, est, rng=0)
+    errors = P.repeated_pose_errors(k0, k1, K0, K1, T, est, rng=0)
     assert errors.n_failed == 0 and errors.e_pose.max() < 0.5
-    few = E.eval_pair_pose(k0[:4], k1[:4], K0, K1, T, est, rng=0)
+    few = P.repeated_pose_errors(k0[:4], k1[:4], K0, K1, T, est, rng=0)
     assert few.n_failed == 5 and np.all(few.e_pose == 90)
     d = est.describe()
     assert d["name"] == name and d["library_version"] != "unknown" and d["threshold_px"] == 1.0

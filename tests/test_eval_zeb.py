@@ -18,7 +18,8 @@ from PIL import Image
 from spider_jax.api import Matches
 from spider_jax.data import synthetic as S
 from spider_jax.eval import megadepth, run_benchmark, zeb
-from spider_jax.eval.common import SiftPairMatcher, run_pose
+from spider_jax.eval.common import run_pose
+from spider_jax.matchers import SiftPairMatcher
 from spider_jax.preprocess import load_image
 
 from .test_eval import H, W

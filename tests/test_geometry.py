@@ -113,13 +113,13 @@ def test_exact_matches_recover_pose(method):
     assert e_t < 1e-3 and e_R < 1e-3 and est.inliers.mean() > 0.95
 
 
-def test_eval_pair_pose_and_auc():
+def test_repeated_pose_errors_and_auc():
     kpts0, kpts1, K0, K1, T = _synthetic_scene(seed=1)
-    res = P.eval_pair_pose(kpts0, kpts1, K0, K1, T, n_repeats=5, rng=42)
+    res = P.repeated_pose_errors(kpts0, kpts1, K0, K1, T, n_repeats=5, rng=42)
     assert res.e_pose.shape == (5,) and res.n_failed == 0
     assert res.e_pose.max() < 1e-3
     np.testing.assert_allclose(P.pose_auc(res.e_pose, [5, 10, 20]), 1.0, atol=1e-4)
-    again = P.eval_pair_pose(kpts0, kpts1, K0, K1, T, n_repeats=5, rng=42)
+    again = P.repeated_pose_errors(kpts0, kpts1, K0, K1, T, n_repeats=5, rng=42)
     np.testing.assert_array_equal(res.e_pose, again.e_pose)
 
 
@@ -132,7 +132,7 @@ def test_pose_auc_closed_form():
 
 def test_failures_score_90_degrees():
     kpts0, kpts1, K0, K1, T = _synthetic_scene()
-    few = P.eval_pair_pose(kpts0[:4], kpts1[:4], K0, K1, T, n_repeats=3, rng=0)
+    few = P.repeated_pose_errors(kpts0[:4], kpts1[:4], K0, K1, T, n_repeats=3, rng=0)
     np.testing.assert_array_equal(few.e_pose, 90.0)
     assert few.n_failed == 3 and few.n_opencv_errors == 0
 
@@ -155,7 +155,7 @@ def test_opencv_error_retry_then_failure(monkeypatch):
     calls.clear()
     assert not P.estimate_pose(kpts0, kpts1, K0, K1, opencv_retries=0).ok
     monkeypatch.setattr(cv2, "findEssentialMat", lambda *a, **k: (_ for _ in ()).throw(cv2.error("boom")))
-    res = P.eval_pair_pose(kpts0, kpts1, K0, K1, T, n_repeats=2, rng=0)
+    res = P.repeated_pose_errors(kpts0, kpts1, K0, K1, T, n_repeats=2, rng=0)
     assert res.n_failed == 2 and res.n_opencv_errors == 6
     np.testing.assert_array_equal(res.e_pose, 90.0)
 

@@ -1,8 +1,9 @@
-"""Shared pieces of the benchmarks: pair records, dataset-file checks, matchers, the pose loop and outputs.
+"""Shared pieces of the benchmarks: pair records, dataset-file checks, the pose loop and outputs.
 
 Every benchmark module exposes ``LAYOUT`` (the expected files, printed with any dataset error) and
-``load_pairs(root) -> list[PosePair]`` (or ``HomographyPair``). Matchers expose ``match_pairs(pairs, keys)
--> list[Matches]`` with keypoints in pixels, centres at ``i + 0.5`` (:mod:`spider_jax.geometry.coords`).
+``load_pairs(root) -> list[PosePair]`` (or ``HomographyPair``). The matchers (:mod:`spider_jax.matchers`)
+expose ``match_pairs(pairs, keys) -> list[Matches]`` with keypoints in pixels, centres at ``i + 0.5``
+(:mod:`spider_jax.geometry.coords`).
 """
 
 from __future__ import annotations
@@ -10,20 +11,17 @@ from __future__ import annotations
 import csv
 import json
 import os
-import sys
 import time
 from typing import NamedTuple
 
-import cv2
 import jax
 import numpy as np
 
-from spider_jax.api import Matches, SpiderMatcher
-from spider_jax.eval.estimators import Estimator, make_estimator
-from spider_jax.eval.estimators import eval_pair_pose as estimator_eval_pair_pose
+from spider_jax.api import Matches
 from spider_jax.eval.files import FileFormatError, UnsafePickleError, load_arrays
-from spider_jax.geometry.pose import OPENCV_VERSION, benchmark_maps, pose_auc
-from spider_jax.preprocess import load_image
+from spider_jax.geometry.estimators import Estimator, make_estimator
+from spider_jax.geometry.pose import OPENCV_VERSION, benchmark_maps, pose_auc, repeated_pose_errors
+from spider_jax.matchers import PairProgress
 
 POSE_THRESHOLDS = (5, 10, 20)
 
@@ -105,99 +103,7 @@ def matrix(value, shape, path, what: str, layout: str) -> np.ndarray:
     return a
 
 
-# ---------------------------------------------------------------------------------------------- matchers
-class SpiderPairMatcher:
-    """SPIDER for the benchmarks: :meth:`SpiderMatcher.match_batch` then ``match_keypoints`` per pair."""
-
-    name = "spider"
-
-    def __init__(self, matcher: SpiderMatcher, res: str = "low", num: int = 5000, ensemble: str = "concat"):
-        self.matcher, self.res, self.num, self.ensemble = matcher, res, num, ensemble
-
-    def describe(self) -> dict:
-        m = self.matcher
-        return {
-            "matcher": "spider",
-            "res": self.res,
-            "num_warp_samples": self.num,
-            "ensemble": self.ensemble,
-            "bn_mode": m.bn_mode,
-            "coarse_size": m.coarse_size,
-            "fine_size": m.fine_size,
-            "crops": m.crops,
-            "devices": 1 if m.mesh is None else m.mesh.size,
-            "model_config": json.loads(m.model.cfg.to_json()),
-        }
-
-    def match_pairs(self, pairs, keys) -> list[Matches]:
-        K0s = [getattr(p, "K0", None) for p in pairs]
-        K1s = [getattr(p, "K1", None) for p in pairs]
-        results = self.matcher.match_batch([p.image0 for p in pairs], [p.image1 for p in pairs], K0s, K1s, self.res)
-        return [self.matcher.match_keypoints(r, k, self.num, self.ensemble) for r, k in zip(results, keys)]
-
-
-class SiftPairMatcher:
-    """OpenCV SIFT at the stored resolution + brute-force L2 kNN + Lowe's ratio test. Needs no weights.
-
-    Keypoints are shifted by +0.5 from OpenCV's integer-centred pixels to this project's convention; the
-    confidence is ``1 - d1 / d2``.
-    """
-
-    name = "sift"
-
-    def __init__(self, ratio: float = 0.8, max_features: int = 0):
-        self.ratio, self.max_features = ratio, max_features
-        self._sift = cv2.SIFT_create(nfeatures=max_features)
-
-    def describe(self) -> dict:
-        return {"matcher": "sift", "ratio": self.ratio, "max_features": self.max_features}
-
-    def _features(self, path):
-        gray = cv2.cvtColor(load_image(path), cv2.COLOR_RGB2GRAY)
-        kpts, desc = self._sift.detectAndCompute(gray, None)
-        return np.array([k.pt for k in kpts], np.float32).reshape(-1, 2), desc
-
-    def match_one(self, pair) -> Matches:
-        (k0, d0), (k1, d1) = self._features(pair.image0), self._features(pair.image1)
-        i0, i1, conf = [], [], []
-        if d0 is not None and d1 is not None and len(d1) >= 2:
-            for m in cv2.BFMatcher(cv2.NORM_L2).knnMatch(d0, d1, k=2):
-                if len(m) == 2 and m[0].distance < self.ratio * m[1].distance:
-                    i0.append(m[0].queryIdx)
-                    i1.append(m[0].trainIdx)
-                    conf.append(1 - m[0].distance / max(m[1].distance, 1e-12))
-        kp0, kp1 = k0[np.array(i0, int)] + 0.5, k1[np.array(i1, int)] + 0.5
-        conf, source = np.array(conf, np.float32), np.zeros(len(i0), np.int8)
-        return Matches(kp0, kp1, kp0, kp1, conf, source, getattr(pair, "K0", None), getattr(pair, "K1", None))
-
-    def match_pairs(self, pairs, keys) -> list[Matches]:
-        return [self.match_one(p) for p in pairs]
-
-
 # ---------------------------------------------------------------------------------------------- running
-class PairProgress:
-    """A dependency-free progress bar on stderr (one redrawn line on a terminal, ~20 lines otherwise)."""
-
-    def __init__(self, total: int, label: str, stream=sys.stderr):
-        self.total, self.label, self.stream, self.done = total, label, stream, 0
-        self.start = time.perf_counter()
-        self.tty = hasattr(stream, "isatty") and stream.isatty()
-
-    def update(self, n: int = 1) -> None:
-        self.done += n
-        if not self.tty and self.done % max(1, self.total // 20) and self.done != self.total:
-            return
-        elapsed = time.perf_counter() - self.start
-        rate = elapsed / max(self.done, 1)
-        bar = "#" * int(30 * self.done / max(self.total, 1))
-        eta = rate * (self.total - self.done)
-        line = f"{self.label} {self.done}/{self.total} [{bar:<30}] {rate:.2f} s/pair, eta {eta:.0f} s"
-        self.stream.write(("\r" + line) if self.tty else line + "\n")
-        if self.tty and self.done == self.total:
-            self.stream.write("\n")
-        self.stream.flush()
-
-
 def chunks(items, size: int):
     for i in range(0, len(items), max(size, 1)):
         yield i, items[i : i + max(size, 1)]
@@ -250,7 +156,7 @@ def run_pose(pairs, matcher, seed: int = 42, batch: int = 1, estimator="opencv",
     """The official pose protocol (``benchmark_two`` of ``spider/benchmarks.py``) over ``pairs``: 5 shuffled
     RANSAC runs per pair, failures 90°.
 
-    ``estimator`` is a name or an :class:`~spider_jax.eval.estimators.Estimator` (default: the paper's
+    ``estimator`` is a name or an :class:`~spider_jax.geometry.estimators.Estimator` (default: the paper's
     OpenCV RANSAC); the summary records it under ``"estimator"``.
 
     RANSAC sees the keypoints at the matching resolution with the intrinsics scaled to it (``kpts*_res``,
@@ -274,7 +180,7 @@ def pose_rows(pairs, matcher, seed: int = 42, batch: int = 1, estimator="opencv"
     def score(i, pair, m):
         t0 = time.perf_counter()
         rng = np.random.default_rng((seed, i))
-        e = estimator_eval_pair_pose(m.kpts0_res, m.kpts1_res, m.K0, m.K1, pair.T_0to1, est, rng=rng)
+        e = repeated_pose_errors(m.kpts0_res, m.kpts1_res, m.K0, m.K1, pair.T_0to1, est, rng=rng)
         return _pose_row(m, e, time.perf_counter() - t0)
 
     rows = evaluate(pairs, matcher, score, seed=seed, batch=batch, label=label)

@@ -15,6 +15,7 @@ import numpy as np
 from PIL import Image
 
 from spider_jax.eval.common import HomographyPair, dataset_error, evaluate, matrix
+from spider_jax.geometry.estimators import opencv_method
 from spider_jax.geometry.homography import corner_error, estimate_homography, mean_matching_accuracy
 from spider_jax.geometry.pose import pose_auc
 
@@ -81,17 +82,23 @@ def eval_pair(kpts0, kpts1, H_gt, size0, size1, method: str = "ransac") -> dict:
     return row | {f"mma{t}": v for t, v in mma.items()}
 
 
+def homography_method(estimator) -> str:
+    """The ``cv2.findHomography`` method of ``estimator`` (a name or an ``Estimator``): ``opencv`` (=
+    ``ransac``) or ``usac_magsac``; the pose-only estimators (``poselib``, ``pycolmap``) raise ``ValueError``."""
+    name = getattr(estimator, "name", estimator)
+    method = opencv_method(name)
+    if method is None:
+        raise ValueError(f"--estimator {name}: hpatches uses OpenCV (opencv or usac_magsac)")
+    return method
+
+
 def run_homography(pairs, matcher, seed: int = 42, batch: int = 1, estimator="opencv", label="homography"):
     """Match every pair and score it with :func:`eval_pair`. Returns ``(summary, rows)`` like ``run_pose``
     (and, like it, runs on several processes through :func:`~spider_jax.eval.common.evaluate`).
 
-    ``estimator``: ``opencv`` (= ``ransac``) or ``usac_magsac`` (``cv2.findHomography``); the pose-only
-    estimators (``poselib``, ``pycolmap``) are refused with ``ValueError``.
+    ``estimator``: see :func:`homography_method`.
     """
-    name = getattr(estimator, "name", estimator)
-    method = {"opencv": "ransac", "ransac": "ransac", "usac_magsac": "usac_magsac"}.get(name)
-    if method is None:
-        raise ValueError(f"--estimator {name}: the homography benchmark uses OpenCV (opencv or usac_magsac)")
+    name, method = getattr(estimator, "name", estimator), homography_method(estimator)
 
     def score(i, pair, m):
         sizes = [_size(p) for p in (pair.image0, pair.image1)]

@@ -13,7 +13,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-_METHODS = {"ransac": cv2.RANSAC, "usac_magsac": cv2.USAC_MAGSAC}
+from spider_jax.geometry.pose import OPENCV_METHODS
 
 
 def warp_points(pts, H) -> np.ndarray:
@@ -43,7 +43,7 @@ def estimate_homography(kpts0, kpts1, ransac_thresh=3.0, conf=0.99999, method="r
         H, mask = cv2.findHomography(
             np.asarray(kpts0, np.float64),
             np.asarray(kpts1, np.float64),
-            method=_METHODS[method],
+            method=OPENCV_METHODS[method],
             ransacReprojThreshold=ransac_thresh,
             maxIters=max_iters,
             confidence=conf,

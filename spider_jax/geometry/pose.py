@@ -19,6 +19,7 @@ every result.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import cv2
@@ -28,7 +29,9 @@ import numpy as np
 
 OPENCV_VERSION: str = cv2.__version__
 FAILURE_ERROR_DEG = 90.0
-_METHODS = {"ransac": cv2.RANSAC, "usac_magsac": cv2.USAC_MAGSAC}
+OPENCV_METHODS = {"ransac": cv2.RANSAC, "usac_magsac": cv2.USAC_MAGSAC}
+"""The robust method flag of each OpenCV method name (pose here, homography in :mod:`.homography`); the
+estimator names behind them are :mod:`spider_jax.geometry.estimators`'."""
 
 
 def relative_pose_c2w(T0_c2w, T1_c2w):
@@ -173,7 +176,7 @@ def estimate_pose(
     kpts0_n = normalize_keypoints(np.asarray(kpts0, np.float64), K0)
     kpts1_n = normalize_keypoints(np.asarray(kpts1, np.float64), K1)
     thresh = float(norm_thresh / (np.mean(np.abs(K0[:2, :2])) + np.mean(np.abs(K1[:2, :2]))))
-    E, mask, n_errors = _essential_with_retries(kpts0_n, kpts1_n, thresh, conf, _METHODS[method], opencv_retries)
+    E, mask, n_errors = _essential_with_retries(kpts0_n, kpts1_n, thresh, conf, OPENCV_METHODS[method], opencv_retries)
     best = PoseEstimate(None, None, None, n_errors)
     if E is None:
         return best
@@ -198,16 +201,20 @@ class PairPoseErrors(NamedTuple):
     n_opencv_errors: int
 
 
-def eval_pair_pose(kpts0, kpts1, K0, K1, T_0to1, n_repeats=5, rng=None, **estimate_kw) -> PairPoseErrors:
-    """The benchmarks' per-pair loop: ``n_repeats`` RANSAC runs, each on a fresh shuffle of the matches.
+def repeated_pose_errors(
+    kpts0, kpts1, K0, K1, T_0to1, estimate: Callable[..., PoseEstimate] = estimate_pose, n_repeats=5, rng=None
+) -> PairPoseErrors:
+    """The benchmarks' per-pair loop: ``n_repeats`` estimates, each on a fresh shuffle of the matches.
 
     As in the official loop, each shuffle permutes the already shuffled arrays. A failed estimate (fewer
-    than 5 matches, no E, OpenCV errors on every try) scores ``e_t = e_R = 90``. ``e_pose = max(e_t, e_R)``.
+    than 5 matches, no model, OpenCV errors on every try) scores ``e_t = e_R = 90``.
+    ``e_pose = max(e_t, e_R)``.
 
     Args:
       kpts0, kpts1: ``[N, 2]`` pixels; K0, K1: ``[3, 3]``; T_0to1: ``[3, 4]`` ground truth.
+      estimate: ``estimate(kpts0, kpts1, K0, K1) -> PoseEstimate``; default :func:`estimate_pose` with the
+        official settings; any :class:`spider_jax.geometry.estimators.Estimator`.
       rng: ``np.random.Generator`` (or a seed) for the shuffles.
-      estimate_kw: forwarded to :func:`estimate_pose`.
     """
     rng = np.random.default_rng(rng)
     kpts0, kpts1 = np.asarray(kpts0), np.asarray(kpts1)
@@ -216,7 +223,7 @@ def eval_pair_pose(kpts0, kpts1, K0, K1, T_0to1, n_repeats=5, rng=None, **estima
     for i in range(n_repeats):
         perm = rng.permutation(len(kpts0))
         kpts0, kpts1 = kpts0[perm], kpts1[perm]
-        est = estimate_pose(kpts0, kpts1, K0, K1, **estimate_kw)
+        est = estimate(kpts0, kpts1, K0, K1)
         n_errors += est.n_opencv_errors
         if not est.ok:
             n_failed += 1

@@ -1,7 +1,7 @@
 """Matching stage: pairs through a pair matcher, a batch at a time, into the on-disk cache.
 
-A pair matcher has ``match_pairs(pairs, keys) -> list[Matches]`` and ``describe()``, like the eval
-matchers (:mod:`spider_jax.eval.common`): SPIDER (:class:`~spider_jax.eval.common.SpiderPairMatcher`,
+A pair matcher (:mod:`spider_jax.matchers`) has ``match_pairs(pairs, keys) -> list[Matches]`` and
+``describe()``: SPIDER (:class:`~spider_jax.matchers.SpiderPairMatcher`,
 whose ``match_batch`` runs same-size pairs as one forward, split over the data mesh of all local
 devices), SIFT (:class:`CachedSiftMatcher`) or the synthetic oracle. Pairs are sorted by image sizes
 before batching so that same-size pairs share a forward. Each batch's dense outputs are reduced to
@@ -18,7 +18,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from spider_jax.eval.common import SiftPairMatcher
+from spider_jax.matchers import SiftPairMatcher, make_matcher
 from spider_jax.sfm import CalibrationError
 
 
@@ -33,7 +33,7 @@ class PairJob(NamedTuple):
 
 
 class CachedSiftMatcher(SiftPairMatcher):
-    """:class:`~spider_jax.eval.common.SiftPairMatcher` (OpenCV SIFT + ratio test) with each image's
+    """:class:`~spider_jax.matchers.SiftPairMatcher` (OpenCV SIFT + ratio test) with each image's
     features computed once and kept in a small LRU cache, instead of once per pair. Keypoints are
     identical across pairs, so the keypoint index merges them exactly (``cell = 0``)."""
 
@@ -62,22 +62,13 @@ def make_calibration_matcher(name="spider", weights=None, random_weights=False, 
         return CachedSiftMatcher(), {}
     import json
     import os
-    import tempfile
 
     import jax
 
     from spider_jax.api import data_mesh
-    from spider_jax.eval import make_matcher
 
-    config_path = config
-    if config == "tiny":
-        from spider_jax.config import TINY_MODEL
-
-        config_path = os.path.join(tempfile.mkdtemp(prefix="spider_tiny_"), "tiny.json")
-        with open(config_path, "w") as f:
-            f.write(TINY_MODEL.to_json())
     mesh = data_mesh(jax.local_devices()[:n_devices]) if n_devices > 1 else None
-    matcher = make_matcher(name, weights, random_weights, config_path, res, num=num, coarse_size=coarse_size, mesh=mesh)
+    matcher = make_matcher(name, weights, random_weights, config, res, num=num, coarse_size=coarse_size, mesh=mesh)
     extra = {"weights": os.path.abspath(weights) if weights else "random", "config_arg": json.dumps(config)}
     return matcher, extra
 

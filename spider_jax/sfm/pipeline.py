@@ -47,7 +47,7 @@ def default_cell(matcher_name: str, width: int, height: int) -> float:
 def _progress(enabled: bool):
     if not enabled:
         return None
-    from spider_jax.eval.common import PairProgress
+    from spider_jax.matchers import PairProgress
 
     return PairProgress
 

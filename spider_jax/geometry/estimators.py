@@ -1,4 +1,5 @@
-"""Robust relative-pose estimators for the pose benchmarks (``eval.py --estimator``).
+"""The robust estimators, one registry: relative pose for the pose benchmarks (``eval.py --estimator``)
+and the OpenCV method of the homography benchmark.
 
 The estimator is part of the result: glue-factory reports, for the same SuperPoint+LightGlue matches
 on MegaDepth-1500, AUC@5 51.0 with OpenCV, 56.7 with pycolmap and 66.8 with PoseLib. So every results
@@ -17,9 +18,11 @@ file records :meth:`Estimator.describe` (name, library version, threshold, confi
   decomposition), ``RANSACOptions.max_error`` = threshold in pixels (default 1.0 px), seed 0.
 
 All three see the same keypoints and intrinsics (the matching resolution, as the official code), and
-the per-pair loop is the protocol's: 5 repetitions on successive shuffles of the matches, a failure
-(fewer than 5 matches, no model, fewer than 5 inliers, an exception inside the library) scores 90°.
-PoseLib and pycolmap are optional: ``pip install -e ".[estimators]"``.
+the per-pair loop is the protocol's (:func:`spider_jax.geometry.pose.repeated_pose_errors`): 5 repetitions
+on successive shuffles of the matches, a failure (fewer than 5 matches, no model, fewer than 5 inliers, an
+exception inside the library) scores 90°. PoseLib and pycolmap are optional (imported when an estimator
+needs them): ``pip install -e ".[estimators]"``. The homography benchmark takes the OpenCV ones only
+(:func:`opencv_method`).
 """
 
 from __future__ import annotations
@@ -31,16 +34,34 @@ import numpy as np
 
 from spider_jax.geometry import pose as P
 
-# name -> (library, default threshold px, confidence, max iterations)
-DEFAULTS: dict[str, tuple[str, float, float, int]] = {
-    "opencv": ("opencv", 0.5, 0.99999, 1000),
-    "usac_magsac": ("opencv", 0.5, 0.99999, 1000),
-    "poselib": ("poselib", 1.0, 0.99999, 100_000),
-    "pycolmap": ("pycolmap", 1.0, 0.99999, 100_000),
+# name -> (library, default threshold px, confidence, max iterations, OpenCV method of geometry.pose/homography)
+DEFAULTS: dict[str, tuple[str, float, float, int, str | None]] = {
+    "opencv": ("opencv", 0.5, 0.99999, 1000, "ransac"),
+    "usac_magsac": ("opencv", 0.5, 0.99999, 1000, "usac_magsac"),
+    "poselib": ("poselib", 1.0, 0.99999, 100_000, None),
+    "pycolmap": ("pycolmap", 1.0, 0.99999, 100_000, None),
 }
 ALIASES = {"ransac": "opencv"}
 CHOICES = (*DEFAULTS, *ALIASES)
 MIN_INLIERS = 5
+
+
+def canonical(name: str) -> str:
+    """The registry name of ``name`` (``ransac`` is ``opencv``'s old name).
+
+    Raises:
+      ValueError: an unknown name.
+    """
+    name = ALIASES.get(name, name)
+    if name not in DEFAULTS:
+        raise ValueError(f"unknown estimator {name!r}; use one of {', '.join(CHOICES)}")
+    return name
+
+
+def opencv_method(name: str) -> str | None:
+    """The method (``'ransac'``, ``'usac_magsac'``: :data:`spider_jax.geometry.pose.OPENCV_METHODS`) of an
+    OpenCV estimator, ``None`` for the others (the homography benchmark refuses those)."""
+    return DEFAULTS[canonical(name)][4]
 
 
 def _library(name: str):
@@ -92,7 +113,7 @@ class Estimator:
 
     def __call__(self, kpts0, kpts1, K0, K1) -> P.PoseEstimate:
         if self.library == "opencv":
-            method = "ransac" if self.name == "opencv" else self.name
+            method = opencv_method(self.name)
             return P.estimate_pose(kpts0, kpts1, K0, K1, self.threshold, self.confidence, method=method)
         if len(kpts0) < 5:
             return P.PoseEstimate(None, None, None)
@@ -139,10 +160,8 @@ def make_estimator(name: str = "opencv", threshold: float | None = None, confide
       ValueError: unknown name or a non-positive threshold / confidence outside (0, 1).
       ImportError: ``poselib`` / ``pycolmap`` not installed (the message says how to install them).
     """
-    name = ALIASES.get(name, name)
-    if name not in DEFAULTS:
-        raise ValueError(f"unknown estimator {name!r}; use one of {', '.join(CHOICES)}")
-    library, thr, conf, iters = DEFAULTS[name]
+    name = canonical(name)
+    library, thr, conf, iters, _ = DEFAULTS[name]
     thr = thr if threshold is None else float(threshold)
     conf = conf if confidence is None else float(confidence)
     if thr <= 0 or not 0 < conf < 1:
@@ -150,35 +169,3 @@ def make_estimator(name: str = "opencv", threshold: float | None = None, confide
     if library != "opencv":
         _library(library)
     return Estimator(name, thr, conf, iters)
-
-
-def eval_pair_pose(kpts0, kpts1, K0, K1, T_0to1, estimator: Estimator, n_repeats=5, rng=None) -> P.PairPoseErrors:
-    """The protocol's per-pair loop (:func:`spider_jax.geometry.pose.eval_pair_pose`) with any estimator.
-
-    The OpenCV estimators go through that function itself (bit-identical to the published protocol);
-    the others through the same loop: ``n_repeats`` estimates, each on a fresh shuffle of the already
-    shuffled matches, a failure scoring ``e_t = e_R = 90``.
-    """
-    if estimator.library == "opencv":
-        method = "ransac" if estimator.name == "opencv" else estimator.name
-        kw = dict(norm_thresh=estimator.threshold, conf=estimator.confidence, method=method)
-        return P.eval_pair_pose(kpts0, kpts1, K0, K1, T_0to1, n_repeats=n_repeats, rng=rng, **kw)
-    return repeated_pose_errors(kpts0, kpts1, K0, K1, T_0to1, estimator, n_repeats, rng)
-
-
-def repeated_pose_errors(kpts0, kpts1, K0, K1, T_0to1, estimate, n_repeats=5, rng=None) -> P.PairPoseErrors:
-    """The protocol's loop around any ``estimate(kpts0, kpts1, K0, K1) -> PoseEstimate``."""
-    rng = np.random.default_rng(rng)
-    kpts0, kpts1 = np.asarray(kpts0), np.asarray(kpts1)
-    e_t, e_R = np.full(n_repeats, P.FAILURE_ERROR_DEG), np.full(n_repeats, P.FAILURE_ERROR_DEG)
-    n_failed = n_errors = 0
-    for i in range(n_repeats):
-        perm = rng.permutation(len(kpts0))
-        kpts0, kpts1 = kpts0[perm], kpts1[perm]
-        est = estimate(kpts0, kpts1, K0, K1)
-        n_errors += est.n_opencv_errors
-        if not est.ok:
-            n_failed += 1
-            continue
-        e_t[i], e_R[i] = P.compute_pose_error(T_0to1, est.R, est.t)
-    return P.PairPoseErrors(e_t, e_R, np.maximum(e_t, e_R), n_failed, n_errors)
