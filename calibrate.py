@@ -58,7 +58,7 @@ def main(argv=None) -> int:
 
     from spider_jax.sfm import CalibrationError
     from spider_jax.sfm.matching import make_calibration_matcher
-    from spider_jax.sfm.pipeline import calibrate
+    from spider_jax.sfm.pipeline import CalibrationOptions, calibrate
 
     n_dev = jax.local_device_count()
     try:
@@ -66,13 +66,13 @@ def main(argv=None) -> int:
             args.matcher, args.weights, args.random_weights, args.config, res=args.res, num=args.num_matches,
             coarse_size=args.coarse_size, n_devices=n_dev,
         )  # fmt: skip
-        summary = calibrate(
-            args.images, args.out, matcher, pairs=args.pairs, mapper=args.mapper, camera_model=args.camera_model,
-            single_camera=args.single_camera, camera_params=args.camera_params, gt_dir=args.gt, cell=args.cell,
-            min_conf=args.min_conf, batch=args.batch or n_dev, seed=args.seed, progress=not args.no_progress,
-            config=extra, max_error=args.max_error, rematch=args.rematch,
-            min_registered=args.min_registered,
+        options = CalibrationOptions(
+            pairs=args.pairs, mapper=args.mapper, camera_model=args.camera_model, single_camera=args.single_camera,
+            camera_params=args.camera_params, gt_dir=args.gt, cell=args.cell, min_conf=args.min_conf,
+            batch=args.batch or n_dev, seed=args.seed, progress=not args.no_progress, config=extra,
+            max_error=args.max_error, rematch=args.rematch, min_registered=args.min_registered,
         )  # fmt: skip
+        summary = calibrate(args.images, args.out, matcher, options)
     except (CalibrationError, ValueError, OSError, ImportError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

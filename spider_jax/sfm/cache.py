@@ -13,8 +13,8 @@ import os
 
 import numpy as np
 
+from spider_jax.io import atomic_write_json
 from spider_jax.sfm import CalibrationError
-from spider_jax.sfm.images import atomic_write_json
 
 
 class MatchCache:

@@ -1,11 +1,9 @@
-"""The input folder: list, read and check the images before any work starts; atomic file writes."""
+"""The input folder: list, read and check the images before any work starts."""
 
 from __future__ import annotations
 
 import hashlib
-import json
 import os
-import shutil
 from typing import NamedTuple
 
 from PIL import Image, UnidentifiedImageError
@@ -68,23 +66,3 @@ def list_images(image_dir) -> list[ImageInfo]:
         more = f" (and {len(problems) - 10} more)" if len(problems) > 10 else ""
         raise CalibrationError(f"{image_dir}: bad input images:\n  " + "\n  ".join(problems[:10]) + more)
     return infos
-
-
-def atomic_write_json(path, obj) -> None:
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1, default=float)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def replace_dir(tmp_dir, final_dir) -> None:
-    """Move the finished ``tmp_dir`` to ``final_dir``, replacing what was there (never a mix of both)."""
-    old = None
-    if os.path.exists(final_dir):
-        old = f"{final_dir}.old{os.getpid()}"
-        os.replace(final_dir, old)
-    os.replace(tmp_dir, final_dir)
-    if old:
-        shutil.rmtree(old, ignore_errors=True)

@@ -8,9 +8,9 @@ from __future__ import annotations
 import os
 import shutil
 
+from spider_jax.io import replace_dir
 from spider_jax.sfm import CalibrationError
 from spider_jax.sfm.database import require_pycolmap
-from spider_jax.sfm.images import replace_dir
 
 MAPPERS = ("incremental", "global")
 
