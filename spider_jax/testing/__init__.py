@@ -1,5 +1,5 @@
-"""Code only tests and benchmarks use: synthetic benchmark layouts (:mod:`spider_jax.testing.layouts`), synthetic
-multi-view scenes and the oracle matcher (:mod:`spider_jax.testing.scenes`) and other helpers that build inputs for checks rather than results for users. It sits on the top floor of
-docs/ARCHITECTURE.md and may import anything; no product module imports it (``tests/test_layers.py``
-checks that).
+"""Code only tests and benchmarks use: synthetic benchmark layouts (:mod:`spider_jax.testing.layouts`),
+synthetic multi-view scenes and the oracle matcher (:mod:`spider_jax.testing.scenes`), and other helpers that
+build inputs for checks rather than results for users. It sits on the top floor of docs/ARCHITECTURE.md and
+may import anything; no product module imports it (``tests/test_layers.py`` checks that).
 """
