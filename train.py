@@ -2,8 +2,8 @@
 
     python train.py --config NAME --workdir DIR [--steps N] [key=value ...]
 
-NAME is a config of the package, ``spider_jax/configs/`` (``warp_head``, ``feature_head``, ``warp_head_tiny``,
-``feature_head_tiny``), or a path to a ``.py`` with ``get_config()``. A run resumes by itself from the latest
+NAME is a config of the package, ``spider_jax/configs/`` (``warp_head``, ``desc_head``, ``warp_head_tiny``,
+``desc_head_tiny``), or a path to a ``.py`` with ``get_config()``. A run resumes by itself from the latest
 checkpoint in DIR.
 Overrides use dotted paths into the config: ``optim.lr=3e-4 data.batch_size=4 data.sources.0.root=/data``.
 Everything lives in :mod:`spider_jax.train` (``trainer.train``); this file only parses the command line.
@@ -15,8 +15,8 @@ import argparse
 import logging
 import sys
 
-from spider_jax import distributed
-from spider_jax.train.config import apply_overrides, load_config
+from spider_jax import configs, distributed
+from spider_jax.train.config import apply_overrides
 from spider_jax.train.trainer import NonFiniteError, train
 
 
@@ -34,7 +34,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     overrides = args.overrides + ([f"steps={args.steps}"] if args.steps is not None else [])
     try:
-        cfg = apply_overrides(load_config(args.config), overrides)
+        cfg = apply_overrides(configs.load(args.config), overrides)
     except (FileNotFoundError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -15,7 +15,7 @@ and the collectives in the optimised HLO (``all-gather``, ``reduce-scatter``, ``
 a ``while`` (the scanned ViT blocks) is counted once but runs once per block.
 
 The step is the real warp-head ``train_step`` (``spider_jax.train.step``, tiny config, synthetic pairs;
-``--model auto`` or ``real``) or the stand-in of :mod:`spider_jax.train.workloads` (``--model standin``).
+``--model auto`` or ``real``) or the stand-in of :mod:`spider_jax.testing.workloads` (``--model standin``).
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ import sys
 import time
 from pathlib import Path
 
-from spider_jax.aot import COLLECTIVES, count_collectives  # stdlib-only import: jax is not initialised yet
+from spider_jax.aot.analysis import COLLECTIVES, count_collectives  # stdlib-only import: jax is not initialised yet
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -43,7 +43,7 @@ def _setup(fake_devices: int) -> None:
 
 def _workload(model: str, pairs: int, size: int):
     """``(name, train_step, state, numpy batch of `pairs` pairs)``."""
-    from spider_jax.train import workloads as w
+    from spider_jax.testing import workloads as w
 
     if model in ("auto", "real"):
         train_step, state, batches = w.build_real(batch_size=pairs, size_hw=(size, size), steps=1)
@@ -55,13 +55,14 @@ def _workload(model: str, pairs: int, size: int):
 def measure(train_step, state, batch, mesh_spec: str, devices, *, steps: int, shard_frozen: bool, min_bytes: int):
     import jax
 
+    from spider_jax import mesh as meshes
     from spider_jax.train import sharding as sh
 
-    mesh = sh.make_mesh(mesh_spec, devices)
+    mesh = meshes.make_mesh(mesh_spec, devices)
     shardings = sh.state_shardings(jax.eval_shape(lambda: state), mesh, shard_frozen=shard_frozen, min_bytes=min_bytes)
     placed = sh.shard_state(state, shardings)
     gb = sh.global_batch(batch, mesh)
-    step = sh.jit_step(train_step, shardings, sh.batch_sharding(mesh))
+    step = sh.jit_step(train_step, shardings, meshes.batch_sharding(mesh))
     t0 = time.perf_counter()
     compiled = step.lower(placed, gb).compile()
     compile_s = time.perf_counter() - t0

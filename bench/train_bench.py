@@ -4,8 +4,8 @@
         [--config warp_head|warp_head_tiny] [--precision float32|official|bfloat16] [--remat none|heads|full]
         [--grad-accum N] [--cache-dir DIR] [--out FILE]
 
-Times the jitted, donated ``train_step`` of ``spider_jax/configs/<config>.py`` (batch ``--batch`` pairs, symmetrised
-to ``2 x batch`` ordered pairs) on synthetic pairs of ``--size`` (HxW): model build, compile, the median
+Times the jitted, donated ``train_step`` of ``spider_jax/configs/<config>.py`` (batch ``--batch`` pairs, in both
+orders: ``2 x batch`` ordered pairs) on synthetic pairs of ``--size`` (HxW): model build, compile, the median
 of ``--runs`` steps, pairs/s, the peak RSS and peak device memory (accelerators), XLA's FLOPs of the step
 and the MFU they give against the device's dense peak for the precision (``spider_jax.bench.peak_tflops``;
 XLA counts rematerialised work too, so with ``--remat`` this is a hardware FLOP rate). ``--precision``,
@@ -28,6 +28,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from spider_jax import configs
 from spider_jax.bench import (
     compiled_memory,
     device_memory,
@@ -41,7 +42,6 @@ from spider_jax.data.pipeline import SourceConfig, fixed_batches, put_batch
 from spider_jax.models.policy import PRECISIONS, REMATS, apply_policy
 from spider_jax.models.spider import FINE_SCALES, swap_halves
 from spider_jax.train import step as S
-from spider_jax.train.config import load_config
 from spider_jax.train.losses import robust_losses
 from spider_jax.train.optim import make_optimizer
 from spider_jax.train.trainer import build_model
@@ -113,7 +113,7 @@ def bench_stages(cfg, batch, runs: int, common: dict) -> None:
              peak_rss_gb=peak_rss_gb())  # fmt: skip
 
     def backbone(s, img0, img1):  # the model's pass without heads: encoder + both decoders
-        return nnx.merge(gd, s).both_orders(img0, img1, heads=())["feat16"]
+        return nnx.merge(gd, s).both_orders_stacked(img0, img1, heads=())["feat16"]
 
     report("backbone_fwd", median_timed(backbone, (everything, img0, img1), runs))
     f0_16, f1_16 = jax.jit(backbone)(everything, img0, img1)
@@ -123,7 +123,7 @@ def bench_stages(cfg, batch, runs: int, common: dict) -> None:
 
     report("vgg_fwd_bwd", median_timed(jax.grad(vgg_loss), (vgg, img), runs))
     feats = jax.jit(lambda s, img: nnx.merge(gd_vgg, *jax.tree.map(jnp.asarray, (s,)))(img))(vgg, img)
-    geo = [S._orders(batch, f"{k}0", f"{k}1") for k in ("depth", "cam2world", "K")]
+    geo = [S.both_orders_fields(batch, f"{k}0", f"{k}1") for k in ("depth", "cam2world", "K")]
 
     def head_loss(s, feats, f0_16, f1_16):
         head = nnx.merge(gd_wh, *jax.tree.map(jnp.asarray, (s,)))
@@ -154,7 +154,7 @@ def main(argv=None) -> int:
         jax.config.update("jax_compilation_cache_dir", args.cache_dir)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
     h, w = (int(v) for v in args.size.split("x"))
-    cfg = load_config(args.config)
+    cfg = configs.load(args.config)
     policy = {"precision": args.precision, "remat": args.remat, "grad_accum": args.grad_accum}
     # data.batch_size only has to be a multiple of grad_accum here (the step runs on --batch pairs)
     data = dataclasses.replace(cfg.data, batch_size=args.batch)

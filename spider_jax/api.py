@@ -31,22 +31,18 @@ does not change results. ``bn_mode='eval'`` gives textbook running-statistics in
 from __future__ import annotations
 
 import dataclasses
-import json
 from collections.abc import Sequence
-from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
-from flax import nnx
-from jax.sharding import NamedSharding, PartitionSpec
 
+from spider_jax import inference
 from spider_jax.config import SpiderConfig
 from spider_jax.geometry import coords
-from spider_jax.matching.crops import cut, select_crop_pairs
-from spider_jax.matching.dense import match_single, sample_threshold_balanced
+from spider_jax.matching.dense import sample_threshold_balanced
 from spider_jax.matching.ensemble import ENSEMBLES, EnsembleMatches
-from spider_jax.matching.reciprocal import extract_correspondences, fast_reciprocal_nns
+from spider_jax.matching.reciprocal import extract_correspondences
+from spider_jax.mesh import data_mesh  # noqa: F401 - re-exported for the callers of api.data_mesh (eval.py, sfm)
 from spider_jax.models.params import model_from_pure_dict
 from spider_jax.models.policy import set_precision, store_weights_in_compute_dtype
 from spider_jax.models.spider import SPIDER
@@ -54,18 +50,6 @@ from spider_jax.preprocess import load_image, resize_image_with_intrinsics
 
 COARSE_SIZE, FINE_SIZE = 512, 1600
 RESOLUTIONS = ("low", "high")
-DATA_AXIS = "data"
-
-
-def data_mesh(devices: Sequence[jax.Device] | None = None) -> jax.sharding.Mesh:
-    """A 1-D ``'data'`` mesh over ``devices`` (default: this process's devices) for batched inference.
-
-    Inference is data parallel only: SPIDER's weights (1.3 GB in float32) fit every accelerator, so they
-    are replicated and no collective runs inside a forward pass. Across hosts every process takes its own
-    share of the pairs (``spider_jax.eval.common.evaluate``) with a mesh over its local devices.
-    """
-    devices = list(devices if devices is not None else jax.local_devices())
-    return jax.sharding.Mesh(np.array(devices), (DATA_AXIS,), axis_types=(jax.sharding.AxisType.Auto,))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,7 +61,7 @@ class MatchResult:
     certainty_0to1: ``[h0, w0]`` in ``[0, 1]`` (sigmoid of the attenuated logit, 0 where the flow left image 1).
     warp_1to0, certainty_1to0: ``[h1, w1, 4]``, ``[h1, w1]``: the direction 1 -> 0, also written image 0 first.
     desc0, desc1: ``[2, hd, wd, D]`` descriptors of image 0 / image 1 at the 512 resolution; index 0 is the
-      order (0, 1), index 1 the order (1, 0) (:class:`~spider_jax.models.spider.Symmetric`'s ``desc0_0to1``,
+      order (0, 1), index 1 the order (1, 0) (:class:`~spider_jax.models.spider.BothOrders`'s ``desc0_0to1``,
       ``desc0_1to0`` and ``desc1_0to1``, ``desc1_1to0``).
     desc_conf0, desc_conf1: ``[2, hd, wd]`` descriptor confidences (positive, unbounded).
     shape0, shape1: ``(H, W)`` of the original images.
@@ -147,67 +131,22 @@ class Matches:
         return len(self.conf)
 
 
-def _dense(c: dict, cert16, inverse: bool):
-    return match_single(c[1]["flow"], c[1]["certainty"], cert16, inverse=inverse)
-
-
-def _low_pass(model: SPIDER, img0, img1) -> dict:
-    """Symmetric 512 pass reduced to what matching needs (jitted by :class:`SpiderMatcher`)."""
-    sym = model.symmetric(img0, img1)
-    c01, c10 = sym.warp_0to1, sym.warp_1to0
-    out = {"cert16_0to1": c01[16]["certainty"], "cert16_1to0": c10[16]["certainty"]}
-    out["warp_0to1"], out["certainty_0to1"] = _dense(c01, out["cert16_0to1"], False)
-    out["warp_1to0"], out["certainty_1to0"] = _dense(c10, out["cert16_1to0"], True)
-    out["low_0to1"] = {k: c01[1][k] for k in ("flow", "certainty")}
-    out["low_1to0"] = {k: c10[1][k] for k in ("flow", "certainty")}
-    for side, (a, b) in (("0", (sym.desc0_0to1, sym.desc0_1to0)), ("1", (sym.desc1_0to1, sym.desc1_1to0))):
-        out["desc" + side] = jnp.stack([a["desc"], b["desc"]], axis=1)
-        out["desc_conf" + side] = jnp.stack([a["desc_conf"], b["desc_conf"]], axis=1)
-    return out
-
-
-def _high_pass(model: SPIDER, img0, img1, low: dict) -> dict:
-    """1600 warp refinement seeded by the 512 pass; ``match_single`` with the 512 scale-16 certainty."""
-    c01, c10 = model.refine_highres(img0, img1, low["low_0to1"], low["low_1to0"])
-    out = {}
-    out["warp_0to1"], out["certainty_0to1"] = _dense(c01, low["cert16_0to1"], False)
-    out["warp_1to0"], out["certainty_1to0"] = _dense(c10, low["cert16_1to0"], True)
-    return out
-
-
 def _desc_to_warp_scales(result: MatchResult):
-    """Per-axis ``(x, y)`` factors from descriptor pixels (512) to warp pixels, for image 0 and image 1."""
-    (hw0, ww0), (hw1, ww1), (hd0, wd0), (hd1, wd1) = (
-        result.warp_shape0,
-        result.warp_shape1,
-        result.desc_shape0,
-        result.desc_shape1,
-    )
-    return np.array([ww0 / wd0, hw0 / hd0], np.float32), np.array([ww1 / wd1, hw1 / hd1], np.float32)
-
-
-def _crop_pass(model: SPIDER, crops0, crops1):
-    """Descriptor heads on crop pairs, one order: ``(desc0, conf0, desc1, conf1)``."""
-    r0, r1 = model.descriptors(crops0, crops1)
-    return r0["desc"], r0["desc_conf"], r1["desc"], r1["desc_conf"]
-
-
-# Module-level, so every matcher of the same architecture and BatchNorm mode shares the compiled passes.
-_low_pass_jit = nnx.jit(_low_pass)
-_high_pass_jit = nnx.jit(_high_pass)
-_crop_pass_jit = nnx.jit(_crop_pass)
+    shapes = (result.warp_shape0, result.warp_shape1, result.desc_shape0, result.desc_shape1)
+    return inference.desc_to_warp_scales(*shapes)
 
 
 class SpiderMatcher:
     """SPIDER as a two-view matcher. Construct with :meth:`from_pretrained`, :meth:`from_config` (random
-    weights: a smoke test, not a matcher) or :meth:`from_fixture_rule` (the reference fixtures' weights).
+    weights: a smoke test, not a matcher) or ``spider_jax.testing.fixtures.fixture_matcher`` (the reference
+    fixtures' weights). The passes, their padding and mesh placement are :mod:`spider_jax.inference`'s.
 
     Args:
       model: a :class:`~spider_jax.models.spider.SPIDER`.
       bn_mode: ``'official'`` (default, see the module docstring) or ``'eval'``.
       coarse_size, fine_size: long-side targets of the low-resolution pass and of ``res='high'``.
-      mesh: optional 1-D :class:`jax.sharding.Mesh` with axis ``'data'`` (:func:`data_mesh`): the weights
-        are replicated on its devices and every batch of :meth:`match_batch` is split over them (padded
+      mesh: optional 1-D :class:`jax.sharding.Mesh` with axis ``'data'`` (:func:`spider_jax.mesh.data_mesh`):
+        the weights are replicated on its devices and every batch of :meth:`match_batch` is split over them (padded
         to a multiple of the device count by repeating its last pair; per-pair BatchNorm statistics keep
         the padding from touching real pairs). ``None``: the default device.
       crops: ``res='high'`` descriptor matches from crop pairs (module docstring); ``False``: the scaled
@@ -218,9 +157,10 @@ class SpiderMatcher:
         (``policy.store_weights_in_compute_dtype``: half the weight memory under ``'bfloat16'``, outputs
         within the policy's measured deviation). It rounds ``model``'s own weights, so it is off for a model
         you pass in and on for the ones the matcher loads itself (:meth:`from_pretrained`,
-        :meth:`from_config`, :meth:`from_fixture_rule`).
+        :meth:`from_config`, ``fixture_matcher``).
     """
 
+    # size: the matcher's documented keyword options (class docstring), one per setting a caller may change
     def __init__(
         self,
         model: SPIDER,
@@ -241,12 +181,7 @@ class SpiderMatcher:
         self.model, self.bn_mode, self.mesh, self.precision = model, bn_mode, mesh, precision
         self.coarse_size, self.fine_size = coarse_size, fine_size
         self.crops, self.crop_batch = crops, crop_batch
-        if mesh is not None:
-            if mesh.axis_names != (DATA_AXIS,):
-                raise ValueError(f"the matcher's mesh must have the single axis {DATA_AXIS!r}, got {mesh.axis_names}")
-            replicated = NamedSharding(mesh, PartitionSpec())
-            nnx.update(model, jax.device_put(nnx.state(model), replicated))
-            model.head_group = mesh.size  # the descriptor heads step through each device's own pairs
+        inference.place_model(model, mesh)
 
     @classmethod
     def from_pretrained(cls, path, **kwargs) -> SpiderMatcher:
@@ -260,15 +195,6 @@ class SpiderMatcher:
         """Random initialisation of ``cfg`` (default: the released architecture): flax's default
         initialisers drawn with numpy (``models.params.init_leaves``), which needs no XLA compilation."""
         return cls(model_from_pure_dict(cfg or SpiderConfig(), {}, seed=seed), **{"compact_weights": True, **kwargs})
-
-    @classmethod
-    def from_fixture_rule(cls, meta: dict | str | Path, **kwargs) -> SpiderMatcher:
-        """The deterministic weights of a reference fixture; ``meta`` is its JSON (dict or path)."""
-        from spider_jax.fixtures import fixture_model
-
-        if not isinstance(meta, dict):
-            meta = json.loads(Path(meta).read_text())
-        return cls(fixture_model(meta), **{"compact_weights": True, **kwargs})
 
     # -- dense matching ---------------------------------------------------------------------------
     def match(self, image0, image1, K0=None, K1=None, res: str = "low") -> MatchResult:
@@ -317,51 +243,18 @@ class SpiderMatcher:
         return {"arrays": arrays, "shape0": img0.shape[:2], "shape1": img1.shape[:2], "K0": r[0].K, "K1": r[1].K}
 
     def _run(self, batch: list, res: str) -> list[dict]:
-        """Run the jitted passes on same-shape pairs; returns per-pair dicts of MatchResult's arrays."""
-        stacked = self._to_device([np.stack(a) for a in zip(*batch)])
-        out = _low_pass_jit(self.model, stacked[0], stacked[1])
-        dense = _high_pass_jit(self.model, stacked[2], stacked[3], out) if res == "high" else out
-        keys = ("warp_0to1", "certainty_0to1", "warp_1to0", "certainty_1to0")
-        fields = {k: dense[k] for k in keys} | {k: out[k] for k in ("desc0", "desc1", "desc_conf0", "desc_conf1")}
-        return [{k: v[i] for k, v in fields.items()} for i in range(len(batch))]
-
-    def _to_device(self, arrays: list[np.ndarray], size: int | None = None) -> list[jax.Array]:
-        """Batches on the default device, or padded to ``size`` (default: the batch) rounded up to the mesh
-        size and split over the mesh. Padding repeats the last element (per-pair statistics: harmless)."""
-        n = len(arrays[0])
-        size = max(size or n, n)
-        if self.mesh is not None:
-            size += -size % self.mesh.size
-        padded = [np.concatenate([a, np.repeat(a[-1:], size - n, 0)]) if size > n else a for a in arrays]
-        if self.mesh is None:
-            return [jnp.asarray(a) for a in padded]
-        split = NamedSharding(self.mesh, PartitionSpec(DATA_AXIS))
-        return [jax.device_put(a, split) for a in padded]
+        """:func:`spider_jax.inference.dense_pass` on same-shape pairs; per-pair dicts of MatchResult's arrays."""
+        out = inference.dense_pass(self.model, [np.stack(a) for a in zip(*batch)], self.mesh)
+        return [{k: v[i] for k, v in out.items()} for i in range(len(batch))]
 
     def _with_crop_matches(self, result: MatchResult, big0: np.ndarray, big1: np.ndarray) -> MatchResult:
         """``result`` with the crop-pair descriptor matches of ``coarse_to_fine`` (module docstring)."""
         xy0, xy1, _ = self.descriptor_matches(result, subsample=8)
         s0, s1 = _desc_to_warp_scales(result)  # the warp lives on the fine images at high resolution
-        shapes, p = (big0.shape[:2], big1.shape[:2]), self.model.cfg.patch_size
-        cells0, cells1 = select_crop_pairs(*shapes, xy0 * s0, xy1 * s1, self.coarse_size, patch=p)
-        if not len(cells0):
+        args = (self.model, big0, big1, xy0 * s0, xy1 * s1, self.coarse_size, self.mesh, self.crop_batch)
+        matches, n = inference.crop_pair_matches(*args)
+        if matches is None:
             return result
-        n, outs = len(cells0), []
-        for start in range(0, n, self.crop_batch):
-            chunk = slice(start, min(start + self.crop_batch, n))
-            crops = [np.stack([cut(big, c) for c in cells[chunk]]) for big, cells in ((big0, cells0), (big1, cells1))]
-            m = len(crops[0])
-            out = _crop_pass_jit(self.model, *self._to_device(crops, min(self.crop_batch, 1 << (m - 1).bit_length())))
-            outs.append([np.asarray(v[:m]) for v in out])
-        d0, q0, d1, q1 = (np.concatenate([o[k] for o in outs]) for k in range(4))
-        m0, m1, conf = [], [], []
-        for k in range(n):
-            # Seeds in image 1's window, as the official ``fast_reciprocal_NNs(desc2, desc1, 8)``.
-            x1, x0 = fast_reciprocal_nns(d1[k], d0[k], subsample=8)
-            conf.append(np.minimum(q1[k][x1[:, 1], x1[:, 0]], q0[k][x0[:, 1], x0[:, 0]]))
-            m0.append(x0 + cells0[k][:2])
-            m1.append(x1 + cells1[k][:2])
-        matches = tuple(np.concatenate(v).astype(np.float32) for v in (m0, m1, conf))
         return dataclasses.replace(result, fine_desc_matches=matches, n_crop_pairs=n)
 
     # -- sparse matches ---------------------------------------------------------------------------

@@ -4,7 +4,7 @@
                                [--batch 1,max] [--model full|tiny] [--matmul-precision P] [--cache-dir DIR]
                                [--out FILE]
 
-Symmetric inference (both orders, both heads) on ``--batch`` pairs per call: compile time, median wall time
+BothOrders inference (both orders, both heads) on ``--batch`` pairs per call: compile time, median wall time
 of ``--runs`` runs, pairs/s, peak RSS, peak device memory (``memory_stats()``, accelerators only), the
 compiled program's memory analysis, and achieved TFLOP/s against the official pass's 4.24 TFLOP per pair
 at 384x512 (``perf_flops_384x512.json``: FLOPs of matmuls and convolutions only), with the MFU against the
@@ -35,7 +35,7 @@ from flax import nnx
 
 from spider_jax.config import SpiderConfig
 from spider_jax.models.policy import PRECISIONS, apply_policy, store_weights_in_compute_dtype
-from spider_jax.models.spider import SPIDER, Symmetric
+from spider_jax.models.spider import SPIDER, BothOrders
 
 OFFICIAL_FLOPS_384x512 = 4.244414548992e12
 
@@ -132,7 +132,7 @@ def peak_tflops(device_kind: str, precision: str, float32_matmul: str) -> tuple[
     return table.get(basis), basis
 
 
-def _outputs(sym: Symmetric) -> dict:
+def _outputs(sym: BothOrders) -> dict:
     """What a user keeps: finest warps/certainties of both directions, coarse certainty, descriptors."""
     warps = {"warp_0to1": sym.warp_0to1, "warp_1to0": sym.warp_1to0}
     keep = {k: {f: c[1][f] for f in ("flow", "certainty")} for k, c in warps.items()}
@@ -156,7 +156,7 @@ def make_model(
 
 
 def stage_fns(graphdef):
-    """Jitted functions of each stage of the same-size symmetric pass, for the time breakdown."""
+    """Jitted functions of each stage of the same-size both-orders pass, for the time breakdown."""
 
     def m(state):
         return nnx.merge(graphdef, state)
@@ -179,7 +179,7 @@ def stage_fns(graphdef):
         return m(state).backbone.decode(enc, _swap_batch(enc), grid, grid)["out"]
 
     def full(state, x0, x1):
-        return _outputs(m(state).symmetric(x0, x1))
+        return _outputs(m(state).both_orders(x0, x1))
 
     return {
         "encoder (both images)": jax.jit(encoder),

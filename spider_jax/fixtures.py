@@ -1,7 +1,7 @@
 """Models of the reference fixtures: SPIDER built from a fixture's JSON (the official constructor string and
 the ``key -> shape`` manifest, so unseen depths and widths work) and filled with the fixture's deterministic
-weight rule (:mod:`spider_jax.convert.rule`). The parity tool, ``SpiderMatcher.from_fixture_rule`` and the
-tests build their fixture models here.
+weight rule (:mod:`spider_jax.convert.rule`). The parity tool, ``spider_jax.testing.fixtures.fixture_matcher``
+and the tests build their fixture models here.
 """
 
 from __future__ import annotations

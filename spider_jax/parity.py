@@ -69,7 +69,7 @@ Integer arrays (reciprocal nearest-neighbour pixel indices) must match exactly. 
 injects real mistakes (a BatchNorm epsilon off by 10x, a half-pixel shift in one refiner's flow,
 swapped decoder blocks) and checks that parity fails.
 
-The ``post/*`` arrays (:func:`post_arrays`) are recomputed from *our* symmetric outputs, so they test the
+The ``post/*`` arrays (:func:`post_arrays`) are recomputed from *our* both-orders outputs, so they test the
 whole chain; their integer pixel indices (reciprocal nearest neighbours) must match exactly.
 """
 
@@ -92,7 +92,7 @@ from spider_jax.config import config_from_meta
 from spider_jax.fixtures import fixture_model
 from spider_jax.matching.dense import match_single
 from spider_jax.matching.reciprocal import extract_correspondences, fast_reciprocal_nns
-from spider_jax.models.spider import Symmetric
+from spider_jax.models.spider import BothOrders
 
 FLOOR = 1e-4  # the smallest tolerance (relative to max|reference|) of any float array
 K = 3.0  # tolerance = K x the measured noise (module docstring)
@@ -268,7 +268,7 @@ def _desc_arrays(prefix: str, res: dict, out: dict) -> None:
     out[f"{prefix}/desc_conf"] = np.asarray(res["desc_conf"])
 
 
-# The official names of the symmetric outputs (``two_symmetric_inference``'s), as the fixtures store them
+# The official names of the both-orders outputs (``two_symmetric_inference``'s), as the fixtures store them
 # (``sym/<name>/...``): the one place they appear. The official images are 1 and 2 (ours 0 and 1);
 # ``corresps12`` is the warp 1 -> 2 and ``resXY`` the descriptors of image ``X`` from pass ``Y`` (pass 1:
 # the order (1, 2), pass 2: (2, 1)). Head 1 describes the first image of an order, head 2 the second.
@@ -284,10 +284,10 @@ WARP_FIELDS = ("warp_0to1", "warp_1to0")
 DESC_FIELDS = ("desc0_0to1", "desc1_0to1", "desc1_1to0", "desc0_1to0")
 
 
-def ours_by_fixture_name(fwd: dict, sym: Symmetric) -> dict:
+def ours_by_fixture_name(fwd: dict, sym: BothOrders) -> dict:
     """Our outputs under the fixture's array names (fixture layouts: NCHW maps, tokens [B, N, C]).
 
-    ``fwd`` is the order (0, 1) (:func:`first_order`), ``sym`` the symmetric pass. The fixtures number
+    ``fwd`` is the order (0, 1) (:func:`first_order`), ``sym`` the both-orders pass. The fixtures number
     images from 1: our image ``k`` is their ``img{k + 1}``."""
     o: dict = {}
     for k, e in enumerate(fwd["encodings"], start=1):
@@ -329,8 +329,8 @@ def ours_by_fixture_name(fwd: dict, sym: Symmetric) -> dict:
     return o
 
 
-def post_arrays(sym: Symmetric) -> dict:
-    """The official post-processing of a symmetric pass, under the fixtures' ``post/*`` names (batch item 0).
+def post_arrays(sym: BothOrders) -> dict:
+    """The official post-processing of a both-orders pass, under the fixtures' ``post/*`` names (batch item 0).
 
     ``match12`` / ``match21_inverse``: ``match_single`` of ``warp_0to1`` / ``warp_1to0`` (scale-1 flow and
     certainty with the scale-16 certainty); ``extract_correspondences_sub{8,16}``: descriptor matches of
@@ -369,12 +369,12 @@ def run_mode(model, arrays: dict, mode: str, dtype=np.float32):
     model.set_bn_mode(mode)
     img0 = np.transpose(arrays["input/img1"], (0, 2, 3, 1)).astype(dtype)
     img1 = np.transpose(arrays["input/img2"], (0, 2, 3, 1)).astype(dtype)
-    sym = jax.device_get(nnx.jit(lambda m, a, b: m.symmetric(a, b, collect=True))(model, img0, img1))
+    sym = jax.device_get(nnx.jit(lambda m, a, b: m.both_orders(a, b, collect=True))(model, img0, img1))
     return {**ours_by_fixture_name(first_order(sym), sym), **post_arrays(sym)}
 
 
-def first_order(sym: Symmetric) -> dict:
-    """The order (0, 1) as ``model(img0, img1)`` returns it, read off the symmetric pass (one compile
+def first_order(sym: BothOrders) -> dict:
+    """The order (0, 1) as ``model(img0, img1)`` returns it, read off the both-orders pass (one compile
     instead of two; ``tests/test_model.py`` checks that both are equal). With same-size images both
     orders ran as one batch ``[order (0, 1); order (1, 0)]``, so order (0, 1) is the first half."""
     (o, *rest) = sym.orders

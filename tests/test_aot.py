@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from spider_jax import aot
+from spider_jax.aot import analysis, lowering
 
 ROOT = Path(__file__).resolve().parents[1]
 KEYS = {
@@ -25,7 +25,7 @@ KEYS = {
 }  # fmt: skip
 SIZE = "32x32"
 
-needs_libtpu = pytest.mark.skipif(not aot.has_libtpu(), reason=f"libtpu not installed ({aot.INSTALL_TPU})")
+needs_libtpu = pytest.mark.skipif(not lowering.has_libtpu(), reason=f"libtpu not installed ({lowering.INSTALL_TPU})")
 
 
 def _env(devices: int = 8) -> dict:
@@ -50,7 +50,7 @@ def test_count_collectives_of_hlo_text():
         %rs = f32[2]{0} reduce-scatter(f32[4]{0} %z), dimensions={0}, to_apply=%add
         %not = f32[2]{0} add(f32[2]{0} %a, f32[2]{0} %b)
     """)
-    c = aot.count_collectives(hlo)
+    c = analysis.count_collectives(hlo)
     assert {k: v["count"] for k, v in c.items()} == {
         "all-gather": 1, "reduce-scatter": 1, "all-reduce": 1, "collective-permute": 1, "all-to-all": 0,
     }  # fmt: skip
@@ -59,15 +59,15 @@ def test_count_collectives_of_hlo_text():
 
 
 def test_hbm_table_and_fits():
-    assert aot.hbm_bytes("TPU v5 lite") == 16 * aot.GiB  # v5e
-    assert aot.hbm_bytes("TPU v4") == 32 * aot.GiB
-    assert aot.hbm_bytes("TPU v5") == 95 * aot.GiB  # v5p
-    assert aot.hbm_bytes("TPU v6 lite") == 32 * aot.GiB  # v6e
-    assert aot.hbm_bytes("NVIDIA H100 80GB HBM3") == 80 * aot.GiB
-    assert aot.hbm_bytes("cpu") is None
-    v5e = aot.hbm_bytes("TPU v5 lite")
-    assert aot.fits(v5e, v5e) is True and aot.fits(v5e + 1, v5e) is False
-    assert aot.fits(10**12, None) is None
+    assert analysis.hbm_bytes("TPU v5 lite") == 16 * analysis.GiB  # v5e
+    assert analysis.hbm_bytes("TPU v4") == 32 * analysis.GiB
+    assert analysis.hbm_bytes("TPU v5") == 95 * analysis.GiB  # v5p
+    assert analysis.hbm_bytes("TPU v6 lite") == 32 * analysis.GiB  # v6e
+    assert analysis.hbm_bytes("NVIDIA H100 80GB HBM3") == 80 * analysis.GiB
+    assert analysis.hbm_bytes("cpu") is None
+    v5e = analysis.hbm_bytes("TPU v5 lite")
+    assert analysis.fits(v5e, v5e) is True and analysis.fits(v5e + 1, v5e) is False
+    assert analysis.fits(10**12, None) is None
 
 
 def test_out_of_memory_message_and_argument_bytes():
@@ -75,31 +75,31 @@ def test_out_of_memory_message_and_argument_bytes():
         "RESOURCE_EXHAUSTED: Ran out of memory on HBM, the total memory required for HLO temporaries (36.41G) "
         "exceeds available HBM (15.75G)."
     )
-    oom = aot.out_of_memory(err)
-    assert oom["temp"] == round(36.41 * aot.GiB) and oom["available"] == round(15.75 * aot.GiB)
-    assert aot.out_of_memory(ValueError("shapes differ")) is None
+    oom = analysis.out_of_memory(err)
+    assert oom["temp"] == round(36.41 * analysis.GiB) and oom["available"] == round(15.75 * analysis.GiB)
+    assert analysis.out_of_memory(ValueError("shapes differ")) is None
     import jax
     import numpy as np
     from jax.sharding import NamedSharding, PartitionSpec
 
     mesh = jax.sharding.Mesh(np.array(jax.devices()[:1]), ("data",))
     sds = jax.ShapeDtypeStruct((4, 8), np.float32, sharding=NamedSharding(mesh, PartitionSpec()))
-    assert aot.argument_bytes({"a": sds, "b": (sds,)}) == 2 * 4 * 8 * 4
+    assert analysis.argument_bytes({"a": sds, "b": (sds,)}) == 2 * 4 * 8 * 4
 
 
 def test_bad_settings_are_clear_errors(monkeypatch):
-    with pytest.raises(aot.AotError, match="expected 'cpu', 'gpu' or 'tpu:<topology>'"):
-        aot.target_devices("tpu-v5e")
-    with pytest.raises(aot.AotError, match="expected HxW"):
-        aot.parse_size("384")
-    with pytest.raises(aot.AotError, match="multiples of 16"):
-        aot.parse_size("380x512")
-    with pytest.raises(aot.AotError, match="unknown remat policy 'all'"):
-        aot._check_policy("bfloat16", "all")
-    aot._check_policy("bfloat16", "full")
-    monkeypatch.setattr(aot, "has_libtpu", lambda: False)
-    with pytest.raises(aot.AotError, match=r'pip install -e "\.\[tpu\]"'):
-        aot.target_devices("tpu:v5e:2x2")
+    with pytest.raises(analysis.AotError, match="expected 'cpu', 'gpu' or 'tpu:<topology>'"):
+        lowering.target_devices("tpu-v5e")
+    with pytest.raises(analysis.AotError, match="expected HxW"):
+        lowering.parse_size("384")
+    with pytest.raises(analysis.AotError, match="multiples of 16"):
+        lowering.parse_size("380x512")
+    with pytest.raises(analysis.AotError, match="unknown remat policy 'all'"):
+        lowering.check_policy("bfloat16", "all")
+    lowering.check_policy("bfloat16", "full")
+    monkeypatch.setattr(lowering, "has_libtpu", lambda: False)
+    with pytest.raises(analysis.AotError, match=r'pip install -e "\.\[tpu\]"'):
+        lowering.target_devices("tpu:v5e:2x2")
 
 
 def test_cli_reports_errors_without_a_traceback():
@@ -110,9 +110,9 @@ def test_cli_reports_errors_without_a_traceback():
 # -- compiles on 8 fake CPU devices --------------------------------------------------------------------
 _WORKER = """
 import json, sys
-from spider_jax import aot
+from spider_jax.aot.lowering import CompileOptions, compile_program
 for kw in json.loads(sys.argv[1]):
-    print(json.dumps(aot.compile_program(config="warp_head_tiny", target="cpu", **kw)), flush=True)
+    print(json.dumps(compile_program(CompileOptions(config="warp_head_tiny", target="cpu", **kw))), flush=True)
 """
 
 
@@ -124,7 +124,7 @@ def _check_report(rep: dict) -> None:
     assert rep["hbm_bytes"] is None and rep["fits"] is None and rep["compile_s"] > 0
     assert rep["target"] == "cpu" and rep["size"] == SIZE
     assert (rep["precision"], rep["remat"]) == ("float32", "none")
-    assert set(rep["collectives"]) == set(aot.COLLECTIVES)
+    assert set(rep["collectives"]) == set(analysis.COLLECTIVES)
 
 
 def test_cli_compiles_a_train_step_on_8_cpu_devices(tmp_path):
@@ -143,15 +143,15 @@ def test_cli_compiles_a_train_step_on_8_cpu_devices(tmp_path):
 def test_inference_program_of_each_released_config_compiles():
     """``--program infer`` of every released (non-tiny) config, under its own training policy (bfloat16,
     ``remat='heads'``), compiles on one CPU device. Configs whose inference programs are the same (model,
-    precision, remat) are compiled once: the released warp_head and feature_head share theirs."""
-    from spider_jax.train.config import config_names, load_config
+    precision, remat) are compiled once: the released warp_head and desc_head share theirs."""
+    from spider_jax import configs
 
     programs = {}
-    for name in config_names():
+    for name in configs.names():
         if not name.endswith("_tiny"):
-            cfg = load_config(name)
+            cfg = configs.load(name)
             programs.setdefault((cfg.model, cfg.precision, cfg.remat), name)
-    assert set(programs.values()) & {"warp_head", "feature_head"}
+    assert set(programs.values()) & {"warp_head", "desc_head"}
     runs = [{"config": name, "program": "infer", "batch": 1, "size": SIZE} for name in programs.values()]
     worker = _WORKER.replace('config="warp_head_tiny", ', "")
     r = subprocess.run([sys.executable, "-c", worker, json.dumps(runs)], cwd=ROOT, env=_env(1),
@@ -161,7 +161,7 @@ def test_inference_program_of_each_released_config_compiles():
     assert len(reports) == len(runs)
     for rep, (_model, precision, remat) in zip(reports, programs):
         assert (rep["program"], rep["precision"], rep["remat"]) == ("infer", precision, remat)
-        assert rep["per_device_bytes"]["argument"] > 2 * aot.GiB  # the released model's weights, float32
+        assert rep["per_device_bytes"]["argument"] > 2 * analysis.GiB  # the released model's weights, float32
 
 
 @pytest.mark.compat  # python -m spider_jax.aot --target cpu in the compatibility subset (.ci/compat)
@@ -232,5 +232,5 @@ def test_tpu_compile_reports_v5e_memory(tmp_path):
     assert r.returncode == 0, r.stderr[-4000:]
     rep = json.loads(r.stdout.strip().splitlines()[-1])
     assert rep == json.loads(out.read_text())
-    assert rep["device_kind"] == "TPU v5 lite" and rep["hbm_bytes"] == 16 * aot.GiB and rep["fits"] is True
+    assert rep["device_kind"] == "TPU v5 lite" and rep["hbm_bytes"] == 16 * analysis.GiB and rep["fits"] is True
     assert rep["mesh"] == "4x1" and rep["collectives"]["all-reduce"] > 0 and rep["flops"] > 0

@@ -16,6 +16,7 @@ from spider_jax.api import Matches, SpiderMatcher
 from spider_jax.data.synthetic import make_pair
 from spider_jax.geometry.coords import normalized_grid
 from spider_jax.matching import ensemble as E
+from spider_jax.testing.fixtures import fixture_matcher
 
 from .conftest import DATA
 
@@ -24,7 +25,7 @@ pytestmark = pytest.mark.compat  # the API tests are part of the compatibility s
 
 @pytest.fixture(scope="module")
 def matcher(micro_meta):
-    return SpiderMatcher.from_fixture_rule(micro_meta, coarse_size=64, fine_size=128)
+    return fixture_matcher(micro_meta, coarse_size=64, fine_size=128)
 
 
 @pytest.fixture(scope="module")
@@ -166,7 +167,7 @@ def test_crop_pairs_recomputed_by_hand(matcher, high, pair):
 
 
 def test_no_crops_option_uses_scaled_matches(micro_meta, pair):
-    m = SpiderMatcher.from_fixture_rule(micro_meta, coarse_size=64, fine_size=128, crops=False)
+    m = fixture_matcher(micro_meta, coarse_size=64, fine_size=128, crops=False)
     r = m.match(pair["image0"], pair["image1"], res="high")
     assert r.fine_desc_matches is None and r.n_crop_pairs == 0
 

@@ -20,8 +20,8 @@ import spider_jax.aot, spider_jax.api, spider_jax.bench, spider_jax.parity, spid
 sys.path.insert(0, "bench")
 import train_bench
 from spider_jax.data.pipeline import fixed_batches, make_dataset
-from spider_jax.train.config import load_config
-cfg = load_config("warp_head_tiny")
+from spider_jax import configs
+cfg = configs.load("warp_head_tiny")
 assert fixed_batches(cfg.data.sources[0], 1, (32, 32), 1)[0]["img0"].shape == (1, 32, 32, 3)
 try:
     make_dataset(cfg.data, 0, 1)
@@ -80,13 +80,13 @@ def test_one_train_step_without_grain():
     import jax
     import numpy as np
 
+    from spider_jax import configs
     from spider_jax.data.pipeline import fixed_batches, put_batch
     from spider_jax.train import step as S
-    from spider_jax.train.config import load_config
     from spider_jax.train.optim import make_optimizer
     from spider_jax.train.trainer import build_model
 
-    cfg = load_config("warp_head_tiny")
+    cfg = configs.load("warp_head_tiny")
     cfg = dataclasses.replace(cfg, precision="bfloat16", remat="heads", grad_accum=2)
     batch = put_batch(fixed_batches(cfg.data.sources[0], 2, (32, 32), 2)[0])
     tx = make_optimizer(cfg.optim, cfg.steps)

@@ -162,10 +162,10 @@ def _images(b, h, w, seed):
 
 @pytest.fixture(scope="module")
 def sym_fn():
-    return nnx.jit(lambda m, a, b: m.symmetric(a, b))
+    return nnx.jit(lambda m, a, b: m.both_orders(a, b))
 
 
-def test_symmetric_shapes_mixed_sizes(micro_model, sym_fn):
+def test_both_orders_shapes_mixed_sizes(micro_model, sym_fn):
     micro_model.set_bn_mode("eval")
     out = sym_fn(micro_model, _images(2, 48, 64, 0), _images(2, 64, 32, 1))
     cfg = micro_model.cfg
@@ -214,7 +214,7 @@ def test_heads_image_by_image_equal_the_batched_heads(micro_model, sym_fn, group
     try:
         a, b = _images(2, 48, 64, 8), _images(2, 48, 64, 9)
         mapped = sym_fn(micro_model, a, b)
-        batched = nnx.jit(lambda m, x, y: m.symmetric(x, y, collect=True))(micro_model, a, b)
+        batched = nnx.jit(lambda m, x, y: m.both_orders(x, y, collect=True))(micro_model, a, b)
     finally:
         micro_model.head_group = 1
     for key in ("desc0_0to1", "desc1_0to1", "desc1_1to0", "desc0_1to0"):
@@ -224,7 +224,7 @@ def test_heads_image_by_image_equal_the_batched_heads(micro_model, sym_fn, group
             chex.assert_trees_all_close(one[field], all_maps[field], atol=1e-5, rtol=1e-5)
 
 
-def test_forward_equals_first_order_of_symmetric(micro_model, sym_fn):
+def test_forward_equals_first_order_of_both_orders(micro_model, sym_fn):
     micro_model.set_bn_mode("official")
     a, b = _images(1, 48, 64, 4), _images(1, 48, 64, 5)
     fwd = nnx.jit(lambda m, x, y: m(x, y))(micro_model, a, b)
@@ -258,7 +258,7 @@ def test_highres_refinement_shapes(micro_model, sym_fn):
 )
 def test_bad_input_is_a_clear_error(micro_model, img0, img1, msg):
     with pytest.raises(ValueError, match=msg):
-        micro_model.symmetric(img0, img1)
+        micro_model.both_orders(img0, img1)
 
 
 def test_bad_bn_mode(micro_model):

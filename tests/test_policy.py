@@ -1,6 +1,6 @@
 """One forward path for training and inference, the precision policies and rematerialisation.
 
-* The training forward (``train.step.forward``) is ``SPIDER.both_orders``, the pass ``SPIDER.symmetric``
+* The training forward (``train.step.forward``) is ``SPIDER.both_orders_stacked``, the pass ``SPIDER.both_orders``
   splits: same weights, inputs and BatchNorm mode give the same outputs.
 * ``official`` / ``bfloat16`` precision move the micro fixture's outputs by a measured, bounded amount
   (finest flow in pixels, descriptor cosine, certainty), parameters and outputs stay float32, and
@@ -37,11 +37,11 @@ def _fixture_pair():
     return tuple(jnp.asarray(np.transpose(arrays[f"input/img{k}"], (0, 2, 3, 1))) for k in (1, 2))
 
 
-_sym = nnx.jit(lambda m, a, b: m.symmetric(a, b))
+_sym = nnx.jit(lambda m, a, b: m.both_orders(a, b))
 
 
-@pytest.mark.parametrize("head", ["warp", "feature"])
-def test_training_forward_is_the_symmetric_inference(micro_model, head):
+@pytest.mark.parametrize("head", ["warp", "desc"])
+def test_training_forward_is_the_both_orders_inference(micro_model, head):
     micro_model.set_bn_mode("official")
     set_precision(micro_model, "float32")
     img0, img1 = _fixture_pair()
@@ -106,7 +106,7 @@ _OP = re.compile(  # a dot or convolution and the element types of its two opera
 
 
 def test_lowered_program_runs_each_part_in_its_policy_dtype(micro_model):
-    """Which dots and convolutions of the lowered symmetric pass take bfloat16 operands under each policy
+    """Which dots and convolutions of the lowered both-orders pass take bfloat16 operands under each policy
     (the deviation bounds above cannot tell ``official`` from ``bfloat16``). Measured on the micro model:
     float32 113 dots + 54 convolutions, all float32; official 76 + 30 in bfloat16 (the heads), the
     encoder/decoders' dots and the VGG trunks' 24 convolutions float32; bfloat16 every convolution and all

@@ -22,6 +22,7 @@ from jax.sharding import AbstractMesh, AxisType
 from jax.sharding import PartitionSpec as P
 
 from spider_jax import distributed
+from spider_jax import mesh as meshes
 from spider_jax.train import sharding as sh
 
 from .workers.processes import free_port, run_processes
@@ -37,27 +38,27 @@ RTOL, ATOL = 1e-5, 1e-6
     [("4x2", 4, 2), ("8", 8, 1), ("auto", -1, 1), ("autox2", -1, 2), ("-1x4", -1, 4), (" 2X4 ", 2, 4)],
 )
 def test_mesh_spec_parse(text, data, fsdp):
-    assert sh.MeshSpec.parse(text) == sh.MeshSpec(data, fsdp)
+    assert meshes.MeshSpec.parse(text) == meshes.MeshSpec(data, fsdp)
 
 
 @pytest.mark.parametrize("text", ["", "4x", "x2", "0x2", "4x0", "2x2x2", "-2x1", "fsdp"])
 def test_mesh_spec_rejects(text):
     with pytest.raises(ValueError, match="mesh spec"):
-        sh.MeshSpec.parse(text)
+        meshes.MeshSpec.parse(text)
 
 
 def test_mesh_spec_resolve():
-    assert sh.MeshSpec.parse("auto").resolve(8) == (8, 1)
-    assert sh.MeshSpec.parse("autox2").resolve(8) == (4, 2)
-    assert str(sh.MeshSpec.parse("autox2")) == "autox2"
+    assert meshes.MeshSpec.parse("auto").resolve(8) == (8, 1)
+    assert meshes.MeshSpec.parse("autox2").resolve(8) == (4, 2)
+    assert str(meshes.MeshSpec.parse("autox2")) == "autox2"
     with pytest.raises(ValueError, match="needs 8 devices"):
-        sh.MeshSpec.parse("4x2").resolve(4)
+        meshes.MeshSpec.parse("4x2").resolve(4)
     with pytest.raises(ValueError, match="needs"):
-        sh.MeshSpec.parse("autox3").resolve(8)
+        meshes.MeshSpec.parse("autox3").resolve(8)
 
 
 def test_make_mesh_is_auto_typed():
-    mesh = sh.make_mesh("1x1", jax.devices()[:1])
+    mesh = meshes.make_mesh("1x1", jax.devices()[:1])
     assert mesh.axis_names == ("data", "fsdp")
     assert all(t == AxisType.Auto for t in mesh.axis_types)
 
@@ -108,7 +109,7 @@ def test_state_shardings_rules():
 
 
 def test_with_shardings_and_single_device_roundtrip():
-    mesh = sh.make_mesh("1x1", jax.devices()[:1])
+    mesh = meshes.make_mesh("1x1", jax.devices()[:1])
     state = _toy_state()
     shardings = sh.state_shardings(jax.eval_shape(lambda: state), mesh)
     placed = sh.shard_state(state, shardings)
@@ -117,18 +118,18 @@ def test_with_shardings_and_single_device_roundtrip():
     target = sh.with_shardings(jax.eval_shape(lambda: state), shardings)
     assert all(t.sharding == s for t, s in zip(jax.tree.leaves(target), jax.tree.leaves(shardings), strict=True))
     batch = sh.global_batch({"x": np.ones((4, 2), np.float32)}, mesh)
-    assert batch["x"].sharding == sh.batch_sharding(mesh)
+    assert batch["x"].sharding == meshes.batch_sharding(mesh)
 
 
 def test_jit_step_single_device():
-    mesh = sh.make_mesh("1x1", jax.devices()[:1])
+    mesh = meshes.make_mesh("1x1", jax.devices()[:1])
     state = {"w": jnp.ones((4,)), "step": jnp.zeros((), jnp.int32)}
     shardings = sh.state_shardings(jax.eval_shape(lambda: state), mesh)
 
     def train_step(s, b):
         return {"w": s["w"] - b["x"].mean(0), "step": s["step"] + 1}, {"loss": jnp.sum(s["w"])}
 
-    step = sh.jit_step(train_step, shardings, sh.batch_sharding(mesh))
+    step = sh.jit_step(train_step, shardings, meshes.batch_sharding(mesh))
     placed = sh.shard_state(state, shardings)
     batch = sh.global_batch({"x": np.ones((2, 4), np.float32)}, mesh)
     with jax.transfer_guard("disallow"):
@@ -139,7 +140,7 @@ def test_jit_step_single_device():
 
 
 def test_global_batch_rejects_scalars():
-    mesh = sh.make_mesh("1x1", jax.devices()[:1])
+    mesh = meshes.make_mesh("1x1", jax.devices()[:1])
     with pytest.raises(ValueError, match="leading axis"):
         sh.global_batch({"x": np.float32(1)}, mesh)
 
@@ -200,7 +201,7 @@ def _env() -> dict[str, str]:
 
 def test_smaller_mesh_uses_the_first_devices():
     """``train.py --mesh 1x1`` (or 2x1) on a host with 4 devices uses the first ones instead of refusing."""
-    code = "from spider_jax.train import sharding as sh; print([sh.make_mesh(s).devices.size for s in ('1x1', '2x1')])"
+    code = "from spider_jax import mesh; print([mesh.make_mesh(s).devices.size for s in ('1x1', '2x1')])"
     env = {**_env(), "XLA_FLAGS": "--xla_force_host_platform_device_count=4", "JAX_PLATFORMS": "cpu"}
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0 and proc.stdout.strip() == "[1, 2]", proc.stderr[-2000:]

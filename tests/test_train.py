@@ -1,6 +1,6 @@
 """The trainer on the tiny configs: the loss falls, a killed run resumes identically, the backbone stays
 frozen and out of the optimizer, a non-finite step stops the run before it is saved, the workdir records
-the run. One warp-head run (compiled once, shared through ``jitted_steps``) serves most tests."""
+the run. One warp-head run (compiled once, shared through ``compile_steps``) serves most tests."""
 
 from __future__ import annotations
 
@@ -15,10 +15,11 @@ import numpy as np
 import pytest
 from flax import nnx
 
+from spider_jax import configs
 from spider_jax.data.pipeline import describe, describe_before_hw
 from spider_jax.models.params import abstract_model
 from spider_jax.train import trainer
-from spider_jax.train.config import TrainConfig, apply_overrides, config_names, from_json, load_config, to_json
+from spider_jax.train.config import TrainConfig, apply_overrides, from_json, to_json
 from spider_jax.train.losses import ROMA_CONFIG, WarpLossConfig
 from spider_jax.train.optim import make_optimizer
 from spider_jax.train.step import CHECKPOINTED, init_state, loss_function
@@ -31,7 +32,7 @@ OVERRIDES = [
 
 
 def _cfg(extra=()):
-    return apply_overrides(load_config("warp_head_tiny"), OVERRIDES + list(extra))
+    return apply_overrides(configs.load("warp_head_tiny"), OVERRIDES + list(extra))
 
 
 def _train_rows(rows):
@@ -125,10 +126,10 @@ def test_non_finite_step_stops_before_saving(tmp_path, monkeypatch):
     assert os.listdir(tmp_path / "checkpoints") == ["2"]
 
 
-@pytest.mark.parametrize("name", ["warp_head", "feature_head", "warp_head_tiny", "feature_head_tiny"])
+@pytest.mark.parametrize("name", ["warp_head", "desc_head", "warp_head_tiny", "desc_head_tiny"])
 def test_config_json_roundtrip(name):
     """A workdir's config.json reads back into the same TrainConfig (bench/real_pair_eval.py uses it)."""
-    cfg = load_config(name)
+    cfg = configs.load(name)
     assert from_json(to_json(cfg)) == cfg
 
 
@@ -141,9 +142,9 @@ def test_overrides():
             _cfg([bad])
 
 
-def test_feature_head_trains_and_evaluates(tmp_path):
+def test_desc_head_trains_and_evaluates(tmp_path):
     cfg = apply_overrides(
-        load_config("feature_head_tiny"),
+        configs.load("desc_head_tiny"),
         ["steps=3", "log_every=1", "eval_pairs=2", "eval_batch=2", "data.sources.0.length=4"],
     )
     result = trainer.train(cfg, str(tmp_path))
@@ -166,17 +167,33 @@ def test_cli_without_data_names_the_override(tmp_path, capsys):
 
 def test_config_json_of_an_older_run_loads():
     """Workdirs written before the precision policies carry ``compute_dtype``: it becomes ``precision``."""
-    d = json.loads(to_json(load_config("warp_head_tiny")))
+    d = json.loads(to_json(configs.load("warp_head_tiny")))
     d.pop("precision"), d.pop("remat")
     d["compute_dtype"] = "bfloat16"
     cfg = from_json(json.dumps(d))
     assert (cfg.precision, cfg.remat) == ("bfloat16", "none")
 
 
+def test_the_descriptor_head_is_desc_and_old_names_still_resolve():
+    """The descriptor head is ``'desc'`` (``TrainConfig.head``, the config names); the released names of the
+    ``'feature'`` days raise an error naming the new one, and a run's config.json with ``head: feature``
+    reads back as ``'desc'``, so no existing run is lost."""
+    cfg = configs.load("desc_head_tiny")
+    assert cfg.head == "desc"
+    for old, new in (("feature_head", "desc_head"), ("feature_head_tiny", "desc_head_tiny")):
+        with pytest.raises(FileNotFoundError, match=f"now called '{new}'"):
+            configs.load(old)
+    d = json.loads(to_json(cfg))
+    d["head"] = "feature"
+    assert from_json(json.dumps(d)) == cfg
+    with pytest.raises(ValueError, match="head must be one of"):
+        dataclasses.replace(cfg, head="feature")
+
+
 def test_config_json_with_wh_sizes_loads_as_hw():
     """config.json files written while ``data.resolutions`` and ``eval_size`` were ``(w, h)`` (no
     ``size_order`` key) load with the same sizes as ``(h, w)``; ``render_hw`` always was ``(h, w)``."""
-    cfg = apply_overrides(load_config("warp_head_tiny"), ["data.resolutions=((48, 64), (64, 32))"])
+    cfg = apply_overrides(configs.load("warp_head_tiny"), ["data.resolutions=((48, 64), (64, 32))"])
     d = json.loads(to_json(cfg))
     assert d.pop("size_order") == "hw"
     d["data"]["resolutions"] = [[64, 48], [32, 64]]
@@ -206,23 +223,23 @@ def test_warp_loss_settings_are_part_of_the_config():
 def test_configs_load_by_name_from_the_package(tmp_path):
     """Every config is a module of the installed package (``spider_jax.configs``), found by name through the
     import system rather than a path next to a checkout; a ``.py`` path anywhere loads the same way."""
-    assert set(config_names()) == {"warp_head", "feature_head", "warp_head_tiny", "feature_head_tiny"}
-    for name in config_names():
-        assert isinstance(load_config(name), TrainConfig)
+    assert set(configs.names()) == {"warp_head", "desc_head", "warp_head_tiny", "desc_head_tiny"}
+    for name in configs.names():
+        assert isinstance(configs.load(name), TrainConfig)
         assert sys.modules[f"spider_jax.configs.{name}"].__name__ == f"spider_jax.configs.{name}"
     copy = tmp_path / "my_run.py"
     copy.write_text(Path(sys.modules["spider_jax.configs.warp_head_tiny"].__file__).read_text())
-    assert load_config(str(copy)) == load_config("warp_head_tiny")
+    assert configs.load(str(copy)) == configs.load("warp_head_tiny")
     with pytest.raises(FileNotFoundError, match="warp_head_tiny"):
-        load_config("warp_head_tiny_typo")
+        configs.load("warp_head_tiny_typo")
     with pytest.raises(FileNotFoundError):
-        load_config(str(tmp_path / "missing.py"))
+        configs.load(str(tmp_path / "missing.py"))
 
 
-@pytest.mark.parametrize("name", config_names())
+@pytest.mark.parametrize("name", configs.names())
 def test_every_config_builds_its_train_state(name):
     """``jax.eval_shape`` of the fresh train state (model, optimizer state) of every packaged config."""
-    cfg = load_config(name)
+    cfg = configs.load(name)
     graphdef, abstract = abstract_model(cfg.model)
     tx = make_optimizer(cfg.optim, cfg.steps)
     state = jax.eval_shape(lambda s: init_state(nnx.merge(graphdef, s), cfg, tx)[2], abstract)
@@ -244,7 +261,7 @@ def test_grad_accum_is_the_mean_of_its_micro_batches():
     from spider_jax.data.pipeline import make_dataset
     from spider_jax.train.step import make_train_step, micro_batches
 
-    cfg = apply_overrides(load_config("feature_head_tiny"), ["data.batch_size=4", "data.sources.0.length=4"])
+    cfg = apply_overrides(configs.load("desc_head_tiny"), ["data.batch_size=4", "data.sources.0.length=4"])
     batch = jax.tree.map(jnp.asarray, next(iter(make_dataset(cfg.data))))
     tx = optax.sgd(1.0)
     graphdef, _, state = init_state(trainer.build_model(cfg), cfg, tx)

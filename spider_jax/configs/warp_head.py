@@ -9,16 +9,11 @@ Command (converted weights from ``convert_weights.py``; dataset roots in dust3r'
 Paper: 160 epochs x 40 K pairs, AdamW 1e-4, linear warm-up then cosine, max side 512, 4 x H200; the batch
 size is not stated. Here: batch 32 (per process), 200 K steps = 6.4 M pairs, warm-up 5 % (croco's 40 of
 800 epochs); the VGG trunk at lr / 20 (RoMa); every matmul / convolution in bfloat16, the warp head's
-blocks rematerialised (``remat='heads'``).
-Memory (docs/SCALING.md): each batch of 32 runs as ``grad_accum=4`` micro-batches of 8, one optimizer
-update per batch, so a v5e-8 slice holds one pair per chip: 12.75 GiB per chip (3.34 arguments + 9.41
-temporaries), 20 % headroom of its 16 GiB (``python -m spider_jax.aot --program train --config warp_head
---size 384x512 --batch 32 --target tpu:v5e:2x4``). Without accumulation the same batch needs 21.5 GiB per
-chip and fits no v5e slice below 32 chips. On other device counts keep ``data.batch_size`` a multiple of
-``grad_accum x devices``; raise ``grad_accum`` where memory is short, lower it where it is not (fewer,
-larger micro-batches are faster).
-Expected time: not measured (no accelerator was available); on a CPU one step at batch 1 takes seconds to
-minutes (``bench/train_bench.py``). Expected result: the released checkpoint's warp quality (``eval.py``'s benchmarks).
+blocks rematerialised (``remat='heads'``); each batch runs as ``grad_accum=4`` micro-batches of 8, one
+optimizer update per batch. On other device counts keep ``data.batch_size`` a multiple of
+``grad_accum x devices`` (memory per chip and how to choose ``grad_accum``: docs/SCALING.md, "Configs").
+Expected result: the released checkpoint's warp quality (``eval.py``'s benchmarks; not measured: no
+accelerator was available).
 """
 
 from spider_jax.config import SpiderConfig

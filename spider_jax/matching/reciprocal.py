@@ -156,9 +156,9 @@ def extract_correspondences(
     subsample: int = 8,
     max_iter: int = 10,
 ):
-    """Symmetric descriptor matches of a pair (MASt3R ``sparse_ga.extract_correspondences``).
+    """Descriptor matches of a pair in both orders (MASt3R ``sparse_ga.extract_correspondences``).
 
-    Naming as :class:`~spider_jax.models.spider.Symmetric`: ``descK_0to1`` describes image ``K`` in the
+    Naming as :class:`~spider_jax.models.spider.BothOrders`: ``descK_0to1`` describes image ``K`` in the
     order (0, 1), ``descK_1to0`` in the order (1, 0). The pairs of each order, (``desc0_0to1``,
     ``desc1_0to1``) and (``desc0_1to0``, ``desc1_1to0``), are matched both ways with MASt3R's iterations
     (dot product); the four lists are merged into unique pairs, and the first occurrence in the order

@@ -1,7 +1,7 @@
 """The assembled SPIDER model: backbone + two VGG19-BN trunks + warp head + two descriptor heads.
 
-``model(img0, img1)`` runs one order; ``model.symmetric(img0, img1)`` is the official both-orders
-inference (``two_symmetric_inference``, ``spider/inference.py``) done with less work: each image is
+``model(img0, img1)`` runs one order; ``model.both_orders(img0, img1)`` is the official inference in both
+orders (``two_symmetric_inference``, ``spider/inference.py``) done with less work: each image is
 encoded once (ViT encoder, both VGG trunks, and the warp-head projections of the VGG levels), and when
 both images have the same size the two orders run as one batch through the decoders and heads.
 
@@ -47,8 +47,8 @@ def check_images(img0, img1, patch: int = 16) -> None:
         raise ValueError(f"batch sizes differ: image0 has {img0.shape[0]}, image1 has {img1.shape[0]}")
 
 
-class Symmetric(NamedTuple):
-    """Both orders of a pair (:meth:`SPIDER.symmetric`); a pytree, so it passes through ``jax.jit``.
+class BothOrders(NamedTuple):
+    """Both orders of a pair (:meth:`SPIDER.both_orders`); a pytree, so it passes through ``jax.jit``.
 
     ``warp_*`` are per-scale dicts ``{s: {'flow', 'certainty', ...}}`` of the warp head; the ``desc*`` fields
     are ``{'desc', 'desc_conf', ...}`` of a descriptor head, named by image and order. In an ordered pair
@@ -100,8 +100,8 @@ def _run_head(head: DescriptorHead, pyramid: dict, collect: bool, group: int = 1
     """``head(pyramid)``; outside training, ``group`` images at a time (``lax.map``) with only ``desc``
     and ``desc_conf`` kept, unless ``collect`` asks for every stage's map.
 
-    The head's full-resolution stages dominate inference memory (0.56 GB of temporaries per 384x512
-    image on XLA:CPU): run image by image, the both-orders pass holds one image's instead of four.
+    The head's full-resolution stages dominate inference memory (docs/SCALING.md, "Configs"): run image by
+    image, the both-orders pass holds one image's instead of four.
     Outside ``'train'`` BatchNorm the result is the same (``'eval'`` uses running statistics,
     ``'official'`` statistics per image); training batches keep batch statistics and run batched.
 
@@ -213,9 +213,9 @@ class SPIDER(nnx.Module):
         out["encodings"] = (e0, e1)
         return out
 
-    def both_orders(self, img0, img1, *, heads: tuple[str, ...] = HEADS, collect: bool = False) -> dict:
+    def both_orders_stacked(self, img0, img1, *, heads: tuple[str, ...] = HEADS, collect: bool = False) -> dict:
         """Both orders of same-size pairs as one batch of ``2B`` ordered pairs ``[(0 → 1); (1 → 0)]``, each
-        image encoded once: the pass :meth:`symmetric` splits, and the one training computes its losses on.
+        image encoded once: the pass :meth:`both_orders` splits, and the one training computes its losses on.
 
         Returns :meth:`_order`'s dict for ``heads`` (``'corresps'``: the warp view 0 → view 1 of every ordered
         pair, ``'desc_view0'``: ``head1`` on view 0, ``'desc_view1'``: ``head2`` on view 1; view 0 is
@@ -223,7 +223,7 @@ class SPIDER(nnx.Module):
         """
         check_images(img0, img1, self.cfg.patch_size)
         if img0.shape != img1.shape:
-            raise ValueError(f"both_orders needs same-size images, got {img0.shape} and {img1.shape}")
+            raise ValueError(f"both_orders_stacked needs same-size images, got {img0.shape} and {img1.shape}")
         e0, e1, both = self._encode_pair(img0, img1, collect, heads)
         swapped = swap_halves({k: v for k, v in both.items() if k not in ("grid", "enc_blocks")})
         swapped["grid"] = both["grid"]
@@ -231,13 +231,13 @@ class SPIDER(nnx.Module):
         out["encodings"] = (e0, e1, both)
         return out
 
-    def symmetric(self, img0, img1, *, collect: bool = False) -> Symmetric:
-        """Both orders, as the official ``two_symmetric_inference``; see :class:`Symmetric`."""
+    def both_orders(self, img0, img1, *, collect: bool = False) -> BothOrders:
+        """Both orders, as the official ``two_symmetric_inference``; see :class:`BothOrders`."""
         check_images(img0, img1, self.cfg.patch_size)
         if img0.shape == img1.shape:  # same size: both orders as one batch [order (0, 1); order (1, 0)]
-            o = self.both_orders(img0, img1, collect=collect)
+            o = self.both_orders_stacked(img0, img1, collect=collect)
             e0, e1, _ = o.pop("encodings")
-            return Symmetric(
+            return BothOrders(
                 warp_0to1=_half(o["corresps"], 0),
                 warp_1to0=_half(o["corresps"], 1),
                 desc0_0to1=_half(o["desc_view0"], 0),
@@ -249,7 +249,7 @@ class SPIDER(nnx.Module):
             )
         e0, e1, _ = self._encode_pair(img0, img1, collect)
         o01, o10 = self._order(e0, e1, collect=collect), self._order(e1, e0, collect=collect)
-        return Symmetric(
+        return BothOrders(
             warp_0to1=o01["corresps"],
             warp_1to0=o10["corresps"],
             desc0_0to1=o01["desc_view0"],

@@ -1,4 +1,5 @@
-"""Training configuration: frozen dataclasses, built by ``get_config()`` of a :mod:`spider_jax.configs` module.
+"""Training configuration: frozen dataclasses, built by ``get_config()`` of a ``spider_jax.configs`` module
+(``spider_jax.configs.load(name)``; train/ never imports configs).
 
 Command-line overrides are ``key=value`` strings with dotted paths into the nested dataclasses (tuple
 elements by index): ``steps=200``, ``optim.lr=3e-4``, ``data.batch_size=4``, ``data.sources.0.root=/data``.
@@ -9,19 +10,14 @@ from __future__ import annotations
 
 import ast
 import dataclasses
-import importlib
-import importlib.util
 import json
-import os
-import pkgutil
 from typing import Any
 
 from spider_jax.config import SpiderConfig
 from spider_jax.data.pipeline import DataConfig, SourceConfig
 from spider_jax.models import policy
+from spider_jax.models.spider import HEADS
 from spider_jax.train.losses import ROMA_CONFIG, WarpLossConfig
-
-HEADS = ("warp", "feature")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,11 +41,12 @@ class OptimConfig:
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
-    """One training run. ``head``: ``'warp'`` (warp head on ``cnn1``) or ``'feature'`` (``head1``/``head2``
-    on ``cnn2``). ``init``: a converted checkpoint (``spider_jax.checkpoint.load``) for the frozen
-    backbone, ``init_vgg`` one for the VGG trunks ('' = random init). ``precision``: ``'float32'``,
-    ``'official'`` (heads in bfloat16) or ``'bfloat16'`` (every matmul and convolution), and ``remat``:
-    ``'none'``, ``'heads'`` or ``'full'`` (:mod:`spider_jax.models.policy`). ``grad_accum``: run each batch
+    """One training run. ``head``: ``'warp'`` (warp head on ``cnn1``) or ``'desc'`` (the descriptor heads
+    ``head1``/``head2`` on ``cnn2``; a ``config.json`` written when it was called ``'feature'`` reads as
+    ``'desc'``). ``init``: a converted checkpoint (``spider_jax.checkpoint.load``) for the frozen backbone,
+    ``init_vgg`` one for the VGG trunks ('' = random init). ``precision``: ``'float32'``, ``'official'``
+    (heads in bfloat16) or ``'bfloat16'`` (every matmul and convolution), and ``remat``: ``'none'``,
+    ``'heads'`` or ``'full'`` (:mod:`spider_jax.models.policy`). ``grad_accum``: run each batch
     of ``data.batch_size`` pairs as that many micro-batches, one optimizer update per batch (the batch must
     split into micro-batches that are a multiple of the devices). ``eval_bn_mode``: BatchNorm mode
     of periodic evaluation (``'official'`` = released inference), ``eval_size`` its image size ``(h, w)``.
@@ -87,8 +84,8 @@ class TrainConfig:
             raise ValueError(
                 f"grad_accum={self.grad_accum} must be >= 1 and divide data.batch_size={self.data.batch_size}"
             )
-        if self.head == "feature" and self.data.n_corres <= 0:
-            raise ValueError("the feature head needs data.n_corres > 0 correspondences per pair")
+        if self.head == "desc" and self.data.n_corres <= 0:
+            raise ValueError("the desc head needs data.n_corres > 0 correspondences per pair")
 
 
 SIZE_ORDER = "hw"
@@ -112,6 +109,8 @@ def from_json(text: str) -> TrainConfig:
         return cls(**{k: tup(v) for k, v in values.items()})
 
     d = json.loads(text)
+    if d.get("head") == "feature":  # workdirs written before the descriptor head was called 'desc' everywhere
+        d["head"] = "desc"
     if "compute_dtype" in d:  # workdirs written before the precision policies: backbone dtype only
         d.setdefault("precision", d.pop("compute_dtype"))
     size_order = d.pop("size_order", "wh")
@@ -174,26 +173,3 @@ def apply_overrides(cfg: TrainConfig, overrides: list[str]) -> TrainConfig:
         except (KeyError, IndexError, ValueError) as err:
             raise ValueError(f"cannot apply override {item!r}: {err}") from None
     return cfg
-
-
-def config_names() -> list[str]:
-    """The configs that ship with the package: the modules of :mod:`spider_jax.configs`."""
-    import spider_jax.configs
-
-    return sorted(m.name for m in pkgutil.iter_modules(spider_jax.configs.__path__) if not m.name.startswith("_"))
-
-
-def load_config(name: str) -> TrainConfig:
-    """``get_config()`` of the packaged config ``spider_jax.configs.<name>`` (:func:`config_names`) or of a
-    ``.py`` path."""
-    if name.endswith(".py"):
-        if not os.path.isfile(name):
-            raise FileNotFoundError(f"no config file {name!r}")
-        spec = importlib.util.spec_from_file_location(f"spider_configs.{os.path.basename(name)[:-3]}", name)
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-    elif name in config_names():
-        module = importlib.import_module(f"spider_jax.configs.{name}")
-    else:
-        raise FileNotFoundError(f"no config {name!r}: give a path to a .py file or one of {', '.join(config_names())}")
-    return module.get_config()

@@ -1,10 +1,8 @@
-"""Device mesh, sharding rules and the sharded ``jit`` of a train step (one GPU → a pod slice, same code).
+"""Sharding rules of the train state and the sharded ``jit`` of a train step (one GPU → a pod slice, same code).
 
-Mesh: two axes, ``('data', 'fsdp')``. The batch is split over both of them (every device sees a
-different slice of examples). Parameters and optimizer state are split over ``'fsdp'`` only and
-replicated over ``'data'`` — plain data parallelism is ``'Nx1'``, full FSDP (ZeRO-3) is ``'1xN'``,
-and hybrid sharding (FSDP inside a host, data parallel across hosts) is ``'HOSTSxGPUS'``: devices are
-laid out row-major and ordered by process, so the minor ``'fsdp'`` axis stays on one host's fast links.
+Mesh: :func:`spider_jax.mesh.make_mesh`, two axes ``('data', 'fsdp')``. The batch is split over both of
+them (every device sees a different slice of examples). Parameters and optimizer state are split over
+``'fsdp'`` only and replicated over ``'data'`` (:mod:`spider_jax.mesh` for the mesh shapes).
 
 **Automatic axis types, on purpose.** ``jax.make_mesh`` defaults to ``AxisType.Explicit`` in JAX 0.10:
 shardings become part of the array types and every contraction whose operands are sharded along the
@@ -23,7 +21,7 @@ Rules live in :data:`LOGICAL_AXIS_RULES` (logical name → mesh axes) and :func:
 dimension of a parameter leaf is the ``'fsdp'`` one). Typical use, with the trainer's pure
 ``train_step(state, batch) -> (state, metrics)``::
 
-    mesh = make_mesh(MeshSpec.parse(args.mesh))
+    mesh = make_mesh(MeshSpec.parse(args.mesh))           # spider_jax.mesh
     shardings = state_shardings(jax.eval_shape(init_state), mesh, shard_frozen=shard_backbone)  # train.py flag
     state = shard_state(init_state(), shardings)          # or orbax restore into with_shardings(...)
     step = jit_step(train_step, shardings, batch_sharding(mesh))
@@ -33,18 +31,16 @@ dimension of a parameter leaf is the ``'fsdp'`` one). Typical use, with the trai
 
 from __future__ import annotations
 
-import dataclasses
 import math
-import re
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any
 
 import jax
 import numpy as np
-from jax.sharding import AxisType, Mesh, NamedSharding
+from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-AXES = ("data", "fsdp")
+from spider_jax.mesh import batch_sharding, replicated
 
 # Logical axis name -> mesh axis (or axes, or None = replicated). The only place that maps roles to axes.
 LOGICAL_AXIS_RULES: Mapping[str, str | tuple[str, ...] | None] = {
@@ -65,65 +61,6 @@ FROZEN_KEYS = ("frozen",)
 def logical_to_spec(names: Sequence[str | None]) -> P:
     """``PartitionSpec`` for an array whose dimensions have the given logical names (``None`` = replicated)."""
     return P(*(None if n is None else LOGICAL_AXIS_RULES[n] for n in names))
-
-
-# -- mesh ---------------------------------------------------------------------------------------------
-@dataclasses.dataclass(frozen=True)
-class MeshSpec:
-    """``data x fsdp`` mesh shape; ``data = -1`` means "all remaining devices".
-
-    Parsed from the command line: ``'4x2'`` (4-way data, 2-way fsdp), ``'8'`` (data only),
-    ``'auto'`` (every device on ``'data'``), ``'autox4'`` or ``'-1x4'`` (4-way fsdp, the rest on data).
-    """
-
-    data: int = -1
-    fsdp: int = 1
-
-    @classmethod
-    def parse(cls, text: str | MeshSpec) -> MeshSpec:
-        if isinstance(text, MeshSpec):
-            return text
-        s = str(text).strip().lower().replace("auto", "-1").replace("×", "x").replace("*", "x")
-        if not re.fullmatch(r"-?\d+(x-?\d+)?", s):
-            raise ValueError(f"mesh spec {text!r}: expected 'DATA', 'DATAxFSDP' or 'auto' (e.g. '8', '4x2', 'autox2')")
-        parts = [int(p) for p in s.split("x")]
-        spec = cls(*parts)
-        if spec.fsdp < 1 or spec.data == 0 or spec.data < -1:
-            raise ValueError(f"mesh spec {text!r}: sizes must be positive ('auto'/-1 allowed for data only)")
-        return spec
-
-    def resolve(self, num_devices: int) -> tuple[int, int]:
-        """Concrete ``(data, fsdp)`` for ``num_devices`` devices; raises if they do not multiply out."""
-        data = num_devices // self.fsdp if self.data == -1 else self.data
-        if data * self.fsdp != num_devices:
-            raise ValueError(f"mesh {self} needs {data * self.fsdp} devices, but {num_devices} are given")
-        return data, self.fsdp
-
-    def __str__(self) -> str:
-        return f"{'auto' if self.data == -1 else self.data}x{self.fsdp}"
-
-
-def make_mesh(spec: MeshSpec | str = "auto", devices: Sequence[jax.Device] | None = None) -> Mesh:
-    """A ``('data', 'fsdp')`` mesh with automatic axis types over ``devices`` (default: all, every process).
-
-    Without explicit ``devices``, a single process whose mesh needs fewer devices than it has (``1x1``
-    on an 8-GPU host) uses the first ones it needs; several processes must fill the mesh exactly."""
-    spec = MeshSpec.parse(spec)
-    explicit = devices is not None
-    devices = list(jax.devices() if devices is None else devices)
-    if not explicit and spec.data != -1 and spec.data * spec.fsdp < len(devices) and jax.process_count() == 1:
-        devices = devices[: spec.data * spec.fsdp]
-    shape = spec.resolve(len(devices))
-    return jax.make_mesh(shape, AXES, axis_types=(AxisType.Auto,) * len(AXES), devices=devices)
-
-
-def replicated(mesh: Mesh) -> NamedSharding:
-    return NamedSharding(mesh, P())
-
-
-def batch_sharding(mesh: Mesh) -> NamedSharding:
-    """Leading (example) axis over every device, other axes whole. A prefix for any batch pytree."""
-    return NamedSharding(mesh, logical_to_spec(["batch"]))
 
 
 # -- parameter / optimizer-state rule ------------------------------------------------------------------

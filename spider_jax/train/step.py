@@ -13,9 +13,10 @@ The train state is a dict pytree of jax arrays, so a step can be jitted with in/
 ================  ======================================================================================
 
 ``train_step(state, batch) -> (state, metrics)`` with ``batch`` the device form of the schema in
-:mod:`spider_jax.data.schema`. Batches are **symmetrised** here (``make_batch_symmetric``): the ``B`` pairs are run as
-``2B`` ordered pairs ``[(0, 1); (1, 0)]`` by :meth:`SPIDER.both_orders` — the pass inference and the
-parity tool run —, every image encoded once for both orders. The step adds only the losses; the
+:mod:`spider_jax.data.schema`. Batches are run in **both orders** here (:func:`both_orders_fields` for the
+per-pair fields): the ``B`` pairs are run as ``2B`` ordered pairs ``[(0, 1); (1, 0)]`` by
+:meth:`SPIDER.both_orders_stacked` — the pass inference and the parity tool run —, every image encoded once
+for both orders. The step adds only the losses; the
 precision and rematerialisation policies (``cfg.precision``, ``cfg.remat``; :mod:`spider_jax.models.policy`)
 are static attributes of the model, set by :func:`init_state`, so they are part of the graphdef. A step
 whose loss, gradient or update is not finite leaves the state unchanged and reports ``finite = False``;
@@ -34,15 +35,16 @@ from flax import nnx
 from spider_jax.geometry.gt import get_gt_warp
 from spider_jax.models.layers import set_bn_mode
 from spider_jax.models.policy import apply_policy
-from spider_jax.models.spider import micro_batches
+from spider_jax.models.spider import HEADS, micro_batches
 from spider_jax.train.config import TrainConfig
 from spider_jax.train.losses import ROMA_CONFIG, WarpLossConfig, conf_matching_loss, robust_losses
 from spider_jax.train.metrics import matching_accuracy, warp_metrics
 from spider_jax.train.optim import schedule
 
-HEAD_MODULES = {"warp": ("warp_head",), "feature": ("head1", "head2")}
-FORWARD_HEADS = {"warp": "warp", "feature": "desc"}  # TrainConfig.head -> SPIDER head name
-FINE_ENCODER = {"warp": "cnn1", "feature": "cnn2"}
+# Per head of :data:`~spider_jax.models.spider.HEADS`: its modules and the VGG trunk that feeds it.
+HEAD_MODULES = {"warp": ("warp_head",), "desc": ("head1", "head2")}
+FINE_ENCODER = {"warp": "cnn1", "desc": "cnn2"}
+assert set(HEAD_MODULES) == set(FINE_ENCODER) == set(HEADS)
 CHECKPOINTED = ("step", "params", "opt_state", "batch_stats")
 
 
@@ -92,7 +94,7 @@ def init_state(model, cfg: TrainConfig, tx: optax.GradientTransformation):
 # ----------------------------------------------------------------------------------------------------------
 
 
-def _orders(batch, key0: str, key1: str):
+def both_orders_fields(batch, key0: str, key1: str):
     """``(view0, view1)`` batch fields of the ``2B`` ordered pairs ``[(0, 1); (1, 0)]``: ``view0 = [x0; x1]``,
     ``view1 = [x1; x0]``."""
     view0 = jnp.concatenate([batch[key0], batch[key1]])
@@ -100,18 +102,18 @@ def _orders(batch, key0: str, key1: str):
 
 
 def forward(model, batch, head: str) -> dict:
-    """The model's own :meth:`~spider_jax.models.spider.SPIDER.both_orders` pass (the one inference and the
-    parity tool run) for the ``2B`` ordered pairs of ``batch``, with only ``head``'s modules: ``'warp'`` →
-    ``{'corresps': ...}``, ``'feature'`` → ``{'desc_view0', 'desc_view1'}``. The frozen backbone is not differentiated
+    """The model's own :meth:`~spider_jax.models.spider.SPIDER.both_orders_stacked` pass (the one inference and
+    the parity tool run) for the ``2B`` ordered pairs of ``batch``, with only ``head``'s modules: ``'warp'`` →
+    ``{'corresps': ...}``, ``'desc'`` → ``{'desc_view0', 'desc_view1'}``. The frozen backbone is not differentiated
     (its state is not among the arguments ``jax.grad`` takes), so no backward pass runs through it."""
-    return model.both_orders(batch["img0"], batch["img1"], heads=(FORWARD_HEADS[head],))
+    return model.both_orders_stacked(batch["img0"], batch["img1"], heads=(head,))
 
 
 def warp_loss(model, batch, config: WarpLossConfig = ROMA_CONFIG):
-    """``RobustLosses`` (``config``: ``TrainConfig.warp_loss``) of the symmetrised batch → ``(loss, metrics)``
+    """``RobustLosses`` (``config``: ``TrainConfig.warp_loss``) of the batch in both orders → ``(loss, metrics)``
     (per-scale terms, EPE, PCK)."""
     corresps = forward(model, batch, "warp")["corresps"]
-    geometry = [_orders(batch, f"{k}0", f"{k}1") for k in ("depth", "cam2world", "K")]
+    geometry = [both_orders_fields(batch, f"{k}0", f"{k}1") for k in ("depth", "cam2world", "K")]
     (d0, d1), (t0, t1), (k0, k1) = geometry
     loss, details = robust_losses(corresps, d0, d1, t0, t1, k0, k1, config)
     h, w = batch["img0"].shape[1:3]
@@ -119,11 +121,11 @@ def warp_loss(model, batch, config: WarpLossConfig = ROMA_CONFIG):
     return loss, {**details, **warp_metrics(corresps[1]["flow"], x1, prob)}
 
 
-def feature_loss(model, batch):
-    """Confidence-weighted InfoNCE of the symmetrised batch → ``(loss, metrics)`` (MASt3R ``ConfMatchingLoss``)."""
-    out = forward(model, batch, "feature")
+def desc_loss(model, batch):
+    """Confidence-weighted InfoNCE of the batch in both orders → ``(loss, metrics)`` (MASt3R ``ConfMatchingLoss``)."""
+    out = forward(model, batch, "desc")
     res0, res1 = out["desc_view0"], out["desc_view1"]
-    c0, c1 = _orders(batch, "corres0", "corres1")
+    c0, c1 = both_orders_fields(batch, "corres0", "corres1")
     valid = jnp.concatenate([batch["valid"], batch["valid"]])
     d0, d1, conf0, conf1 = res0["desc"], res1["desc"], res0["desc_conf"], res1["desc_conf"]
     loss = conf_matching_loss(d0, d1, c0, c1, valid, conf0, conf1)
@@ -135,7 +137,7 @@ def feature_loss(model, batch):
     return loss, metrics
 
 
-LOSSES = {"warp": warp_loss, "feature": feature_loss}
+LOSSES = {"warp": warp_loss, "desc": desc_loss}
 
 
 def loss_function(cfg: TrainConfig):

@@ -16,7 +16,7 @@ import logging
 import os
 import platform
 import subprocess
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import numpy as np
@@ -24,6 +24,7 @@ import orbax.checkpoint as ocp
 from flax import nnx
 
 from spider_jax import checkpoint
+from spider_jax import mesh as meshes
 from spider_jax.data.pipeline import describe, describe_before_hw, fixed_batches, make_dataset, put_batch
 from spider_jax.models.spider import SPIDER
 from spider_jax.train import sharding as sh
@@ -122,17 +123,54 @@ def build_model(cfg: TrainConfig) -> SPIDER:
     return model
 
 
-def jitted_steps(graphdef, eval_graphdef, cfg: TrainConfig):
-    """``(train_step, eval_step)`` under ``jax.jit`` (train step donated), shared by every run in this
-    process with the same model and step settings (tests, sweeps, resumes compile once)."""
-    key = (graphdef, eval_graphdef, *step_fields(cfg))
+class Steps(NamedTuple):
+    """The compiled steps of a run and how its batches reach them."""
+
+    train_step: Any  # (state, batch) -> (state, metrics), state donated
+    eval_step: Any  # (state, batch) -> metrics
+    to_device: Any  # host batch -> device batch (put_batch, or the mesh's global batch)
+    state: dict  # the train state, placed (committed to the first device, or sharded over the mesh)
+    n_local_devices: int  # devices of this process that every batch is split over
+
+
+def compile_steps(graphdef, eval_graphdef, cfg: TrainConfig, tx, state: dict, grid=None, shard_backbone=False) -> Steps:
+    """The train and eval steps of ``cfg`` under ``jax.jit`` (train step donated), on the first device
+    (``grid=None``) or with their shardings fixed at the boundary of ``grid`` (a ``('data', 'fsdp')`` mesh,
+    ``state`` sharded by :func:`~spider_jax.train.sharding.state_shardings`). ``tx`` is the optimizer of
+    ``state``'s ``opt_state``. Compiled steps are shared by every run in this process with the same model, step
+    settings and mesh (tests, sweeps, resumes compile once)."""
+    if grid is None:
+        # Commit every leaf to the device, as a restored checkpoint is: fresh and resumed runs then share
+        # one compiled step (jit keys on committedness).
+        state, shardings, batch_sharding = jax.device_put(state, jax.devices()[0]), None, None
+        to_device, n_local = put_batch, 1
+    else:
+        n_local = len(grid.local_devices)
+        per_device = cfg.data.batch_size / (cfg.grad_accum * n_local)
+        if per_device != int(per_device):
+            raise ValueError(
+                f"data.batch_size={cfg.data.batch_size} per process in grad_accum={cfg.grad_accum} micro-batches "
+                f"does not split over the {n_local} devices of this process: make it a multiple "
+                f"of {cfg.grad_accum * n_local}"
+            )
+        shardings = sh.state_shardings(jax.eval_shape(lambda: state), grid, shard_frozen=shard_backbone)
+        state = sh.shard_state(state, shardings)  # restore reads these shardings from the live state
+        batch_sharding = meshes.batch_sharding(grid)
+
+        def to_device(batch):
+            return sh.global_batch(batch, grid)
+
+    key = (graphdef, eval_graphdef, *step_fields(cfg), grid, shard_backbone)
     if key not in _STEPS:
         if len(_STEPS) >= 4:
             _STEPS.pop(next(iter(_STEPS)))
-        tx = make_optimizer(cfg.optim, cfg.steps)
-        train_step = jax.jit(make_train_step(graphdef, tx, cfg), donate_argnums=0)
-        _STEPS[key] = train_step, jax.jit(make_eval_step(eval_graphdef, cfg))
-    return _STEPS[key]
+        train_fn, eval_fn = make_train_step(graphdef, tx, cfg), make_eval_step(eval_graphdef, cfg)
+        if grid is None:
+            _STEPS[key] = jax.jit(train_fn, donate_argnums=0), jax.jit(eval_fn)
+        else:
+            eval_step = jax.jit(eval_fn, in_shardings=(shardings, batch_sharding))
+            _STEPS[key] = sh.jit_step(train_fn, shardings, batch_sharding), eval_step
+    return Steps(*_STEPS[key], to_device, state, n_local)
 
 
 _STEPS: dict = {}
@@ -252,44 +290,17 @@ def train(
     data_iter = iter(make_dataset(cfg.data))
     pipeline = describe(cfg.data)
 
-    # ---- Model and initialisation
+    # ---- Model, initialisation, mesh and update step
     tx = make_optimizer(cfg.optim, cfg.steps)
     graphdef, eval_graphdef, state = init_state(build_model(cfg), cfg, tx)
-
-    # ---- Set up mesh and update step
-    if mesh is None:
-        train_step, eval_step = jitted_steps(graphdef, eval_graphdef, cfg)
-        to_device = put_batch
-    else:
-        grid = sh.make_mesh(mesh)
-        per_device = cfg.data.batch_size / (cfg.grad_accum * len(grid.local_devices))
-        if per_device != int(per_device):
-            raise ValueError(
-                f"data.batch_size={cfg.data.batch_size} per process in grad_accum={cfg.grad_accum} micro-batches "
-                f"does not split over the {len(grid.local_devices)} devices of this process: make it a multiple "
-                f"of {cfg.grad_accum * len(grid.local_devices)}"
-            )
-        shardings = sh.state_shardings(jax.eval_shape(lambda: state), grid, shard_frozen=shard_backbone)
-        state = sh.shard_state(state, shardings)  # restore below reads these shardings from the live state
-        train_step = sh.jit_step(make_train_step(graphdef, tx, cfg), shardings, sh.batch_sharding(grid))
-        eval_fn = make_eval_step(eval_graphdef, cfg)
-        eval_step = jax.jit(eval_fn, in_shardings=(shardings, sh.batch_sharding(grid)))
-
-        def to_device(batch):
-            return sh.global_batch(batch, grid)
-
-    eval_sets = []
-    if cfg.eval_pairs:
-        n_local = 1 if mesh is None else len(grid.local_devices)
-        eval_sets = held_out_batches(cfg, n_local)
+    grid = None if mesh is None else meshes.make_mesh(mesh)
+    steps = compile_steps(graphdef, eval_graphdef, cfg, tx, state, grid, shard_backbone)
+    train_step, eval_step, to_device, state = steps.train_step, steps.eval_step, steps.to_device, steps.state
+    eval_sets = held_out_batches(cfg, steps.n_local_devices) if cfg.eval_pairs else []
 
     # ---- Load checkpoint
     mgr = checkpoint_manager(workdir, cfg.keep_ckpts)
     state, iterator_state = restore_latest(mgr, state, pipeline, same=(describe_before_hw(cfg.data),))
-    if mesh is None:
-        # Commit every leaf to the device, as a restored checkpoint is: fresh and resumed runs then share
-        # one compiled step (jit keys on committedness).
-        state = jax.device_put(state, jax.devices()[0])
     start = int(state["step"])
     if iterator_state is not None:
         data_iter.set_state(iterator_state)

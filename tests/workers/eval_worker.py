@@ -12,8 +12,9 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from spider_jax.api import SpiderMatcher, data_mesh
 from spider_jax.data.synthetic import make_pair
+from spider_jax.mesh import data_mesh
+from spider_jax.testing.fixtures import fixture_matcher
 
 DATA = Path(__file__).parents[1] / "data"
 FIELDS = ("warp_0to1", "certainty_0to1", "warp_1to0", "certainty_1to0", "desc0", "desc_conf1")
@@ -26,7 +27,7 @@ def mesh(out: str) -> None:
     images0, images1 = [p["image0"] for p in pairs], [p["image1"] for p in pairs]
     results = {}
     for name, m in (("single", None), ("mesh", data_mesh())):
-        matcher = SpiderMatcher.from_fixture_rule(meta, coarse_size=64, fine_size=128, mesh=m)
+        matcher = fixture_matcher(meta, coarse_size=64, fine_size=128, mesh=m)
         dense = matcher.match_batch(images0, images1)
         for i, r in enumerate(dense):
             for f in FIELDS:

@@ -1,4 +1,4 @@
-"""The subprocess side of ``tests/test_sharding.py``, on the stand-in of :mod:`spider_jax.train.workloads`.
+"""The subprocess side of ``tests/test_sharding.py``, on the stand-in of :mod:`spider_jax.testing.workloads`.
 
 The fake CPU devices (``--xla_force_host_platform_device_count``) must be configured before JAX starts,
 so every multi-device check runs this file in a fresh interpreter::
@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from spider_jax.train.workloads import build_real, build_standin, standin_batch, standin_train_step
+from spider_jax.testing.workloads import build_real, build_standin, standin_batch, standin_train_step
 
 STEPS = 3
 
@@ -47,14 +47,15 @@ def run(mesh_spec: str, devices, steps: int = STEPS, state=None, first: int = 0,
     """
     import jax
 
+    from spider_jax import mesh as meshes
     from spider_jax.train import sharding as sh
 
     graphdef, tx, init = build_standin()
-    mesh = sh.make_mesh(mesh_spec, devices)
+    mesh = meshes.make_mesh(mesh_spec, devices)
     # min_bytes=1 KiB so that the stand-in's kernels are actually FSDP-sharded
     shardings = sh.state_shardings(jax.eval_shape(lambda: init), mesh, shard_frozen=shard_frozen, min_bytes=1024)
     state = sh.shard_state(init if state is None else state, shardings)  # as the trainer places its state
-    step = sh.jit_step(standin_train_step(graphdef, tx), shardings, sh.batch_sharding(mesh))
+    step = sh.jit_step(standin_train_step(graphdef, tx), shardings, meshes.batch_sharding(mesh))
     pid, nproc = jax.process_index(), jax.process_count()
     losses = []
     with jax.transfer_guard("disallow"):  # any implicit host<->device copy inside the loop raises
@@ -101,6 +102,7 @@ def equivalence(out: Path) -> None:
     import jax.numpy as jnp
     from flax import nnx
 
+    from spider_jax import mesh as meshes
     from spider_jax.train import sharding as sh
 
     devices = jax.devices()
@@ -110,9 +112,9 @@ def equivalence(out: Path) -> None:
         save(out, f"equivalence_{spec}", losses, host, n_sharded=n_sharded, bytes=sh.per_device_bytes(dev_state))
     # shard_state + a donated step must leave the caller's arrays alive (replicated device_put aliases).
     graphdef, tx, init = build_standin()
-    mesh = sh.make_mesh("8x1", devices)
+    mesh = meshes.make_mesh("8x1", devices)
     shardings = sh.state_shardings(jax.eval_shape(lambda: init), mesh)
-    step = sh.jit_step(standin_train_step(graphdef, tx), shardings, sh.batch_sharding(mesh))
+    step = sh.jit_step(standin_train_step(graphdef, tx), shardings, meshes.batch_sharding(mesh))
     step(sh.shard_state(init, shardings), sh.global_batch(standin_batch(0), mesh))
     alive = not any(x.is_deleted() for x in jax.tree.leaves(init))
     np.save(out / "equivalence_caller_state_alive.npy", np.array(alive))
@@ -137,11 +139,12 @@ def restore_checkpoint(path: Path, mesh_spec: str, devices):
     import jax
     import orbax.checkpoint as ocp
 
+    from spider_jax import mesh as meshes
     from spider_jax.train import sharding as sh
 
     _, _, init = build_standin()
     abstract = jax.eval_shape(lambda: init)
-    shardings = sh.state_shardings(abstract, sh.make_mesh(mesh_spec, devices), min_bytes=1024)
+    shardings = sh.state_shardings(abstract, meshes.make_mesh(mesh_spec, devices), min_bytes=1024)
     restored = ocp.StandardCheckpointer().restore(path.absolute(), sh.with_shardings(abstract, shardings))
     placed = all(x.sharding == s for x, s in zip(jax.tree.leaves(restored), jax.tree.leaves(shardings), strict=True))
     return restored, placed
@@ -204,12 +207,13 @@ def restore_multiprocess(out: Path) -> None:
 def run_real(mesh_spec: str, devices, train_step, state, batches, *, shard_frozen: bool = False):
     import jax
 
+    from spider_jax import mesh as meshes
     from spider_jax.train import sharding as sh
 
-    mesh = sh.make_mesh(mesh_spec, devices)
+    mesh = meshes.make_mesh(mesh_spec, devices)
     shardings = sh.state_shardings(jax.eval_shape(lambda: state), mesh, shard_frozen=shard_frozen, min_bytes=4096)
     placed = sh.shard_state(state, shardings)
-    step = sh.jit_step(train_step, shardings, sh.batch_sharding(mesh))
+    step = sh.jit_step(train_step, shardings, meshes.batch_sharding(mesh))
     losses = []
     with jax.transfer_guard("disallow"):
         for b in batches:

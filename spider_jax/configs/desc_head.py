@@ -3,18 +3,15 @@ Aerial-MASt3R, MASt3R's confidence-weighted InfoNCE on 8192 correspondences per 
 
 Command::
 
-    python train.py --config feature_head --workdir runs/feature_head \
+    python train.py --config desc_head --workdir runs/desc_head \
         init=/ckpt/aerial_mast3r init_vgg=/ckpt/vgg19_bn_imagenet \
         data.sources.0.root=/data/megadepth_processed data.sources.1.root=/data/aerial_megadepth_processed
 
 Paper: 50 epochs x 400 K pairs, AdamW 1e-4 with warm-up + cosine, 4 x H200, batch not stated. Here: batch
 32 (per process), 625 K steps = 20 M pairs, warm-up 5 %, the VGG trunk at lr / 20; bfloat16 matmuls and
-convolutions, the heads' blocks rematerialised, each batch as ``grad_accum=2`` micro-batches of 16. Memory
-(``python -m spider_jax.aot --program train --config feature_head --size 384x512 --batch 32 --target
-tpu:v5e:2x4``, docs/SCALING.md): 12.94 GiB per v5e chip (2.65 arguments + 10.28 temporaries), 19 %
-headroom on a v5e-8 slice; without accumulation 14.45 GiB, 9.7 % headroom.
-Expected time: not measured (no accelerator was available). Expected result: the released checkpoint's
-descriptor matching.
+convolutions, the heads' blocks rematerialised, each batch as ``grad_accum=2`` micro-batches of 16 (its memory
+per chip: docs/SCALING.md, "Configs").
+Expected result: the released checkpoint's descriptor matching (not measured: no accelerator was available).
 """
 
 from spider_jax.config import SpiderConfig
@@ -37,7 +34,7 @@ def get_config() -> TrainConfig:
         prefetch=8,
     )
     return TrainConfig(
-        head="feature",
+        head="desc",
         model=SpiderConfig(),
         data=data,
         eval_source=SourceConfig("synthetic", length=16, seed=1000),

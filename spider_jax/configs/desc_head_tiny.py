@@ -2,15 +2,12 @@
 
 Command::
 
-    python train.py --config feature_head_tiny --workdir runs/feature_head_tiny [--steps N]
+    python train.py --config desc_head_tiny --workdir runs/desc_head_tiny [--steps N]
 
 256 correspondences per pair (half negatives); random backbone and VGG. ``tests/test_train.py`` runs it
-for 3 steps (train + held-out evaluation). Expected time: a compile of ~40-60 s, then ~0.3 s per step
-on 2 CPU cores. Expected result (measured: ``--steps 2000 data.sources.0.length=200 eval_every=250``,
-8 min on 2 shared cores, 0.22 s per step): held-out matching accuracy (the GT partner is the nearest of
-the 256 sampled descriptors of the other image; chance 1/256) 0.004 at initialisation -> 0.25 (250 steps)
--> 0.36 (1000) -> 0.40 (1750-2000), held-out loss 16.7 -> -5.0 (the confidence term makes it negative),
-train accuracy 0.43.
+for 3 steps (train + held-out evaluation).
+Expected result (2000 steps): held-out matching accuracy ~0.40 (chance 1/256); the curve and timings are in
+docs/SCALING.md, "Configs".
 """
 
 from spider_jax.config import TINY_MODEL
@@ -30,7 +27,7 @@ def get_config() -> TrainConfig:
         prefetch=2,
     )
     return TrainConfig(
-        head="feature",
+        head="desc",
         model=TINY_MODEL,
         data=data,
         eval_source=SourceConfig("synthetic", length=8, seed=1000, render_hw=(72, 96), cache=True),

@@ -1,0 +1,163 @@
+"""The inference passes of a SPIDER model (floor 4): the 512 pass in both orders, the ``res='high'`` warp
+refinement and the descriptor heads on crop pairs, with the padding and the mesh placement of their batches.
+
+:class:`spider_jax.api.SpiderMatcher` calls these on preprocessed images; ``python -m spider_jax.aot`` lowers
+the same pure passes (:func:`low_pass`, :func:`high_pass`, :func:`crop_pass`) for a target without running
+them. The passes are jitted once per process (:data:`low_pass_jit`, ...), so every matcher of the same
+architecture and BatchNorm mode shares the compiled programs.
+
+Mesh: an optional 1-D ``'data'`` mesh (:func:`spider_jax.mesh.data_mesh`). :func:`place_model` replicates the
+weights on it; :func:`put_batch` pads a batch to a multiple of its size by repeating the last pair (per-pair
+BatchNorm statistics keep the padding from touching real pairs) and splits it over the devices.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from spider_jax.matching.crops import cut, select_crop_pairs
+from spider_jax.matching.dense import match_single
+from spider_jax.matching.reciprocal import fast_reciprocal_nns
+from spider_jax.mesh import DATA_AXIS, batch_sharding, replicated
+from spider_jax.models.spider import SPIDER
+
+DENSE_KEYS = ("warp_0to1", "certainty_0to1", "warp_1to0", "certainty_1to0")
+DESC_KEYS = ("desc0", "desc1", "desc_conf0", "desc_conf1")
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Pure passes (jit or lower them)
+# ----------------------------------------------------------------------------------------------------------
+
+
+def dense_warp(corresps: dict, cert16, inverse: bool):
+    """``(warp, certainty)`` of one direction's per-scale outputs (``match_single`` with the 512 scale-16
+    certainty ``cert16``)."""
+    return match_single(corresps[1]["flow"], corresps[1]["certainty"], cert16, inverse=inverse)
+
+
+def low_pass(model: SPIDER, img0, img1) -> dict:
+    """The 512 pass in both orders (:meth:`SPIDER.both_orders`) reduced to what matching needs: the dense warps
+    and certainties of both directions (:data:`DENSE_KEYS`), the descriptors of both orders stacked on axis 1
+    (:data:`DESC_KEYS`), and the scale-1 / scale-16 outputs :func:`high_pass` is seeded with."""
+    both = model.both_orders(img0, img1)
+    c01, c10 = both.warp_0to1, both.warp_1to0
+    out = {"cert16_0to1": c01[16]["certainty"], "cert16_1to0": c10[16]["certainty"]}
+    out["warp_0to1"], out["certainty_0to1"] = dense_warp(c01, out["cert16_0to1"], False)
+    out["warp_1to0"], out["certainty_1to0"] = dense_warp(c10, out["cert16_1to0"], True)
+    out["low_0to1"] = {k: c01[1][k] for k in ("flow", "certainty")}
+    out["low_1to0"] = {k: c10[1][k] for k in ("flow", "certainty")}
+    for side, (a, b) in (("0", (both.desc0_0to1, both.desc0_1to0)), ("1", (both.desc1_0to1, both.desc1_1to0))):
+        out["desc" + side] = jnp.stack([a["desc"], b["desc"]], axis=1)
+        out["desc_conf" + side] = jnp.stack([a["desc_conf"], b["desc_conf"]], axis=1)
+    return out
+
+
+def high_pass(model: SPIDER, img0, img1, low: dict) -> dict:
+    """The 1600 warp refinement seeded by :func:`low_pass`'s outputs ``low``; ``match_single`` with the 512
+    scale-16 certainty. Returns :data:`DENSE_KEYS`."""
+    c01, c10 = model.refine_highres(img0, img1, low["low_0to1"], low["low_1to0"])
+    out = {}
+    out["warp_0to1"], out["certainty_0to1"] = dense_warp(c01, low["cert16_0to1"], False)
+    out["warp_1to0"], out["certainty_1to0"] = dense_warp(c10, low["cert16_1to0"], True)
+    return out
+
+
+def crop_pass(model: SPIDER, crops0, crops1):
+    """Descriptor heads on crop pairs, one order: ``(desc0, conf0, desc1, conf1)``."""
+    r0, r1 = model.descriptors(crops0, crops1)
+    return r0["desc"], r0["desc_conf"], r1["desc"], r1["desc_conf"]
+
+
+low_pass_jit = nnx.jit(low_pass)
+high_pass_jit = nnx.jit(high_pass)
+crop_pass_jit = nnx.jit(crop_pass)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Placement and padding
+# ----------------------------------------------------------------------------------------------------------
+
+
+def place_model(model: SPIDER, mesh: jax.sharding.Mesh | None) -> None:
+    """Replicate ``model``'s weights on a 1-D ``'data'`` ``mesh`` (nothing for ``None``); the descriptor heads
+    then step through each device's own pairs (``head_group``)."""
+    if mesh is None:
+        return
+    if mesh.axis_names != (DATA_AXIS,):
+        raise ValueError(f"the matcher's mesh must have the single axis {DATA_AXIS!r}, got {mesh.axis_names}")
+    nnx.update(model, jax.device_put(nnx.state(model), replicated(mesh)))
+    model.head_group = mesh.size
+
+
+def put_batch(arrays: list[np.ndarray], mesh: jax.sharding.Mesh | None = None, size: int | None = None):
+    """Batches on the default device, or padded to ``size`` (default: the batch) rounded up to the mesh size
+    and split over ``mesh``. Padding repeats the last element (per-pair statistics: harmless)."""
+    n = len(arrays[0])
+    size = max(size or n, n)
+    if mesh is not None:
+        size += -size % mesh.size
+    padded = [np.concatenate([a, np.repeat(a[-1:], size - n, 0)]) if size > n else a for a in arrays]
+    if mesh is None:
+        return [jnp.asarray(a) for a in padded]
+    return [jax.device_put(a, batch_sharding(mesh)) for a in padded]
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Runs on host batches
+# ----------------------------------------------------------------------------------------------------------
+
+
+def dense_pass(model: SPIDER, arrays: list[np.ndarray], mesh=None) -> dict:
+    """The dense outputs of a batch of same-shape pairs: ``arrays`` = ``[img0_512, img1_512]`` (low) or
+    ``[img0_512, img1_512, img0_1600, img1_1600]`` (high, warps refined at the fine size); returns the
+    batched :data:`DENSE_KEYS` and :data:`DESC_KEYS` arrays (padding rows included)."""
+    batch = put_batch(arrays, mesh)
+    out = low_pass_jit(model, batch[0], batch[1])
+    dense = high_pass_jit(model, batch[2], batch[3], out) if len(batch) == 4 else out
+    return {k: dense[k] for k in DENSE_KEYS} | {k: out[k] for k in DESC_KEYS}
+
+
+def crop_descriptors(model: SPIDER, crops0: np.ndarray, crops1: np.ndarray, mesh=None, crop_batch: int = 16):
+    """:func:`crop_pass` over ``[n, h, w, 3]`` crop pairs in chunks of ``crop_batch`` (each padded to a power
+    of two, at most ``crop_batch``): numpy ``(desc0, conf0, desc1, conf1)``."""
+    n, outs = len(crops0), []
+    for start in range(0, n, crop_batch):
+        chunk = [c[start : start + crop_batch] for c in (crops0, crops1)]
+        m = len(chunk[0])
+        out = crop_pass_jit(model, *put_batch(chunk, mesh, min(crop_batch, 1 << (m - 1).bit_length())))
+        outs.append([np.asarray(v[:m]) for v in out])
+    return tuple(np.concatenate([o[k] for o in outs]) for k in range(4))
+
+
+def crop_pair_matches(model: SPIDER, big0, big1, xy0, xy1, coarse_size: int, mesh=None, crop_batch: int = 16):
+    """The descriptor matches of ``coarse_to_fine`` (``spider/inference.py``) on fine images ``big0``/``big1``
+    seeded by coarse descriptor matches ``xy0``/``xy1`` in the fine images' pixels: window pairs
+    (:func:`~spider_jax.matching.crops.select_crop_pairs`), the descriptor heads on each, one reciprocal-NN
+    pass per pair (stride 8, seeds in image 1's window, ``conf = min`` of the two confidences).
+
+    Returns ``((xy0 [M, 2], xy1 [M, 2], conf [M]) float32, n_pairs)``, or ``(None, 0)`` without a window pair.
+    """
+    shapes, p = (big0.shape[:2], big1.shape[:2]), model.cfg.patch_size
+    cells0, cells1 = select_crop_pairs(*shapes, xy0, xy1, coarse_size, patch=p)
+    if not len(cells0):
+        return None, 0
+    crops = [np.stack([cut(big, c) for c in cells]) for big, cells in ((big0, cells0), (big1, cells1))]
+    d0, q0, d1, q1 = crop_descriptors(model, *crops, mesh, crop_batch)
+    m0, m1, conf = [], [], []
+    for k in range(len(cells0)):
+        # Seeds in image 1's window, as the official ``fast_reciprocal_NNs(desc2, desc1, 8)``.
+        x1, x0 = fast_reciprocal_nns(d1[k], d0[k], subsample=8)
+        conf.append(np.minimum(q1[k][x1[:, 1], x1[:, 0]], q0[k][x0[:, 1], x0[:, 0]]))
+        m0.append(x0 + cells0[k][:2])
+        m1.append(x1 + cells1[k][:2])
+    return tuple(np.concatenate(v).astype(np.float32) for v in (m0, m1, conf)), len(cells0)
+
+
+def desc_to_warp_scales(warp_shape0, warp_shape1, desc_shape0, desc_shape1):
+    """Per-axis ``(x, y)`` factors from descriptor pixels (512) to warp pixels, for image 0 and image 1."""
+    (hw0, ww0), (hw1, ww1), (hd0, wd0), (hd1, wd1) = warp_shape0, warp_shape1, desc_shape0, desc_shape1
+    return np.array([ww0 / wd0, hw0 / hd0], np.float32), np.array([ww1 / wd1, hw1 / hd1], np.float32)
