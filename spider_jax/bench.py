@@ -218,7 +218,7 @@ def _is_oom(err: BaseException) -> bool:
     return "RESOURCE_EXHAUSTED" in text or "Out of memory" in text or "out of memory" in text
 
 
-def main(argv=None) -> int:
+def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m spider_jax.bench", description=__doc__.split("\n\n")[0])
     ap.add_argument("--size", default="384x512", help="HxW of both images (multiples of 16)")
     ap.add_argument("--runs", type=int, default=3)
@@ -235,7 +235,68 @@ def main(argv=None) -> int:
     ap.add_argument("--matmul-precision", help="set jax_default_matmul_precision (e.g. highest: no TF32 on GPU)")
     ap.add_argument("--cache-dir", help="persistent compilation cache directory")
     ap.add_argument("--out", help="also append every JSON line to this file")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def _bench_batch(fns, state, spec: str, args, mem1: dict, rng, emit, base: dict):
+    """Time the whole pass at the batch ``spec`` (``'max'``: halve from the cap until it fits); returns
+    ``(report, x0, x1)``, or ``(None, None, None)`` after emitting an error row."""
+    h, w = base["size"]
+    batch = int(spec) if spec != "max" else _max_batch(mem1, args.max_batch)
+    while True:
+        x0, x1 = (jnp.asarray(rng.uniform(-1, 1, (batch, h, w, 3)), jnp.float32) for _ in range(2))
+        try:
+            comp, first, times, compiled = timed_compiled(fns["total"], state, x0, x1, runs=args.runs)
+            break
+        except Exception as err:  # XlaRuntimeError: out of memory at compile or run time
+            if spec != "max" or batch == 1 or not _is_oom(err):
+                error = f"{type(err).__name__}: {err}"[:800]
+                emit({**base, "batch": batch, "requested_batch": spec, "error": error})
+                return None, None, None
+            batch //= 2
+    med = statistics.median(times) if times else first
+    mem = {**compiled_memory(compiled), **device_memory()}
+    if batch == 1 and not mem1:
+        mem1.update(mem)
+    flops = OFFICIAL_FLOPS_384x512 * (h * w) / (384 * 512) if args.model == "full" else None
+    total = flops * batch if flops else None
+    xf = xla_flops(compiled)
+    peak = base["peak_tflops"]
+    report = {
+        **base,
+        "batch": batch,
+        "requested_batch": spec,
+        "compile_s": round(comp, 2),
+        "first_run_s": round(first, 2),
+        "run_s": [round(t, 3) for t in times],
+        "median_s": round(med, 3),
+        "pairs_per_s": round(batch / med, 3),
+        "gflops_per_s": round(total / med / 1e9, 1) if total else None,
+        "tflop_per_pair_official": round(flops / 1e12, 3) if flops else None,
+        "xla_tflop_per_call": round(xf / 1e12, 3) if xf else None,
+        "mfu": round(total / med / 1e12 / peak, 4) if total and peak else None,
+        "peak_rss_gb": round(peak_rss_gb(), 2),
+        **mem,
+    }
+    return report, x0, x1
+
+
+def _bench_stages(fns, state, x0, x1, runs: int, emit) -> None:
+    """``--stages``: the per-image work and the decoders alone, one pair."""
+    x0, x1 = x0[:1], x1[:1]
+    both = jnp.concatenate([x0, x1])
+    for name in ("encoder (both images)", "vgg x2 (both images)", "encode (all per-image work)"):
+        c, f, t = timed(fns[name], state, both, runs=runs)
+        row = {"stage": name, "compile_s": round(c, 2), "first_run_s": round(f, 2)}
+        emit({**row, "median_s": round(statistics.median(t), 3)})
+    enc = jax.jit(fns["encode (all per-image work)"])(state, both)
+    c, f, t = timed(fns["decoders (both orders)"], state, enc, runs=runs)
+    row = {"stage": "decoders (both orders)", "compile_s": round(c, 2), "first_run_s": round(f, 2)}
+    emit({**row, "median_s": round(statistics.median(t), 3)})
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
     h, w = (int(v) for v in args.size.lower().split("x"))
     batches = [b.strip() for b in args.batch.split(",") if b.strip()]
     if args.matmul_precision:
@@ -256,12 +317,11 @@ def main(argv=None) -> int:
     init_s = time.perf_counter() - t0
     rng = np.random.default_rng(0)
     fns = stage_fns(graphdef)
-    flops = OFFICIAL_FLOPS_384x512 * (h * w) / (384 * 512) if args.model == "full" else None
     kind = str(jax.devices()[0].device_kind)
     matmul = float32_matmul_mode()
     peak, basis = peak_tflops(kind, args.precision, matmul["float32_matmul"])
     base = {
-        "bench": "symmetric_inference",
+        "bench": "both_orders_inference",
         "device": kind,
         "backend": jax.default_backend(),
         "jax": jax.__version__,
@@ -271,62 +331,18 @@ def main(argv=None) -> int:
         **matmul,
         "init_s": round(init_s, 2),
         "weights_gb": round(sum(x.nbytes for x in jax.tree.leaves(state)) / 1e9, 2),
+        "peak_tflops": peak,
+        "peak_basis": basis,
     }
     mem1: dict = {}
     x0 = x1 = None
     for spec in batches:
-        batch = int(spec) if spec != "max" else _max_batch(mem1, args.max_batch)
-        while True:
-            x0, x1 = (jnp.asarray(rng.uniform(-1, 1, (batch, h, w, 3)), jnp.float32) for _ in range(2))
-            try:
-                comp, first, times, compiled = timed_compiled(fns["total"], state, x0, x1, runs=args.runs)
-                break
-            except Exception as err:  # XlaRuntimeError: out of memory at compile or run time
-                if spec != "max" or batch == 1 or not _is_oom(err):
-                    error = f"{type(err).__name__}: {err}"[:800]
-                    emit({**base, "batch": batch, "requested_batch": spec, "error": error})
-                    batch = 0
-                    break
-                batch //= 2
-        if not batch:
-            continue
-        med = statistics.median(times) if times else first
-        mem = {**compiled_memory(compiled), **device_memory()}
-        if batch == 1 and not mem1:
-            mem1 = mem
-        total = flops * batch if flops else None
-        xf = xla_flops(compiled)
-        report = {
-            **base,
-            "batch": batch,
-            "requested_batch": spec,
-            "compile_s": round(comp, 2),
-            "first_run_s": round(first, 2),
-            "run_s": [round(t, 3) for t in times],
-            "median_s": round(med, 3),
-            "pairs_per_s": round(batch / med, 3),
-            "gflops_per_s": round(total / med / 1e9, 1) if total else None,
-            "tflop_per_pair_official": round(flops / 1e12, 3) if flops else None,
-            "xla_tflop_per_call": round(xf / 1e12, 3) if xf else None,
-            "peak_tflops": peak,
-            "peak_basis": basis,
-            "mfu": round(total / med / 1e12 / peak, 4) if total and peak else None,
-            "peak_rss_gb": round(peak_rss_gb(), 2),
-            **mem,
-        }
-        emit(report)
-        del compiled
+        report, bx0, bx1 = _bench_batch(fns, state, spec, args, mem1, rng, emit, base)
+        if report is not None:
+            x0, x1 = bx0, bx1
+            emit(report)
     if args.stages and x0 is not None:
-        x0, x1 = x0[:1], x1[:1]
-        both = jnp.concatenate([x0, x1])
-        for name in ("encoder (both images)", "vgg x2 (both images)", "encode (all per-image work)"):
-            c, f, t = timed(fns[name], state, both, runs=args.runs)
-            row = {"stage": name, "compile_s": round(c, 2), "first_run_s": round(f, 2)}
-            emit({**row, "median_s": round(statistics.median(t), 3)})
-        enc = jax.jit(fns["encode (all per-image work)"])(state, both)
-        c, f, t = timed(fns["decoders (both orders)"], state, enc, runs=args.runs)
-        row = {"stage": "decoders (both orders)", "compile_s": round(c, 2), "first_run_s": round(f, 2)}
-        emit({**row, "median_s": round(statistics.median(t), 3)})
+        _bench_stages(fns, state, x0, x1, args.runs, emit)
     return 0
 
 

@@ -146,6 +146,7 @@ def warp_loss_from_gt(corresps, gt, config=ROMA_CONFIG):
     return total, {"warp_loss": total, **details}
 
 
+# size: mirrors official RobustLosses: the GT-warp geometry of both views (get_gt_warp's depth, pose, K) + its settings
 def robust_losses(corresps, depth0, depth1, T0_c2w, T1_c2w, K0, K1, config=ROMA_CONFIG, portrait1=None):
     """Full warp-head loss: GT warp per scale (:func:`get_gt_warp`) then :func:`warp_loss_from_gt`.
 
@@ -237,6 +238,7 @@ def matching_loss(desc0, desc1, corres0, corres1, valid, mode="proper", temperat
     return infonce(d0, d1, valid, mode, temperature, reduction)
 
 
+# size: mirrors official MASt3R ConfMatchingLoss(InfoNCE): both views' descriptors, matches, confidences + 4 settings
 def conf_matching_loss(
     desc0,
     desc1,
