@@ -83,7 +83,7 @@ def main(argv=None) -> int:
     distributed.initialize_from_args(args)
     import jax  # after jax.distributed is up
 
-    from spider_jax.api import data_mesh
+    from spider_jax.mesh import data_mesh
 
     local = jax.local_devices()
     n_dev = len(local) if args.devices is None else args.devices

@@ -69,7 +69,7 @@ Integer arrays (reciprocal nearest-neighbour pixel indices) must match exactly. 
 injects real mistakes (a BatchNorm epsilon off by 10x, a half-pixel shift in one refiner's flow,
 swapped decoder blocks) and checks that parity fails.
 
-The ``post/*`` arrays (:func:`post_arrays`) are recomputed from *our* symmetric outputs, so they test the
+The ``post/*`` arrays (:func:`post_arrays`) are recomputed from *our* both-orders outputs, so they test the
 whole chain; their integer pixel indices (reciprocal nearest neighbours) must match exactly.
 """
 
@@ -92,7 +92,7 @@ from spider_jax.config import config_from_meta
 from spider_jax.fixtures import fixture_model
 from spider_jax.matching.dense import match_single
 from spider_jax.matching.reciprocal import extract_correspondences, fast_reciprocal_nns
-from spider_jax.models.spider import Symmetric
+from spider_jax.models.spider import BothOrders
 
 FLOOR = 1e-4  # the smallest tolerance (relative to max|reference|) of any float array
 K = 3.0  # tolerance = K x the measured noise (module docstring)
@@ -268,7 +268,7 @@ def _desc_arrays(prefix: str, res: dict, out: dict) -> None:
     out[f"{prefix}/desc_conf"] = np.asarray(res["desc_conf"])
 
 
-# The official names of the symmetric outputs (``two_symmetric_inference``'s), as the fixtures store them
+# The official names of the both-orders outputs (``two_symmetric_inference``'s), as the fixtures store them
 # (``sym/<name>/...``): the one place they appear. The official images are 1 and 2 (ours 0 and 1);
 # ``corresps12`` is the warp 1 -> 2 and ``resXY`` the descriptors of image ``X`` from pass ``Y`` (pass 1:
 # the order (1, 2), pass 2: (2, 1)). Head 1 describes the first image of an order, head 2 the second.
@@ -284,10 +284,10 @@ WARP_FIELDS = ("warp_0to1", "warp_1to0")
 DESC_FIELDS = ("desc0_0to1", "desc1_0to1", "desc1_1to0", "desc0_1to0")
 
 
-def ours_by_fixture_name(fwd: dict, sym: Symmetric) -> dict:
+def ours_by_fixture_name(fwd: dict, sym: BothOrders) -> dict:
     """Our outputs under the fixture's array names (fixture layouts: NCHW maps, tokens [B, N, C]).
 
-    ``fwd`` is the order (0, 1) (:func:`first_order`), ``sym`` the symmetric pass. The fixtures number
+    ``fwd`` is the order (0, 1) (:func:`first_order`), ``sym`` the both-orders pass. The fixtures number
     images from 1: our image ``k`` is their ``img{k + 1}``."""
     o: dict = {}
     for k, e in enumerate(fwd["encodings"], start=1):
@@ -329,8 +329,8 @@ def ours_by_fixture_name(fwd: dict, sym: Symmetric) -> dict:
     return o
 
 
-def post_arrays(sym: Symmetric) -> dict:
-    """The official post-processing of a symmetric pass, under the fixtures' ``post/*`` names (batch item 0).
+def post_arrays(sym: BothOrders) -> dict:
+    """The official post-processing of a both-orders pass, under the fixtures' ``post/*`` names (batch item 0).
 
     ``match12`` / ``match21_inverse``: ``match_single`` of ``warp_0to1`` / ``warp_1to0`` (scale-1 flow and
     certainty with the scale-16 certainty); ``extract_correspondences_sub{8,16}``: descriptor matches of
@@ -369,12 +369,12 @@ def run_mode(model, arrays: dict, mode: str, dtype=np.float32):
     model.set_bn_mode(mode)
     img0 = np.transpose(arrays["input/img1"], (0, 2, 3, 1)).astype(dtype)
     img1 = np.transpose(arrays["input/img2"], (0, 2, 3, 1)).astype(dtype)
-    sym = jax.device_get(nnx.jit(lambda m, a, b: m.symmetric(a, b, collect=True))(model, img0, img1))
+    sym = jax.device_get(nnx.jit(lambda m, a, b: m.both_orders(a, b, collect=True))(model, img0, img1))
     return {**ours_by_fixture_name(first_order(sym), sym), **post_arrays(sym)}
 
 
-def first_order(sym: Symmetric) -> dict:
-    """The order (0, 1) as ``model(img0, img1)`` returns it, read off the symmetric pass (one compile
+def first_order(sym: BothOrders) -> dict:
+    """The order (0, 1) as ``model(img0, img1)`` returns it, read off the both-orders pass (one compile
     instead of two; ``tests/test_model.py`` checks that both are equal). With same-size images both
     orders ran as one batch ``[order (0, 1); order (1, 0)]``, so order (0, 1) is the first half."""
     (o, *rest) = sym.orders
@@ -434,7 +434,7 @@ def _write_json_atomic(path: Path, obj) -> None:
     os.replace(tmp, path)
 
 
-def main(argv=None) -> int:
+def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m spider_jax.parity", description=__doc__.split("\n\n")[0])
     ap.add_argument("fixture", help="a model fixture .npz (its .json must sit beside it)")
     ap.add_argument("--mode", choices=(*MODES, "both"), default="both", help="BatchNorm mode(s) to check")
@@ -447,31 +447,76 @@ def main(argv=None) -> int:
         "vouch for a new fixture; a fixture without an entry is judged by the unseen-fixture rule"
     )
     ap.add_argument("--measure-noise", action="store_true", help=what)
-    args = ap.parse_args(argv)
-    modes = MODES if args.mode == "both" else (args.mode,)
-    if args.measure_noise:
-        if args.weights or args.x64:
-            print("error: --measure-noise uses the fixture weight rule and runs both precisions", file=sys.stderr)
-            return 2
-        if Path(args.fixture).name not in SHARED_FIXTURES:
-            print(
-                f"error: --measure-noise is for regenerating the shared fixtures' table ({', '.join(SHARED_FIXTURES)}):"
-                " it takes the tolerance from the fixture's own reference outputs, so a port with a real mistake"
-                " would pass itself. Run without it: a fixture without stored noise gets the unseen-fixture rule.",
-                file=sys.stderr,
-            )
-            return 2
+    return ap
+
+
+def _measure_noise_cli(args, modes) -> int | None:
+    """``--measure-noise``: refuse what it must not do (exit status 2), else store the noise (``None``)."""
+    if args.weights or args.x64:
+        print("error: --measure-noise uses the fixture weight rule and runs both precisions", file=sys.stderr)
+        return 2
+    if Path(args.fixture).name not in SHARED_FIXTURES:
         print(
-            "warning: --measure-noise stores tolerances taken from this fixture's reference outputs; only do this"
-            " for a shared fixture produced by the official code, never to make a failing check pass",
+            f"error: --measure-noise is for regenerating the shared fixtures' table ({', '.join(SHARED_FIXTURES)}):"
+            " it takes the tolerance from the fixture's own reference outputs, so a port with a real mistake"
+            " would pass itself. Run without it: a fixture without stored noise gets the unseen-fixture rule.",
             file=sys.stderr,
         )
-        try:
-            entry = measure_noise(args.fixture, modes)
-        except (FileNotFoundError, ValueError, KeyError) as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
-        print(f"{Path(args.fixture).name}: measured the noise of {len(entry['arrays'])} arrays into {NOISE_TABLE}")
+        return 2
+    print(
+        "warning: --measure-noise stores tolerances taken from this fixture's reference outputs; only do this"
+        " for a shared fixture produced by the official code, never to make a failing check pass",
+        file=sys.stderr,
+    )
+    try:
+        entry = measure_noise(args.fixture, modes)
+    except (FileNotFoundError, ValueError, KeyError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"{Path(args.fixture).name}: measured the noise of {len(entry['arrays'])} arrays into {NOISE_TABLE}")
+    return None
+
+
+def _tolerance_rule(noise, e_ours) -> str:
+    if noise is not None:
+        return f"stored noise, max({FLOOR:g}, {K:g} x (e_ref + e_ours))"
+    if e_ours is not None:
+        return (
+            f"unseen fixture: max({FLOOR:g}, {K:g} x (e_ours + max(rho x e_ours, e_max))), e_ours from our float64 "
+            "pass, rho / e_max learnt per array class from the shared fixtures"
+        )
+    return f"stage rule {FLOOR:g} ({RTOL_FINE:g} scales 2, 1, dense matches; no float64 pass with --weights/--x64)"
+
+
+def _compare_all(arrays, ours, modes, tol_of, verbose: bool, e_ours) -> dict:
+    """Compare every reference array of ``modes`` with ours; prints failures (every array with ``verbose``)."""
+    compared, skipped, worst, headroom, failed = 0, {}, (0.0, ""), (0.0, ""), []
+    for mode in modes:
+        for name in sorted(k for k in arrays if k.startswith(mode + "/")):
+            if name not in ours:
+                skipped[name] = "no counterpart"
+                continue
+            err, rel = compare(arrays[name], ours[name])
+            compared += 1
+            tol = 0.0 if np.issubdtype(arrays[name].dtype, np.integer) else tol_of(name)
+            ok = rel <= tol
+            if rel > worst[0]:
+                worst = (rel, name)
+            if tol and rel / tol > headroom[0]:
+                headroom = (rel / tol, name)
+            if not ok:
+                failed.append(name)
+            if verbose or not ok:
+                extra = f" e_ours={e_ours[name]:.1e}" if e_ours and name in e_ours else ""
+                print(f"{'ok  ' if ok else 'FAIL'} {name:60s} max_abs={err:.3e} rel={rel:.3e} tol={tol:.1e}{extra}")
+    return {"compared": compared, "skipped": skipped, "worst": worst, "headroom": headroom, "failed": failed}
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    modes = MODES if args.mode == "both" else (args.mode,)
+    if args.measure_noise and (status := _measure_noise_cli(args, modes)) is not None:
+        return status
     if args.x64:
         jax.config.update("jax_enable_x64", True)
     try:
@@ -490,44 +535,18 @@ def main(argv=None) -> int:
     if noise is None and not args.x64 and not args.weights:
         # unseen fixture: our own float32 error on its inputs (a float64 pass; no reference output is used)
         e_ours, bounds = our_noise(ours, run_x64(meta, arrays, modes)), learnt_bounds()
-    compared, skipped, worst, headroom, failed = 0, {}, (0.0, ""), (0.0, ""), []
-    for mode in modes:
-        for name in sorted(k for k in arrays if k.startswith(mode + "/")):
-            if name not in ours:
-                skipped[name] = "no counterpart"
-                continue
-            err, rel = compare(arrays[name], ours[name])
-            compared += 1
-            tol = 0.0 if np.issubdtype(arrays[name].dtype, np.integer) else tolerance(name, noise, e_ours, bounds)
-            ok = rel <= tol
-            if rel > worst[0]:
-                worst = (rel, name)
-            if tol and rel / tol > headroom[0]:
-                headroom = (rel / tol, name)
-            if not ok:
-                failed.append(name)
-            if args.verbose or not ok:
-                extra = f" e_ours={e_ours[name]:.1e}" if e_ours and name in e_ours else ""
-                print(f"{'ok  ' if ok else 'FAIL'} {name:60s} max_abs={err:.3e} rel={rel:.3e} tol={tol:.1e}{extra}")
+    r = _compare_all(arrays, ours, modes, lambda n: tolerance(n, noise, e_ours, bounds), args.verbose, e_ours)
     reasons: dict = {}
-    for r in skipped.values():
-        reasons[r] = reasons.get(r, 0) + 1
-    why = ", ".join(f"{n} {r}" for r, n in reasons.items()) or "none"
-    if noise is not None:
-        rule = f"stored noise, max({FLOOR:g}, {K:g} x (e_ref + e_ours))"
-    elif e_ours is not None:
-        rule = (
-            f"unseen fixture: max({FLOOR:g}, {K:g} x (e_ours + max(rho x e_ours, e_max))), e_ours from our float64 "
-            "pass, rho / e_max learnt per array class from the shared fixtures"
-        )
-    else:
-        rule = f"stage rule {FLOOR:g} ({RTOL_FINE:g} scales 2, 1, dense matches; no float64 pass with --weights/--x64)"
+    for reason in r["skipped"].values():
+        reasons[reason] = reasons.get(reason, 0) + 1
+    why = ", ".join(f"{n} {reason}" for reason, n in reasons.items()) or "none"
+    (worst, worst_name), (head, head_name) = r["worst"], r["headroom"]
     print(
-        f"{Path(args.fixture).name}: compared {compared} arrays, {len(failed)} failed, skipped {len(skipped)} "
-        f"({why}); worst rel error {worst[0]:.2e} ({worst[1]}); worst error/tolerance {headroom[0]:.2f} "
-        f"({headroom[1]}); tolerance: {rule}"
+        f"{Path(args.fixture).name}: compared {r['compared']} arrays, {len(r['failed'])} failed, skipped "
+        f"{len(r['skipped'])} ({why}); worst rel error {worst:.2e} ({worst_name}); worst error/tolerance "
+        f"{head:.2f} ({head_name}); tolerance: {_tolerance_rule(noise, e_ours)}"
     )
-    return 0 if not failed and compared else 1
+    return 0 if not r["failed"] and r["compared"] else 1
 
 
 if __name__ == "__main__":

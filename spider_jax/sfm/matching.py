@@ -56,7 +56,7 @@ class CachedSiftMatcher(SiftPairMatcher):
 def make_calibration_matcher(name="spider", weights=None, random_weights=False, config=None, *, res="low",
                              num=5000, coarse_size=512, n_devices=1):  # fmt: skip
     """The matcher of ``calibrate.py`` and its cache-key entries: SIFT, or SPIDER with its batches split
-    over the first ``n_devices`` local devices (:func:`spider_jax.api.data_mesh`). ``config='tiny'`` is
+    over the first ``n_devices`` local devices (:func:`spider_jax.mesh.data_mesh`). ``config='tiny'`` is
     the tiny CPU architecture (:data:`spider_jax.config.TINY_MODEL`) for ``random_weights`` runs."""
     if name == "sift":
         return CachedSiftMatcher(), {}
@@ -65,7 +65,7 @@ def make_calibration_matcher(name="spider", weights=None, random_weights=False, 
 
     import jax
 
-    from spider_jax.api import data_mesh
+    from spider_jax.mesh import data_mesh
 
     mesh = data_mesh(jax.local_devices()[:n_devices]) if n_devices > 1 else None
     matcher = make_matcher(name, weights, random_weights, config, res, num=num, coarse_size=coarse_size, mesh=mesh)
