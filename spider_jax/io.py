@@ -23,6 +23,11 @@ Benchmark and index files hide two container forms behind the ``.npz`` extension
 :func:`save_pickled_dict` writes the pickled-dict form, optionally with numpy 1.x module names (for
 test layouts that look like the real files).
 
+COLMAP's dense **array** files (``dense/stereo/depth_maps/*.{geometric,photometric}.bin``, normal maps):
+:func:`read_colmap_array` / :func:`write_colmap_array` follow COLMAP's ``scripts/python/read_write_dense.py``
+(``read_array`` / ``write_array``): a text header ``width&height&channels&`` then little-endian float32,
+column-major over ``(width, height, channels)`` -- for a depth map, row after row of ``[H, W]``.
+
 **Writers** never leave a half-written file under the final name: they write a temporary file in the
 same folder, flush it to disk, then ``os.replace`` it (atomic on POSIX), so a run killed mid-write leaves
 the previous version or nothing.
@@ -52,6 +57,8 @@ __all__ = [
     "atomic_write_bytes",
     "atomic_write_json",
     "atomic_write_text",
+    "read_colmap_array",
+    "write_colmap_array",
     "load_arrays",
     "replace_dir",
     "safe_unpickle",
@@ -257,6 +264,41 @@ def save_pickled_dict(path, obj: dict, legacy_numpy_names: bool = True, protocol
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     atomic_write_bytes(path, buf.getvalue())
     return os.fspath(path)
+
+
+def read_colmap_array(path) -> np.ndarray:
+    """A COLMAP dense array file as float32 ``[H, W]`` (one channel) or ``[H, W, C]``; :class:`FileFormatError`
+    when the header or the size is wrong."""
+    with open(path, "rb") as f:
+        data = f.read()
+    fields, pos = [], 0
+    for _ in range(3):
+        end = data.find(b"&", pos, pos + 21)
+        if end < 0 or not data[pos:end].strip().isdigit():
+            raise FileFormatError(f"{path}: not a COLMAP array file (header 'width&height&channels&')")
+        fields.append(int(data[pos:end]))
+        pos = end + 1
+    width, height, channels = fields
+    body = data[pos:]
+    if min(fields) < 1 or len(body) != 4 * width * height * channels:
+        raise FileFormatError(
+            f"{path}: COLMAP array header says {width}x{height}x{channels} float32, the file holds {len(body)} bytes"
+        )
+    array = np.frombuffer(body, "<f4").reshape((width, height, channels), order="F")
+    array = np.transpose(array, (1, 0, 2)).astype(np.float32)
+    return array[..., 0] if channels == 1 else array
+
+
+def write_colmap_array(path, array) -> None:
+    """Write ``[H, W]`` or ``[H, W, C]`` as a COLMAP dense array file (COLMAP's ``write_array``), atomically."""
+    array = np.asarray(array, np.float32)
+    if array.ndim == 2:
+        array = array[..., None]
+    if array.ndim != 3:
+        raise ValueError(f"a COLMAP array is [H, W] or [H, W, C], got shape {array.shape}")
+    height, width, channels = array.shape
+    body = np.transpose(array, (1, 0, 2)).reshape(-1, order="F").astype("<f4").tobytes()
+    atomic_write_bytes(path, f"{width}&{height}&{channels}&".encode() + body)
 
 
 # ----------------------------------------------------------------------------------------- writers

@@ -30,8 +30,10 @@ refuses a different pipeline):
                                 image must not be a .png itself)
 
 Depth files: ``.npy`` and ``.png`` always work; ``.exr`` needs the ``openexr`` package (or an OpenCV build
-with OpenEXR). A missing or corrupt file raises :class:`SampleError` naming the path; the pipeline skips
-the pair or stops, as configured.
+with OpenEXR). :func:`read_depth` also reads COLMAP's MVS depth maps (``*.geometric.bin`` /
+``*.photometric.bin``, :func:`spider_jax.io.read_colmap_array`), which
+:mod:`spider_jax.data.from_colmap` converts into this layout. A missing or corrupt file raises
+:class:`SampleError` naming the path; the pipeline skips the pair or stops, as configured.
 """
 
 from __future__ import annotations
@@ -42,7 +44,7 @@ import cv2
 import numpy as np
 
 from spider_jax.data.synthetic import make_pair
-from spider_jax.io import load_arrays
+from spider_jax.io import load_arrays, read_colmap_array
 
 IMAGE_EXTS = (".jpg", ".jpeg", ".png")
 DEPTH_EXTS = (".exr", ".npy", ".png")
@@ -85,7 +87,7 @@ def _read_exr(path: str) -> np.ndarray:
 
 
 def read_depth(path: str, depth_scale: float = 1e-3) -> np.ndarray:
-    """float32 z-depth ``[H, W]`` from ``.exr`` / ``.npy`` / ``.png`` (uint16 x ``depth_scale``)."""
+    """float32 z-depth ``[H, W]`` from ``.exr`` / ``.npy`` / ``.png`` (uint16 x ``depth_scale``) / COLMAP ``.bin``."""
     if not os.path.isfile(path):
         raise SampleError(path, "depth file is missing")
     try:
@@ -94,9 +96,11 @@ def read_depth(path: str, depth_scale: float = 1e-3) -> np.ndarray:
         elif path.endswith(".png"):
             raw = cv2.imread(path, cv2.IMREAD_ANYDEPTH)
             depth = None if raw is None else raw.astype(np.float32) * depth_scale
+        elif path.endswith(".bin"):
+            depth = read_colmap_array(path)
         else:
             depth = _read_exr(path)
-    except (OSError, ValueError) as err:
+    except (OSError, ValueError) as err:  # FileFormatError is a ValueError
         raise SampleError(path, f"depth file is corrupt: {err}") from err
     if depth is None or depth.ndim != 2:
         raise SampleError(path, "depth file is corrupt or not a single-channel map")
