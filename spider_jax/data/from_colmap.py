@@ -1,0 +1,381 @@
+"""A COLMAP model and depth maps to the fine-tuning layout of :class:`spider_jax.data.sources.GenericPairs`.
+
+    python -m spider_jax.data.from_colmap MODEL_DIR IMAGE_DIR --depth DEPTH_DIR --out ROOT
+
+``MODEL_DIR`` is any COLMAP model (``cameras/images/points3D`` as ``.bin`` or ``.txt``; ``calibrate.py``'s
+``OUT/sparse/0`` included), read with pycolmap (the ``sfm`` extra). ``ROOT`` gets, for every registered
+image that has a depth map, ``images/<name>`` (a copy or a symlink of the user's file, never modified),
+``images/<stem>.npz`` (OpenCV intrinsics, cam2world) and ``images/<stem>.npy`` (float32 z-depth, 0 =
+unknown); ``pairs.txt`` (co-visible pairs) and ``from_colmap.json`` (what was done, the scale).
+
+* **Pairs** by co-visibility: ``overlap = shared 3D points / the smaller image's 3D points``; a pair is
+  kept when ``--min-shared <= shared`` and ``--min-overlap <= overlap <= --max-overlap`` (too little
+  overlap gives no supervision, too much gives no motion).
+* **Depth maps** by image name in ``DEPTH_DIR``: COLMAP's MVS maps ``<name>.geometric.bin`` /
+  ``<name>.photometric.bin`` (``dense/stereo/depth_maps``), else ``<stem>.npy`` / ``.png`` (uint16 x
+  ``--depth-scale``) / ``.exr``, read by :func:`spider_jax.data.sources.read_depth`.
+* **Scale.** A COLMAP model is known up to scale. At every observation of a 3D point, the ratio of the
+  depth map (nearest pixel) to the point's depth in the model estimates it: ``scale = median``, spread =
+  ``1.4826 MAD / median``. External (metric) depth: the poses are scaled by it, so that the depth maps and
+  the poses agree; too few points (``--min-points``) or a spread above ``--max-spread`` is an error.
+  COLMAP MVS depth is in the model's own scale: the scale is 1, and a measured one further than
+  ``--max-spread`` from 1 is an error (maps of another model).
+* **Cameras**: SIMPLE_PINHOLE / PINHOLE; SIMPLE_RADIAL / RADIAL / OPENCV with all-zero distortion count as
+  pinhole; any other camera is refused (undistort first with ``colmap image_undistorter``, whose
+  ``dense/`` folder -- ``images``, ``sparse``, ``stereo/depth_maps`` -- is exactly this command's input).
+  COLMAP's principal point has the centre of pixel (0, 0) at (0.5, 0.5): OpenCV's ``cx = cx_colmap - 0.5``.
+* **Poses**: COLMAP's ``cam_from_world`` inverted to cam2world (x right, y down, z forward, both).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import shutil
+import sys
+
+import numpy as np
+
+from spider_jax.data.sources import DEPTH_EXTS, SampleError, read_depth, read_image
+from spider_jax.io import atomic_write_json, atomic_write_text, replace_dir
+
+# COLMAP camera model -> (index of fx, index of fy (= fx for one focal), cx, cy, first distortion index)
+PINHOLE_LIKE = {
+    "SIMPLE_PINHOLE": (0, 0, 1, 2, 3),
+    "PINHOLE": (0, 1, 2, 3, 4),
+    "SIMPLE_RADIAL": (0, 0, 1, 2, 3),
+    "RADIAL": (0, 0, 1, 2, 3),
+    "OPENCV": (0, 1, 2, 3, 4),
+}
+MVS_SUFFIXES = {"geometric": ".geometric.bin", "photometric": ".photometric.bin"}
+
+
+class ConversionError(ValueError):
+    """The model and depth maps cannot make a consistent layout; the message says why and what to do."""
+
+
+@dataclasses.dataclass
+class View:
+    """One registered image: OpenCV ``K``, ``cam2world`` (model scale), its observed 3D points."""
+
+    name: str
+    width: int
+    height: int
+    K: np.ndarray
+    cam2world: np.ndarray
+    point_ids: np.ndarray  # [n] int64
+    xy: np.ndarray  # [n, 2] COLMAP pixel coordinates (centre of pixel (0, 0) at (0.5, 0.5))
+
+
+def opencv_intrinsics(model: str, params, name: str = "") -> np.ndarray:
+    """OpenCV ``K`` of a pinhole-like COLMAP camera; :class:`ConversionError` for distortion or another model."""
+    params = np.asarray(params, np.float64)
+    if model not in PINHOLE_LIKE:
+        raise ConversionError(
+            f"camera model {model} of {name or 'an image'} is not supported: undistort the model first "
+            "(colmap image_undistorter --input_path MODEL_DIR --image_path IMAGE_DIR --output_path DENSE), "
+            "then convert DENSE/sparse with the images of DENSE/images"
+        )
+    ifx, ify, icx, icy, idist = PINHOLE_LIKE[model]
+    if np.any(params[idist:] != 0):
+        raise ConversionError(
+            f"camera of {name or 'an image'} is {model} with non-zero distortion {params[idist:].tolist()}: "
+            "undistort it first (colmap image_undistorter --input_path MODEL_DIR --image_path IMAGE_DIR "
+            "--output_path DENSE), then convert DENSE/sparse with the images of DENSE/images"
+        )
+    return np.array([[params[ifx], 0.0, params[icx] - 0.5], [0.0, params[ify], params[icy] - 0.5], [0.0, 0.0, 1.0]])
+
+
+def _import_pycolmap():
+    try:
+        import pycolmap
+    except ImportError:
+        raise ImportError('reading a COLMAP model needs pycolmap: pip install -e ".[sfm]"') from None
+    return pycolmap
+
+
+def read_model(model_dir: str) -> tuple[list[View], dict[int, np.ndarray]]:
+    """The registered views (sorted by name) and the 3D points ``{id: xyz}`` of a COLMAP model (.bin / .txt)."""
+    pycolmap = _import_pycolmap()
+    if not os.path.isdir(model_dir):
+        raise FileNotFoundError(f"COLMAP model folder {model_dir} not found")
+    try:
+        rec = pycolmap.Reconstruction(model_dir)
+    except (ValueError, RuntimeError) as err:  # pycolmap's failed checks
+        raise ConversionError(f"{model_dir}: not a readable COLMAP model (cameras/images/points3D): {err}") from err
+    views = []
+    for image in rec.images.values():
+        if not image.has_pose:
+            continue
+        cam = rec.cameras[image.camera_id]
+        K = opencv_intrinsics(cam.model.name, cam.params, image.name)
+        w2c = np.eye(4)
+        w2c[:3] = np.asarray(image.cam_from_world().matrix(), np.float64)
+        obs = [(p.point3D_id, *p.xy) for p in image.points2D if p.has_point3D()]
+        obs = np.asarray(obs, np.float64).reshape(-1, 3)
+        ids, xy = obs[:, 0].astype(np.int64), obs[:, 1:]
+        views.append(View(image.name, int(cam.width), int(cam.height), K, np.linalg.inv(w2c), ids, xy))
+    points = {int(i): np.asarray(p.xyz, np.float64) for i, p in rec.points3D.items()}
+    return sorted(views, key=lambda v: v.name), points
+
+
+def find_depth(depth_dir: str, name: str, mvs: str = "geometric") -> tuple[str, str] | None:
+    """``(path, kind)`` of an image's depth map (``kind``: ``'mvs'`` or ``'external'``), or None."""
+    order = [mvs] + [k for k in MVS_SUFFIXES if k != mvs]
+    for kind in order:
+        path = os.path.join(depth_dir, name + MVS_SUFFIXES[kind])
+        if os.path.isfile(path):
+            return path, "mvs"
+    stem = os.path.join(depth_dir, os.path.splitext(name)[0])
+    for ext in DEPTH_EXTS:
+        if os.path.isfile(stem + ext):
+            return stem + ext, "external"
+    return None
+
+
+def depth_ratios(view: View, depth: np.ndarray, points: dict[int, np.ndarray]) -> np.ndarray:
+    """Depth map / model depth at the view's observations (nearest pixel; both depths > 0)."""
+    if len(view.point_ids) == 0:
+        return np.zeros(0)
+    X = np.stack([points[int(i)] for i in view.point_ids])
+    w2c = np.linalg.inv(view.cam2world)
+    z = X @ w2c[2, :3] + w2c[2, 3]
+    col, row = np.floor(view.xy[:, 0]).astype(np.int64), np.floor(view.xy[:, 1]).astype(np.int64)
+    inside = (col >= 0) & (col < depth.shape[1]) & (row >= 0) & (row < depth.shape[0])
+    d = np.zeros(len(z))
+    d[inside] = depth[row[inside], col[inside]]
+    ok = (d > 0) & (z > 0) & np.isfinite(d)
+    return d[ok] / z[ok]
+
+
+def robust_scale(ratios: np.ndarray) -> tuple[float, float]:
+    """``(median, 1.4826 MAD / median)`` of the ratios."""
+    med = float(np.median(ratios))
+    return med, float(1.4826 * np.median(np.abs(ratios - med)) / med)
+
+
+def covisible_pairs(views: list[View], min_shared=30, min_overlap=0.1, max_overlap=0.9, max_pairs=0):
+    """``[(i, j, shared, overlap)]`` with ``i < j``, by decreasing overlap then name, filtered as documented."""
+    sets = [set(v.point_ids.tolist()) for v in views]
+    out = []
+    for i in range(len(views)):
+        for j in range(i + 1, len(views)):
+            shared = len(sets[i] & sets[j])
+            smaller = min(len(sets[i]), len(sets[j]))
+            overlap = shared / smaller if smaller else 0.0
+            if shared >= min_shared and min_overlap <= overlap <= max_overlap:
+                out.append((i, j, shared, overlap))
+    out.sort(key=lambda p: (-p[3], p[0], p[1]))
+    return out[:max_pairs] if max_pairs else out
+
+
+def _check_out(out: str, inputs: list[str], overwrite: bool) -> None:
+    out_abs = os.path.realpath(out)
+    for d in inputs:
+        d_abs = os.path.realpath(d)
+        if d_abs == out_abs or d_abs.startswith(out_abs + os.sep):
+            raise ConversionError(f"--out {out} would contain the input {d}: choose another folder")
+    if os.path.isdir(out) and os.listdir(out) and not overwrite:
+        raise ConversionError(f"--out {out} exists and is not empty: choose another folder or pass --overwrite")
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise ConversionError(f"--out {out} exists and is not a folder")
+
+
+def convert(
+    model_dir: str,
+    image_dir: str,
+    depth_dir: str,
+    out: str,
+    *,
+    link: str = "copy",
+    mvs: str = "geometric",
+    depth_scale: float = 1e-3,
+    min_shared: int = 30,
+    min_overlap: float = 0.1,
+    max_overlap: float = 0.9,
+    max_pairs: int = 0,
+    min_points: int = 100,
+    max_spread: float = 0.1,
+    overwrite: bool = False,
+    log=print,
+) -> dict:
+    """Write the layout (module docstring) into ``out``; returns the summary written to ``from_colmap.json``."""
+    if link not in ("copy", "symlink"):
+        raise ValueError(f"link must be 'copy' or 'symlink', got {link!r}")
+    _check_out(out, [model_dir, image_dir, depth_dir], overwrite)
+    views, points = read_model(model_dir)
+    if not views:
+        raise ConversionError(f"{model_dir}: the model has no registered image")
+
+    # Views with a depth map; their depth, read and checked against the image size.
+    kept, depths, kinds, no_depth = [], [], set(), []
+    for v in views:
+        if any(c.isspace() for c in v.name):
+            raise ConversionError(f"image name {v.name!r} has white space (pairs.txt separates names by spaces)")
+        found = find_depth(depth_dir, v.name, mvs)
+        if found is None:
+            no_depth.append(v.name)
+            continue
+        path, kind = found
+        depth = read_depth(path, depth_scale)
+        if depth.shape != (v.height, v.width):
+            raise ConversionError(
+                f"{path}: depth map {depth.shape[1]}x{depth.shape[0]} differs from the camera's {v.width}x{v.height} "
+                "(compute the depth maps at the image size: patch_match_stereo --PatchMatchStereo.max_image_size -1)"
+            )
+        kept.append(v)
+        depths.append(np.where(depth > 0, depth, 0).astype(np.float32))
+        kinds.add(kind)
+    if not kept:
+        raise ConversionError(
+            f"no depth map in {depth_dir} for any of the {len(views)} images (looked for <name>.geometric.bin, "
+            f"<name>.photometric.bin, <stem>{{{','.join(DEPTH_EXTS)}}})"
+        )
+    if len(kinds) > 1:
+        raise ConversionError(f"{depth_dir} mixes COLMAP MVS depth maps with other depth files: use one kind")
+    kind = kinds.pop()
+
+    ratios = np.concatenate([depth_ratios(v, d, points) for v, d in zip(kept, depths)])
+    if len(ratios) < min_points:
+        raise ConversionError(
+            f"only {len(ratios)} 3D points of the model fall on valid depth (--min-points {min_points}): the scale "
+            "between the model and the depth maps cannot be estimated"
+        )
+    measured, spread = robust_scale(ratios)
+    if spread > max_spread:
+        raise ConversionError(
+            f"the depth maps and the model do not agree: depth/model ratio {measured:.4g} with a relative spread "
+            f"of {spread:.3g} over {len(ratios)} points (--max-spread {max_spread}); are these the depth maps of "
+            "these images, at this image size?"
+        )
+    if kind == "mvs" and abs(measured - 1) > max_spread:
+        raise ConversionError(
+            f"COLMAP MVS depth maps should be in the model's own scale, but depth/model = {measured:.4g} "
+            f"(spread {spread:.3g}): were they computed from another model?"
+        )
+    scale = 1.0 if kind == "mvs" else measured
+
+    pairs = covisible_pairs(kept, min_shared, min_overlap, max_overlap, max_pairs)
+    if not pairs:
+        raise ConversionError(
+            f"no image pair passes the co-visibility filter (--min-shared {min_shared}, --min-overlap "
+            f"{min_overlap}, --max-overlap {max_overlap}) among {len(kept)} images"
+        )
+
+    stems = {}
+    for v in kept:
+        stem = os.path.splitext(v.name)[0]
+        if stem in stems:
+            raise ConversionError(f"images {stems[stem]} and {v.name} share the stem {stem} (one camera/depth file)")
+        stems[stem] = v.name
+
+    parent = os.path.dirname(os.path.abspath(out))
+    os.makedirs(parent, exist_ok=True)
+    tmp = os.path.join(parent, f".{os.path.basename(os.path.abspath(out))}.tmp{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        for v, depth in zip(kept, depths):
+            src = os.path.join(image_dir, v.name)
+            image = read_image(src)  # SampleError names a missing or broken image
+            if image.shape[:2] != (v.height, v.width):
+                raise ConversionError(f"{src}: image {image.shape[1]}x{image.shape[0]}, camera {v.width}x{v.height}")
+            dst = os.path.join(tmp, "images", v.name)
+            os.makedirs(os.path.dirname(dst), exist_ok=True)
+            if link == "symlink":
+                os.symlink(os.path.abspath(src), dst)
+            else:
+                shutil.copy2(src, dst)
+            T = v.cam2world.copy()
+            T[:3, 3] *= scale
+            stem = os.path.splitext(dst)[0]
+            np.savez(stem + ".npz", intrinsics=v.K, cam2world=T)
+            np.save(stem + ".npy", depth)
+        lines = [f"images/{kept[i].name} images/{kept[j].name}" for i, j, _, _ in pairs]
+        atomic_write_text(os.path.join(tmp, "pairs.txt"), "\n".join(lines) + "\n")
+        summary = {
+            "model": os.path.abspath(model_dir),
+            "images": os.path.abspath(image_dir),
+            "depth": os.path.abspath(depth_dir),
+            "depth_kind": kind,
+            "registered": len(views),
+            "written": len(kept),
+            "without_depth": no_depth,
+            "pairs": len(pairs),
+            "overlap_range": [min(p[3] for p in pairs), max(p[3] for p in pairs)],
+            "scale": scale,
+            "measured_scale": measured,
+            "scale_spread": spread,
+            "scale_points": len(ratios),
+            "options": {
+                "link": link,
+                "mvs": mvs,
+                "depth_scale": depth_scale,
+                "min_shared": min_shared,
+                "min_overlap": min_overlap,
+                "max_overlap": max_overlap,
+                "max_pairs": max_pairs,
+                "min_points": min_points,
+                "max_spread": max_spread,
+            },
+        }
+        atomic_write_json(os.path.join(tmp, "from_colmap.json"), summary)
+        replace_dir(tmp, out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    log(
+        f"{len(kept)}/{len(views)} images with depth ({kind}), {len(pairs)} pairs (overlap "
+        f"{summary['overlap_range'][0]:.2f}-{summary['overlap_range'][1]:.2f}); scale {scale:.6g} "
+        f"(measured {measured:.6g}, spread {spread:.3g} over {len(ratios)} points) -> {out}"
+    )
+    return summary
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m spider_jax.data.from_colmap",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("model_dir", help="COLMAP model folder (cameras/images/points3D .bin or .txt)")
+    parser.add_argument("image_dir", help="the images the model's names are relative to")
+    parser.add_argument("--depth", required=True, help="folder of depth maps, by image name (module docstring)")
+    parser.add_argument("--out", required=True, help="the layout's root (a new or empty folder)")
+    parser.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
+    parser.add_argument("--link", choices=("copy", "symlink"), default="copy", help="how images get into --out")
+    parser.add_argument("--mvs", choices=tuple(MVS_SUFFIXES), default="geometric", help="preferred MVS depth map")
+    parser.add_argument("--depth-scale", type=float, default=1e-3, help="metres per unit of 16-bit .png depth")
+    parser.add_argument("--min-shared", type=int, default=30, help="fewest shared 3D points of a pair")
+    parser.add_argument("--min-overlap", type=float, default=0.1, help="smallest shared / smaller image's points")
+    parser.add_argument("--max-overlap", type=float, default=0.9, help="largest shared / smaller image's points")
+    parser.add_argument("--max-pairs", type=int, default=0, help="keep the N most overlapping pairs (0: all)")
+    parser.add_argument("--min-points", type=int, default=100, help="fewest 3D points to estimate the scale")
+    parser.add_argument("--max-spread", type=float, default=0.1, help="largest relative MAD of the scale")
+    args = parser.parse_args(argv)
+    try:
+        summary = convert(
+            args.model_dir,
+            args.image_dir,
+            args.depth,
+            args.out,
+            link=args.link,
+            mvs=args.mvs,
+            depth_scale=args.depth_scale,
+            min_shared=args.min_shared,
+            min_overlap=args.min_overlap,
+            max_overlap=args.max_overlap,
+            max_pairs=args.max_pairs,
+            min_points=args.min_points,
+            max_spread=args.max_spread,
+            overwrite=args.overwrite,
+        )
+    except (ConversionError, SampleError, FileNotFoundError, ImportError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(json.dumps({k: summary[k] for k in ("written", "pairs", "scale", "measured_scale", "scale_spread")}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
