@@ -262,3 +262,22 @@ def test_train_py_fine_tunes_on_the_converted_layout(inputs, tmp_path):
     noise = max(losses[-8:].std(), 0.4)
     print(f"loss {first:.3f} -> {last:.3f} (first 3 / last 6 steps), noise {noise:.3f}: {np.round(losses, 2).tolist()}")
     assert last < first - 5 * noise and last < 0.5 * first, losses
+
+
+@needs_pycolmap
+def test_binary_model_as_calibrate_writes_it_gives_the_same_layout(inputs, tmp_path):
+    binary = str(tmp_path / "sparse" / "0")  # calibrate.py's OUT/sparse/0 is a binary model
+    os.makedirs(binary)
+    pycolmap.Reconstruction(inputs["scaled"]).write_binary(binary)
+    assert os.path.isfile(os.path.join(binary, "images.bin"))
+    a, b = str(tmp_path / "a"), str(tmp_path / "b")
+    sa = from_colmap.convert(inputs["scaled"], inputs["images"], inputs["npy"], a, log=print)
+    sb = from_colmap.convert(binary, inputs["images"], inputs["npy"], b, log=print)
+    assert open(os.path.join(a, "pairs.txt")).read() == open(os.path.join(b, "pairs.txt")).read()
+    assert sa["scale"] == pytest.approx(sb["scale"], rel=1e-12) and sa["pairs"] == sb["pairs"] > 0
+    for name in os.listdir(os.path.join(a, "images")):
+        if name.endswith(".npz"):
+            with np.load(os.path.join(a, "images", name)) as fa, np.load(os.path.join(b, "images", name)) as fb:
+                assert np.allclose(fa["intrinsics"], fb["intrinsics"]) and np.allclose(fa["cam2world"], fb["cam2world"])
+    with pytest.raises(from_colmap.ConversionError, match="would contain the input"):
+        from_colmap.convert(binary, inputs["images"], inputs["npy"], str(tmp_path), overwrite=True)
