@@ -209,8 +209,9 @@ def convert(
     if not views:
         raise ConversionError(f"{model_dir}: the model has no registered image")
 
-    # Views with a depth map; their depth, read and checked against the image size.
-    kept, depths, kinds, no_depth = [], [], set(), []
+    # Views with a depth map, checked against the image size; the ratios of the scale. One depth map in
+    # memory at a time (read again when written).
+    kept, depth_paths, ratios, kinds, no_depth = [], [], [], set(), []
     for v in views:
         if any(c.isspace() for c in v.name):
             raise ConversionError(f"image name {v.name!r} has white space (pairs.txt separates names by spaces)")
@@ -226,7 +227,8 @@ def convert(
                 "(compute the depth maps at the image size: patch_match_stereo --PatchMatchStereo.max_image_size -1)"
             )
         kept.append(v)
-        depths.append(np.where(depth > 0, depth, 0).astype(np.float32))
+        depth_paths.append(path)
+        ratios.append(depth_ratios(v, depth, points))
         kinds.add(kind)
     if not kept:
         raise ConversionError(
@@ -237,17 +239,17 @@ def convert(
         raise ConversionError(f"{depth_dir} mixes COLMAP MVS depth maps with other depth files: use one kind")
     kind = kinds.pop()
 
-    ratios = np.concatenate([depth_ratios(v, d, points) for v, d in zip(kept, depths)])
+    ratios = np.concatenate(ratios)
     if len(ratios) < min_points:
         raise ConversionError(
-            f"only {len(ratios)} 3D points of the model fall on valid depth (--min-points {min_points}): the scale "
+            f"only {len(ratios)} observations of 3D points fall on valid depth (--min-points {min_points}): the scale "
             "between the model and the depth maps cannot be estimated"
         )
     measured, spread = robust_scale(ratios)
     if spread > max_spread:
         raise ConversionError(
             f"the depth maps and the model do not agree: depth/model ratio {measured:.4g} with a relative spread "
-            f"of {spread:.3g} over {len(ratios)} points (--max-spread {max_spread}); are these the depth maps of "
+            f"of {spread:.3g} over {len(ratios)} observations (--max-spread {max_spread}); are these the depth maps of "
             "these images, at this image size?"
         )
     if kind == "mvs" and abs(measured - 1) > max_spread:
@@ -276,7 +278,7 @@ def convert(
     tmp = os.path.join(parent, f".{os.path.basename(os.path.abspath(out))}.tmp{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     try:
-        for v, depth in zip(kept, depths):
+        for v, depth_path in zip(kept, depth_paths):
             src = os.path.join(image_dir, v.name)
             image = read_image(src)  # SampleError names a missing or broken image
             if image.shape[:2] != (v.height, v.width):
@@ -291,7 +293,8 @@ def convert(
             T[:3, 3] *= scale
             stem = os.path.splitext(dst)[0]
             np.savez(stem + ".npz", intrinsics=v.K, cam2world=T)
-            np.save(stem + ".npy", depth)
+            depth = read_depth(depth_path, depth_scale)
+            np.save(stem + ".npy", np.where(depth > 0, depth, 0).astype(np.float32))
         lines = [f"images/{kept[i].name} images/{kept[j].name}" for i, j, _, _ in pairs]
         atomic_write_text(os.path.join(tmp, "pairs.txt"), "\n".join(lines) + "\n")
         summary = {
@@ -327,7 +330,7 @@ def convert(
     log(
         f"{len(kept)}/{len(views)} images with depth ({kind}), {len(pairs)} pairs (overlap "
         f"{summary['overlap_range'][0]:.2f}-{summary['overlap_range'][1]:.2f}); scale {scale:.6g} "
-        f"(measured {measured:.6g}, spread {spread:.3g} over {len(ratios)} points) -> {out}"
+        f"(measured {measured:.6g}, spread {spread:.3g} over {len(ratios)} observations) -> {out}"
     )
     return summary
 
@@ -350,7 +353,9 @@ def main(argv=None) -> int:
     parser.add_argument("--min-overlap", type=float, default=0.1, help="smallest shared / smaller image's points")
     parser.add_argument("--max-overlap", type=float, default=0.9, help="largest shared / smaller image's points")
     parser.add_argument("--max-pairs", type=int, default=0, help="keep the N most overlapping pairs (0: all)")
-    parser.add_argument("--min-points", type=int, default=100, help="fewest 3D points to estimate the scale")
+    parser.add_argument(
+        "--min-points", type=int, default=100, help="fewest observations of 3D points on depth for the scale"
+    )
     parser.add_argument("--max-spread", type=float, default=0.1, help="largest relative MAD of the scale")
     args = parser.parse_args(argv)
     try:
