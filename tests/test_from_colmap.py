@@ -241,7 +241,7 @@ TRAIN_STEPS = 24
 
 
 @needs_pycolmap
-@pytest.mark.slow  # one compile of the tiny warp-head step: ~1 min on 2 free cores, minutes when they are shared
+@pytest.mark.slow  # a tiny warp-head compile + 24 steps: 650 s measured on 2 cores shared with other jobs
 def test_train_py_fine_tunes_on_the_converted_layout(inputs, tmp_path):
     import train as cli
 
