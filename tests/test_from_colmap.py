@@ -16,7 +16,7 @@ from spider_jax.data import from_colmap
 from spider_jax.data.sources import GenericPairs, read_depth
 from spider_jax.geometry.gt import get_gt_warp
 from spider_jax.io import FileFormatError, read_colmap_array, write_colmap_array
-from spider_jax.sfm import synthetic as scenes  # moves to spider_jax.testing.scenes
+from spider_jax.testing import scenes
 
 try:
     import pycolmap
