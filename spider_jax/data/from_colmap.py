@@ -35,6 +35,7 @@ import json
 import os
 import shutil
 import sys
+from typing import NamedTuple
 
 import numpy as np
 
@@ -183,44 +184,103 @@ def _check_out(out: str, inputs: list[str], overwrite: bool) -> None:
         raise ConversionError(f"--out {out} exists and is not a folder")
 
 
+@dataclasses.dataclass(frozen=True)
+class ConversionOptions:
+    """How :func:`convert` runs (the command's options, module docstring).
+
+    Attributes:
+      link: ``copy`` or ``symlink``: how the images get into ``out``.
+      mvs: the preferred COLMAP MVS depth map, ``geometric`` or ``photometric``.
+      depth_scale: metres per unit of 16-bit ``.png`` depth.
+      min_shared, min_overlap, max_overlap: the co-visibility filter of a pair; max_pairs: keep the N most
+        overlapping pairs (0: all).
+      min_points: fewest observations of 3D points on valid depth for the scale; max_spread: largest relative
+        MAD of the scale (and, for MVS depth, largest distance of the measured scale from 1).
+      overwrite: replace a non-empty ``out``.
+    """
+
+    link: str = "copy"
+    mvs: str = "geometric"
+    depth_scale: float = 1e-3
+    min_shared: int = 30
+    min_overlap: float = 0.1
+    max_overlap: float = 0.9
+    max_pairs: int = 0
+    min_points: int = 100
+    max_spread: float = 0.1
+    overwrite: bool = False
+
+
+class _Depths(NamedTuple):
+    """The views with a depth map, their depth files, the depth/model ratios of the scale, the depth kind."""
+
+    views: list[View]
+    paths: list[str]
+    ratios: np.ndarray
+    kind: str
+    without: list[str]  # names of the registered images without a depth map
+
+
+class _Scale(NamedTuple):
+    scale: float  # what the poses are multiplied by
+    measured: float
+    spread: float
+
+
 def convert(
     model_dir: str,
     image_dir: str,
     depth_dir: str,
     out: str,
+    options: ConversionOptions | None = None,
     *,
-    link: str = "copy",
-    mvs: str = "geometric",
-    depth_scale: float = 1e-3,
-    min_shared: int = 30,
-    min_overlap: float = 0.1,
-    max_overlap: float = 0.9,
-    max_pairs: int = 0,
-    min_points: int = 100,
-    max_spread: float = 0.1,
-    overwrite: bool = False,
     log=print,
+    **overrides,
 ) -> dict:
-    """Write the layout (module docstring) into ``out``; returns the summary written to ``from_colmap.json``."""
-    if link not in ("copy", "symlink"):
-        raise ValueError(f"link must be 'copy' or 'symlink', got {link!r}")
-    _check_out(out, [model_dir, image_dir, depth_dir], overwrite)
+    """Write the layout (module docstring) into ``out``; returns the summary written to ``from_colmap.json``.
+
+    ``options``: :class:`ConversionOptions` (default: its defaults); ``overrides`` replace its fields, e.g.
+    ``convert(model, images, depth, out, max_overlap=1.0, link="symlink")``.
+    """
+    opts = dataclasses.replace(options or ConversionOptions(), **overrides)
+    views, points = _read_inputs(model_dir, image_dir, depth_dir, out, opts)
+    depths = _depth_maps(views, points, depth_dir, opts)
+    scale = _scale(depths, opts)
+    pairs = _pairs(depths.views, opts)
+    summary = _summary((model_dir, image_dir, depth_dir), len(views), depths, scale, pairs, opts)
+    _write_layout(out, image_dir, depths, scale.scale, pairs, summary, opts)
+    log(
+        f"{len(depths.views)}/{len(views)} images with depth ({depths.kind}), {len(pairs)} pairs (overlap "
+        f"{summary['overlap_range'][0]:.2f}-{summary['overlap_range'][1]:.2f}); scale {scale.scale:.6g} "
+        f"(measured {scale.measured:.6g}, spread {scale.spread:.3g} over {len(depths.ratios)} observations) -> {out}"
+    )
+    return summary
+
+
+def _read_inputs(model_dir, image_dir, depth_dir, out, opts: ConversionOptions):
+    """The checked options and ``out``, then the model's registered views and 3D points (:func:`read_model`)."""
+    if opts.link not in ("copy", "symlink"):
+        raise ValueError(f"link must be 'copy' or 'symlink', got {opts.link!r}")
+    _check_out(out, [model_dir, image_dir, depth_dir], opts.overwrite)
     views, points = read_model(model_dir)
     if not views:
         raise ConversionError(f"{model_dir}: the model has no registered image")
+    return views, points
 
-    # Views with a depth map, checked against the image size; the ratios of the scale. One depth map in
-    # memory at a time (read again when written).
+
+def _depth_maps(views: list[View], points: dict[int, np.ndarray], depth_dir: str, opts: ConversionOptions) -> _Depths:
+    """The views with a depth map, checked against the image size, and the ratios of the scale. One depth map
+    in memory at a time (read again when written)."""
     kept, depth_paths, ratios, kinds, no_depth = [], [], [], set(), []
     for v in views:
         if any(c.isspace() for c in v.name):
             raise ConversionError(f"image name {v.name!r} has white space (pairs.txt separates names by spaces)")
-        found = find_depth(depth_dir, v.name, mvs)
+        found = find_depth(depth_dir, v.name, opts.mvs)
         if found is None:
             no_depth.append(v.name)
             continue
         path, kind = found
-        depth = read_depth(path, depth_scale)
+        depth = read_depth(path, opts.depth_scale)
         if depth.shape != (v.height, v.width):
             raise ConversionError(
                 f"{path}: depth map {depth.shape[1]}x{depth.shape[0]} differs from the camera's {v.width}x{v.height} "
@@ -237,9 +297,12 @@ def convert(
         )
     if len(kinds) > 1:
         raise ConversionError(f"{depth_dir} mixes COLMAP MVS depth maps with other depth files: use one kind")
-    kind = kinds.pop()
+    return _Depths(kept, depth_paths, np.concatenate(ratios), kinds.pop(), no_depth)
 
-    ratios = np.concatenate(ratios)
+
+def _scale(depths: _Depths, opts: ConversionOptions) -> _Scale:
+    """The model-to-depth scale (module docstring), checked; 1 for COLMAP MVS depth."""
+    ratios, min_points, max_spread = depths.ratios, opts.min_points, opts.max_spread
     if len(ratios) < min_points:
         raise ConversionError(
             f"only {len(ratios)} observations of 3D points fall on valid depth (--min-points {min_points}): the scale "
@@ -252,40 +315,68 @@ def convert(
             f"of {spread:.3g} over {len(ratios)} observations (--max-spread {max_spread}); are these the depth maps of "
             "these images, at this image size?"
         )
-    if kind == "mvs" and abs(measured - 1) > max_spread:
+    if depths.kind == "mvs" and abs(measured - 1) > max_spread:
         raise ConversionError(
             f"COLMAP MVS depth maps should be in the model's own scale, but depth/model = {measured:.4g} "
             f"(spread {spread:.3g}): were they computed from another model?"
         )
-    scale = 1.0 if kind == "mvs" else measured
+    return _Scale(1.0 if depths.kind == "mvs" else measured, measured, spread)
 
-    pairs = covisible_pairs(kept, min_shared, min_overlap, max_overlap, max_pairs)
+
+def _pairs(kept: list[View], opts: ConversionOptions) -> list[tuple[int, int, int, float]]:
+    """:func:`covisible_pairs` of the kept views (at least one), whose stems must differ."""
+    pairs = covisible_pairs(kept, opts.min_shared, opts.min_overlap, opts.max_overlap, opts.max_pairs)
     if not pairs:
         raise ConversionError(
-            f"no image pair passes the co-visibility filter (--min-shared {min_shared}, --min-overlap "
-            f"{min_overlap}, --max-overlap {max_overlap}) among {len(kept)} images"
+            f"no image pair passes the co-visibility filter (--min-shared {opts.min_shared}, --min-overlap "
+            f"{opts.min_overlap}, --max-overlap {opts.max_overlap}) among {len(kept)} images"
         )
-
     stems = {}
     for v in kept:
         stem = os.path.splitext(v.name)[0]
         if stem in stems:
             raise ConversionError(f"images {stems[stem]} and {v.name} share the stem {stem} (one camera/depth file)")
         stems[stem] = v.name
+    return pairs
 
+
+def _summary(inputs, registered: int, depths: _Depths, scale: _Scale, pairs, opts: ConversionOptions) -> dict:
+    """``from_colmap.json``: the ``(model, images, depth)`` folders, the counts, the scale, the options."""
+    model_dir, image_dir, depth_dir = inputs
+    return {
+        "model": os.path.abspath(model_dir),
+        "images": os.path.abspath(image_dir),
+        "depth": os.path.abspath(depth_dir),
+        "depth_kind": depths.kind,
+        "registered": registered,
+        "written": len(depths.views),
+        "without_depth": depths.without,
+        "pairs": len(pairs),
+        "overlap_range": [min(p[3] for p in pairs), max(p[3] for p in pairs)],
+        "scale": scale.scale,
+        "measured_scale": scale.measured,
+        "scale_spread": scale.spread,
+        "scale_points": len(depths.ratios),
+        "options": {k: v for k, v in dataclasses.asdict(opts).items() if k != "overwrite"},
+    }
+
+
+def _write_layout(out: str, image_dir: str, depths: _Depths, scale: float, pairs, summary: dict, opts) -> None:
+    """Images, cameras (poses times ``scale``), depth, ``pairs.txt`` and ``from_colmap.json`` into a temporary
+    folder beside ``out``, which then replaces ``out``."""
     parent = os.path.dirname(os.path.abspath(out))
     os.makedirs(parent, exist_ok=True)
     tmp = os.path.join(parent, f".{os.path.basename(os.path.abspath(out))}.tmp{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     try:
-        for v, depth_path in zip(kept, depth_paths):
+        for v, depth_path in zip(depths.views, depths.paths):
             src = os.path.join(image_dir, v.name)
             image = read_image(src)  # SampleError names a missing or broken image
             if image.shape[:2] != (v.height, v.width):
                 raise ConversionError(f"{src}: image {image.shape[1]}x{image.shape[0]}, camera {v.width}x{v.height}")
             dst = os.path.join(tmp, "images", v.name)
             os.makedirs(os.path.dirname(dst), exist_ok=True)
-            if link == "symlink":
+            if opts.link == "symlink":
                 os.symlink(os.path.abspath(src), dst)
             else:
                 shutil.copy2(src, dst)
@@ -293,46 +384,14 @@ def convert(
             T[:3, 3] *= scale
             stem = os.path.splitext(dst)[0]
             np.savez(stem + ".npz", intrinsics=v.K, cam2world=T)
-            depth = read_depth(depth_path, depth_scale)
+            depth = read_depth(depth_path, opts.depth_scale)
             np.save(stem + ".npy", np.where(depth > 0, depth, 0).astype(np.float32))
-        lines = [f"images/{kept[i].name} images/{kept[j].name}" for i, j, _, _ in pairs]
+        lines = [f"images/{depths.views[i].name} images/{depths.views[j].name}" for i, j, _, _ in pairs]
         atomic_write_text(os.path.join(tmp, "pairs.txt"), "\n".join(lines) + "\n")
-        summary = {
-            "model": os.path.abspath(model_dir),
-            "images": os.path.abspath(image_dir),
-            "depth": os.path.abspath(depth_dir),
-            "depth_kind": kind,
-            "registered": len(views),
-            "written": len(kept),
-            "without_depth": no_depth,
-            "pairs": len(pairs),
-            "overlap_range": [min(p[3] for p in pairs), max(p[3] for p in pairs)],
-            "scale": scale,
-            "measured_scale": measured,
-            "scale_spread": spread,
-            "scale_points": len(ratios),
-            "options": {
-                "link": link,
-                "mvs": mvs,
-                "depth_scale": depth_scale,
-                "min_shared": min_shared,
-                "min_overlap": min_overlap,
-                "max_overlap": max_overlap,
-                "max_pairs": max_pairs,
-                "min_points": min_points,
-                "max_spread": max_spread,
-            },
-        }
         atomic_write_json(os.path.join(tmp, "from_colmap.json"), summary)
         replace_dir(tmp, out)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    log(
-        f"{len(kept)}/{len(views)} images with depth ({kind}), {len(pairs)} pairs (overlap "
-        f"{summary['overlap_range'][0]:.2f}-{summary['overlap_range'][1]:.2f}); scale {scale:.6g} "
-        f"(measured {measured:.6g}, spread {spread:.3g} over {len(ratios)} observations) -> {out}"
-    )
-    return summary
 
 
 def main(argv=None) -> int:
@@ -358,23 +417,20 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--max-spread", type=float, default=0.1, help="largest relative MAD of the scale")
     args = parser.parse_args(argv)
+    options = ConversionOptions(
+        link=args.link,
+        mvs=args.mvs,
+        depth_scale=args.depth_scale,
+        min_shared=args.min_shared,
+        min_overlap=args.min_overlap,
+        max_overlap=args.max_overlap,
+        max_pairs=args.max_pairs,
+        min_points=args.min_points,
+        max_spread=args.max_spread,
+        overwrite=args.overwrite,
+    )
     try:
-        summary = convert(
-            args.model_dir,
-            args.image_dir,
-            args.depth,
-            args.out,
-            link=args.link,
-            mvs=args.mvs,
-            depth_scale=args.depth_scale,
-            min_shared=args.min_shared,
-            min_overlap=args.min_overlap,
-            max_overlap=args.max_overlap,
-            max_pairs=args.max_pairs,
-            min_points=args.min_points,
-            max_spread=args.max_spread,
-            overwrite=args.overwrite,
-        )
+        summary = convert(args.model_dir, args.image_dir, args.depth, args.out, options)
     except (ConversionError, SampleError, FileNotFoundError, ImportError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
