@@ -1,20 +1,32 @@
 """Per-pair match cache on disk: ``OUT/matches/<key>.npz``, written atomically, so that an interrupted
 run resumes where it stopped and re-mapping never re-matches.
 
+An entry is written to ``<key>.npz.tmp<pid>``, flushed to disk and renamed; a writer killed mid-write
+leaves only that temporary (removed by the next run once it is an hour old, and never read). An entry
+that is cut short anyway (a file system that lost unflushed data in a crash) is not a valid zip file:
+:meth:`MatchCache.has` reports it missing, so the pair is matched again and the entry replaced.
+
 The cache is bound to the matcher's configuration (``OUT/matches/config.json``): a run with another
 matcher or other settings refuses to mix its matches with the cached ones.
 """
 
 from __future__ import annotations
 
+import glob
 import hashlib
 import json
 import os
+import time
+import zipfile
 
 import numpy as np
 
 from spider_jax.io import atomic_write_json
 from spider_jax.sfm import CalibrationError
+
+
+_FIELDS = {"name0.npy", "name1.npy", "kpts0.npy", "kpts1.npy", "conf.npy"}
+STALE_TMP_S = 3600  # a temporary this old belongs to a killed writer (a put takes milliseconds)
 
 
 class MatchCache:
@@ -35,26 +47,49 @@ class MatchCache:
                 )
         else:
             atomic_write_json(cfg_path, self.config)
+        self._remove_stale_temporaries()
+
+    def _remove_stale_temporaries(self) -> None:
+        now = time.time()
+        for tmp in glob.glob(os.path.join(self.dir, "*.tmp*")):
+            try:
+                if now - os.path.getmtime(tmp) > STALE_TMP_S:
+                    os.remove(tmp)
+            except OSError:  # another process removed it first
+                pass
 
     def path(self, name0: str, name1: str) -> str:
         key = hashlib.sha1(f"{name0}\0{name1}".encode()).hexdigest()[:20]
         return os.path.join(self.dir, f"{key}.npz")
 
     def has(self, name0: str, name1: str) -> bool:
-        return os.path.exists(self.path(name0, name1))
+        """Whether the pair has a complete entry (a zip with every field: one cut short has no central
+        directory, so this reads only the end of the file)."""
+        try:
+            with zipfile.ZipFile(self.path(name0, name1)) as z:
+                return _FIELDS <= set(z.namelist())
+        except (OSError, zipfile.BadZipFile, ValueError):
+            return False
 
     def put(self, name0: str, name1: str, kpts0, kpts1, conf) -> None:
         path = self.path(name0, name1)
-        tmp = f"{path[:-4]}.tmp{os.getpid()}.npz"
-        np.savez(
-            tmp,
-            name0=np.array(name0),
-            name1=np.array(name1),
-            kpts0=np.asarray(kpts0, np.float32).reshape(-1, 2),
-            kpts1=np.asarray(kpts1, np.float32).reshape(-1, 2),
-            conf=np.asarray(conf, np.float32).reshape(-1),
-        )
-        os.replace(tmp, path)
+        tmp = f"{path}.tmp{os.getpid()}"
+        try:
+            with open(tmp, "wb") as f:
+                np.savez(
+                    f,
+                    name0=np.array(name0),
+                    name1=np.array(name1),
+                    kpts0=np.asarray(kpts0, np.float32).reshape(-1, 2),
+                    kpts1=np.asarray(kpts1, np.float32).reshape(-1, 2),
+                    conf=np.asarray(conf, np.float32).reshape(-1),
+                )
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.remove(tmp)
 
     def get(self, name0: str, name1: str):
         """``(kpts0 [n, 2], kpts1 [n, 2], conf [n])`` of a cached pair."""
@@ -64,5 +99,5 @@ class MatchCache:
                 if str(f["name0"]) != name0 or str(f["name1"]) != name1:
                     raise CalibrationError(f"{path}: holds the pair {f['name0']} / {f['name1']}, not {name0} / {name1}")
                 return f["kpts0"], f["kpts1"], f["conf"]
-        except (OSError, ValueError, KeyError, EOFError) as e:
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
             raise CalibrationError(f"{path}: unreadable cached matches ({e}); delete it to re-match the pair") from e

@@ -6,8 +6,10 @@ whose ``match_batch`` runs same-size pairs as one forward, split over the data m
 devices), SIFT (:class:`CachedSiftMatcher`) or the synthetic oracle. Pairs are sorted by image sizes
 before batching so that same-size pairs share a forward. Each batch's dense outputs are reduced to
 sparse matches and written to disk before the next batch runs, so memory stays flat in the number of
-images and pairs. Under ``jax.distributed`` each process matches every ``process_count``-th missing pair
-into the same cache (``OUT`` must be on a file system all hosts share), then all wait at a barrier.
+images and pairs. Under ``jax.distributed`` every process lists the missing pairs (before a barrier, so
+that all see the same cache), matches every ``process_count``-th of them into the same cache (``OUT``
+must be on a file system all hosts share), then all wait at a barrier. A resumed run (any number of
+processes) matches only what is missing, so a run whose process was killed resumes where it stopped.
 """
 
 from __future__ import annotations
@@ -77,8 +79,11 @@ def match_pairs_to_cache(images, pairs, matcher, cache, *, batch: int = 1, seed:
     """Match every pair ``(i, j)`` of ``pairs`` missing from ``cache``. Returns counts and timings."""
     import jax
 
-    todo = [(k, i, j) for k, (i, j) in enumerate(pairs) if not cache.has(images[i].name, images[j].name)]
+    from spider_jax import distributed
+
     rank, count = jax.process_index(), jax.process_count()
+    todo = [(k, i, j) for k, (i, j) in enumerate(pairs) if not cache.has(images[i].name, images[j].name)]
+    distributed.barrier()  # every process lists the missing pairs before any writes one: one list, split once
     todo.sort(key=lambda t: ((images[t[1]].height, images[t[1]].width), (images[t[2]].height, images[t[2]].width)))
     mine = todo[rank::count]
     bar = progress(len(mine), "match") if progress and mine else None
@@ -99,8 +104,6 @@ def match_pairs_to_cache(images, pairs, matcher, cache, *, batch: int = 1, seed:
             bar.update(len(chunk))
     seconds = time.perf_counter() - t0
     if count > 1:
-        from spider_jax import distributed
-
         distributed.barrier()
         missing = [(i, j) for i, j in pairs if not cache.has(images[i].name, images[j].name)]
         if missing:

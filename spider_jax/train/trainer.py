@@ -193,12 +193,32 @@ def restore_latest(mgr: ocp.CheckpointManager, state: dict, pipeline: str, same:
 
 
 def _truncate_log(workdir: str, step: int) -> None:
-    """Drop metric rows after ``step`` (written by a run that stopped before its next checkpoint)."""
+    """Drop metric rows after ``step`` (written by a run that stopped before its next checkpoint), and
+    any line that is not a complete JSON row (the last line of a run killed mid-write); every complete
+    row up to ``step`` is kept. The file is replaced atomically, so a second kill leaves the old one."""
+    from spider_jax.io import atomic_write_text  # local: keeps this function's change self-contained
+
     path = os.path.join(workdir, "metrics.jsonl")
-    if os.path.exists(path) and jax.process_index() == 0:
-        rows = [r for r in open(path) if json.loads(r)["step"] <= step]
-        with open(path, "w") as f:
-            f.writelines(rows)
+    if not os.path.exists(path) or jax.process_index() != 0:
+        return
+    with open(path, "rb") as f:
+        lines = f.read().decode("utf-8", errors="replace").splitlines()
+    rows, torn = [], 0
+    for line in lines:
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+            keep = isinstance(row, dict) and isinstance(row.get("step"), int)
+        except ValueError:
+            keep = False
+        if not keep:
+            torn += 1
+        elif row["step"] <= step:
+            rows.append(line + "\n")
+    if torn:
+        log.warning("%s: dropped %d incomplete line(s) (a run killed mid-write)", path, torn)
+    atomic_write_text(path, "".join(rows))
 
 
 # ----------------------------------------------------------------------------------------------------------
