@@ -2,7 +2,8 @@
 
     python calibrate.py IMAGES_DIR --out OUT_DIR [--matcher spider --weights DIR | --matcher sift]
         [--pairs exhaustive | sequential:K | retrieval:K] [--mapper incremental | global]
-        [--camera-model PINHOLE|SIMPLE_RADIAL|OPENCV] [--single-camera] [--res low|high] [--gt MODEL_DIR]
+        [--camera-model PINHOLE|SIMPLE_RADIAL|OPENCV] [--camera-mode auto|single|per-folder|per-image]
+        [--res low|high] [--gt MODEL_DIR]
 
 Writes ``OUT_DIR/database.db``, ``OUT_DIR/sparse/0`` (COLMAP model, binary and text; open it with
 ``pycolmap.Reconstruction`` or the COLMAP GUI: File > Import model) and ``OUT_DIR/summary.json``. Matches
@@ -33,7 +34,10 @@ def parse_args(argv=None):
     ap.add_argument("--pairs", default="exhaustive", help="exhaustive | sequential:K | retrieval:K")
     ap.add_argument("--mapper", default="incremental", choices=("incremental", "global"))
     ap.add_argument("--camera-model", default="SIMPLE_RADIAL", choices=("PINHOLE", "SIMPLE_RADIAL", "OPENCV"))
-    ap.add_argument("--single-camera", action="store_true", help="one camera shared by all images")
+    ap.add_argument("--camera-mode", default="auto", choices=("auto", "single", "per-folder", "per-image"),
+                    help="which images share a camera: auto (EXIF make/model/focal and size; without EXIF, "
+                    "folder and size), single, per-folder (folder and size), per-image")  # fmt: skip
+    ap.add_argument("--single-camera", action="store_true", help="= --camera-mode single")
     ap.add_argument("--camera-params", default="", help="known intrinsics, COLMAP's parameter list of the model")
     ap.add_argument("--res", default="low", choices=("low", "high"), help="SPIDER: 512, or 512 + 1600 refinement")
     ap.add_argument("--num-matches", type=int, default=5000, help="SPIDER warp samples per pair")
@@ -68,7 +72,8 @@ def main(argv=None) -> int:
         )  # fmt: skip
         options = CalibrationOptions(
             pairs=args.pairs, mapper=args.mapper, camera_model=args.camera_model, single_camera=args.single_camera,
-            camera_params=args.camera_params, gt_dir=args.gt, cell=args.cell, min_conf=args.min_conf,
+            camera_mode=args.camera_mode, camera_params=args.camera_params, gt_dir=args.gt, cell=args.cell,
+            min_conf=args.min_conf,
             batch=args.batch or n_dev, seed=args.seed, progress=not args.no_progress, config=extra,
             max_error=args.max_error, rematch=args.rematch, min_registered=args.min_registered,
         )  # fmt: skip

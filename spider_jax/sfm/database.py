@@ -3,10 +3,11 @@
 API facts relied on (pycolmap 4.2.1): ``Database.open(path)`` creates the file; ``import_images(db,
 image_dir, CameraMode, image_names, ImageReaderOptions)`` reads each image's size and EXIF focal length
 (else ``default_focal_length_factor * max(W, H)``, COLMAP's prior) and writes cameras, images and the
-4.x trivial rigs and frames; ``ImageReaderOptions.camera_params`` fixes known intrinsics (a prior focal
-length); ``write_keypoints(image_id, float32 [n, 2])`` (pixel centres at ``+0.5``, this project's
-convention) and ``write_matches(id1, id2, uint32 [m, 2])``; ``verify_matches(db, pairs_txt,
-TwoViewGeometryOptions)`` writes the two-view geometries of the listed image-name pairs.
+4.x trivial rigs and frames (with ``CameraMode.SINGLE``, one new camera per call: how the camera
+groups of :mod:`spider_jax.sfm.cameras` are imported); ``ImageReaderOptions.camera_params`` fixes known
+intrinsics (a prior focal length); ``write_keypoints(image_id, float32 [n, 2])`` (pixel centres at
+``+0.5``, this project's convention) and ``write_matches(id1, id2, uint32 [m, 2])``;
+``verify_matches(db, pairs_txt, TwoViewGeometryOptions)`` writes the two-view geometries of the listed image-name pairs.
 """
 
 from __future__ import annotations
@@ -42,11 +43,15 @@ def params_from_K(K, model: str) -> list[float]:
     raise ValueError(f"camera model {model!r}: use one of {CAMERA_MODELS}")
 
 
-def create_database(db_path, image_dir, images, *, camera_model="SIMPLE_RADIAL", single_camera=False,
-                    camera_params: str = "", intrinsics: dict | None = None) -> dict:  # fmt: skip
+def create_database(db_path, image_dir, images, *, camera_model="SIMPLE_RADIAL", camera_mode="auto",
+                    single_camera=False, camera_params: str = "", intrinsics: dict | None = None,
+                    groups=None) -> dict:  # fmt: skip
     """A new database with ``images`` (:class:`~spider_jax.sfm.images.ImageInfo`). Returns name -> image id.
 
     Args:
+      camera_mode: which images share a camera (:mod:`spider_jax.sfm.cameras`); ``single_camera=True``
+        is ``camera_mode='single'``. groups: :func:`~spider_jax.sfm.cameras.camera_groups`' result, when
+        already computed. Each group is imported with COLMAP's ``CameraMode.SINGLE``: one camera each.
       camera_params: COLMAP's parameter string of ``camera_model`` for every image (known intrinsics).
       intrinsics: name -> OpenCV ``K [3, 3]`` of known per-image intrinsics (overrides ``camera_params``).
     """
@@ -60,9 +65,13 @@ def create_database(db_path, image_dir, images, *, camera_model="SIMPLE_RADIAL",
     options.camera_model = camera_model
     if camera_params:
         options.camera_params = camera_params
-    mode = pycolmap.CameraMode.SINGLE if single_camera else pycolmap.CameraMode.PER_IMAGE
+    if groups is None:
+        from spider_jax.sfm.cameras import camera_groups
+
+        groups = camera_groups(images, "single" if single_camera else camera_mode, intrinsics)
     try:
-        pycolmap.import_images(str(db_path), str(image_dir), mode, [im.name for im in images], options)
+        for _, names in groups:
+            pycolmap.import_images(str(db_path), str(image_dir), pycolmap.CameraMode.SINGLE, names, options)
     except ValueError as e:
         raise CalibrationError(f"COLMAP could not import the images of {image_dir}: {e}") from e
     db = pycolmap.Database.open(str(db_path))
@@ -87,6 +96,15 @@ def create_database(db_path, image_dir, images, *, camera_model="SIMPLE_RADIAL",
     finally:
         db.close()
     return ids
+
+
+def camera_ids(db_path) -> dict:
+    """Image name -> camera id of a database."""
+    db = require_pycolmap().Database.open(str(db_path))
+    try:
+        return {im.name: im.camera_id for im in db.read_all_images()}
+    finally:
+        db.close()
 
 
 def write_features(db_path, ids: dict, names, keypoints, pair_iter) -> dict:

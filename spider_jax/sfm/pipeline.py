@@ -29,6 +29,7 @@ import numpy as np
 from spider_jax.io import atomic_write_json
 from spider_jax.sfm import CalibrationError
 from spider_jax.sfm.cache import MatchCache
+from spider_jax.sfm.cameras import camera_groups
 from spider_jax.sfm.features import KeypointIndex
 from spider_jax.sfm.images import ImageInfo, list_images
 from spider_jax.sfm.matching import match_pairs_to_cache
@@ -43,6 +44,9 @@ class CalibrationOptions:
 
     Attributes:
       pairs: ``exhaustive``, ``sequential:K`` or ``retrieval:K``. mapper: ``incremental`` or ``global``.
+      camera_mode: which images share a camera: ``auto`` (EXIF make, model, focal length and image
+        size; without an EXIF focal length, folder and image size), ``single``, ``per-folder``,
+        ``per-image`` (:mod:`spider_jax.sfm.cameras`). single_camera: ``True`` is ``camera_mode='single'``.
       camera_params: COLMAP parameter string of ``camera_model`` (known intrinsics for every image).
       intrinsics: name -> OpenCV ``K`` of known per-image intrinsics.
       gt_dir: a COLMAP model with the true poses: adds ``scores`` to the summary.
@@ -60,6 +64,7 @@ class CalibrationOptions:
     pairs: str = "exhaustive"
     mapper: str = "incremental"
     camera_model: str = "SIMPLE_RADIAL"
+    camera_mode: str = "auto"
     single_camera: bool = False
     camera_params: str = ""
     intrinsics: Mapping[str, Any] | None = None
@@ -105,6 +110,8 @@ class _Run:
     seconds: dict
     progress: Any = None
     images: list[ImageInfo] = dataclasses.field(default_factory=list)
+    camera_groups: list = dataclasses.field(default_factory=list)  # [(key, [names])], one per camera
+    cameras: dict = dataclasses.field(default_factory=dict)  # the summary's "cameras"
 
     @property
     def names(self) -> list[str]:
@@ -180,6 +187,10 @@ def _run_stages(run: _Run) -> dict:
 
 
 # ---------------------------------------------------------------------------------------------- stages
+def _camera_mode(opts: CalibrationOptions) -> str:
+    return "single" if opts.single_camera else opts.camera_mode
+
+
 def _images(run: _Run, main: bool) -> list[ImageInfo]:
     """Check the options and the folder before hours of matching; clear an earlier run's outputs."""
     import jax
@@ -192,6 +203,7 @@ def _images(run: _Run, main: bool) -> list[ImageInfo]:
 
             require_pycolmap()
         images = list_images(run.image_dir)
+        run.camera_groups = camera_groups(images, _camera_mode(opts), opts.intrinsics)
     if opts.gt_dir is not None and not os.path.isdir(opts.gt_dir):
         raise CalibrationError(f"--gt {opts.gt_dir}: not a directory")
     os.makedirs(out_dir, exist_ok=True)
@@ -276,9 +288,13 @@ def _database(run: _Run, pair_list, cache: MatchCache, index: KeypointIndex) -> 
     images, opts = run.images, run.opts
     with run.timed("database"):
         db_tmp = os.path.join(run.out_dir, f"database.db.tmp{os.getpid()}")
-        ids = dbm.create_database(db_tmp, run.image_dir, images, camera_model=opts.camera_model,
-                                  single_camera=opts.single_camera, camera_params=opts.camera_params,
-                                  intrinsics=opts.intrinsics)  # fmt: skip
+        groups = run.camera_groups
+        ids = dbm.create_database(db_tmp, run.image_dir, images, camera_model=opts.camera_model, groups=groups,
+                                  camera_params=opts.camera_params, intrinsics=opts.intrinsics)  # fmt: skip
+        cams = dbm.camera_ids(db_tmp)
+        run.cameras = {"mode": _camera_mode(opts), "groups": [
+            {"camera_id": cams[names[0]], "model": opts.camera_model, "images": len(names), "key": key}
+            for key, names in groups]}  # fmt: skip
 
         def pair_iter():
             for i, j in pair_list:
@@ -374,12 +390,13 @@ def _summary(run: _Run, rec, registered: set[str], counts: dict, cells: list[flo
             "total_images_per_s": n / max(seconds["total"], 1e-9),
         },
         "unregistered": sorted(set(run.names) - registered),
+        "cameras": run.cameras,
         **counts,
         "config": {
             "pairs": opts.pairs,
             "mapper": opts.mapper,
             "camera_model": opts.camera_model,
-            "single_camera": opts.single_camera,
+            "camera_mode": _camera_mode(opts),
             "cell": cells[0] if len(set(cells)) == 1 else "per image",
             "min_conf": opts.min_conf,
             "batch": opts.batch,
