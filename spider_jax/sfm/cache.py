@@ -24,7 +24,6 @@ import numpy as np
 from spider_jax.io import atomic_write_json
 from spider_jax.sfm import CalibrationError
 
-
 _FIELDS = {"name0.npy", "name1.npy", "kpts0.npy", "kpts1.npy", "conf.npy"}
 STALE_TMP_S = 3600  # a temporary this old belongs to a killed writer (a put takes milliseconds)
 

@@ -76,7 +76,8 @@ def make_calibration_matcher(name="spider", weights=None, random_weights=False, 
 
 
 def match_pairs_to_cache(images, pairs, matcher, cache, *, batch: int = 1, seed: int = 0, progress=None) -> dict:
-    """Match every pair ``(i, j)`` of ``pairs`` missing from ``cache``. Returns counts and timings."""
+    """Match every pair ``(i, j)`` of ``pairs`` missing from ``cache``. Returns counts (``matched_now``: by
+    all processes; ``matched_here``: by this one) and timings."""
     import jax
 
     from spider_jax import distributed
@@ -111,5 +112,6 @@ def match_pairs_to_cache(images, pairs, matcher, cache, *, batch: int = 1, seed:
                 f"{len(missing)} pairs are missing from {cache.dir} after matching on {count} processes: "
                 "--out must be on a file system that every host shares"
             )
-    return {"matched_now": len(mine), "cached_before": len(pairs) - len(todo), "seconds": seconds,
-            "raw_matches_now": n_matches}  # fmt: skip
+    # matched_now: by every process together (this one: matched_here)
+    return {"matched_now": len(todo), "matched_here": len(mine), "cached_before": len(pairs) - len(todo),
+            "seconds": seconds, "raw_matches_now": n_matches}  # fmt: skip
