@@ -3,7 +3,9 @@ entry cut short or a stray temporary of a killed writer, an orbax step killed be
 
 Orbax 0.12.13 on a POSIX file system writes a step into ``<step>.orbax-checkpoint-tmp-<n>`` and renames
 it to ``<step>`` when complete: a step killed mid-write is such a directory, which ``latest_step`` skips,
-so the trainer resumes from the previous complete step (tested through ``trainer.train`` below).
+so the trainer resumes from the previous complete step (tested through ``trainer.train`` below). A
+*committed* step that cannot be read (data lost after the rename) is skipped by
+:func:`spider_jax.train.resume.restore_latest_intact`.
 """
 
 from __future__ import annotations
@@ -88,3 +90,68 @@ def test_match_resume_rematches_a_torn_entry(tmp_path):
         got = cache.get(images[p[0]].name, images[p[1]].name)
         for a, b in zip(got, (k0, k1, c)):
             np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.slow  # two tiny training runs: ~3 min on 2 free cores, 16 min on 2 cores shared with 4 other jobs
+def test_step_killed_mid_write_resumes_from_the_previous_step(tmp_path):
+    """Steps 2 and 4 saved, then step 4 is made what a SIGKILL during its save leaves (orbax's temporary
+    directory) and the last metrics line is torn: the resumed run restarts from step 2 and logs the same
+    losses as the uninterrupted run."""
+    from spider_jax.train.config import apply_overrides, load_config
+
+    overrides = ["steps=4", "log_every=1", "ckpt_every=2", "eval_pairs=0", "data.sources.0.length=2",
+                 "data.jitter=(0, 0, 0, 0)"]  # fmt: skip
+    cfg = apply_overrides(load_config("warp_head_tiny"), overrides)
+    workdir = str(tmp_path)
+    full = {r["step"]: r["loss"] for r in trainer.train(cfg, workdir).rows if r["split"] == "train"}
+    ckpts = os.path.join(workdir, "checkpoints")
+    assert sorted(os.listdir(ckpts)) == ["2", "4"]
+    os.rename(os.path.join(ckpts, "4"), os.path.join(ckpts, "4.orbax-checkpoint-tmp-1766300000000000"))
+    log = os.path.join(workdir, "metrics.jsonl")
+    with open(log, "a") as f:
+        f.write('{"step": 5, "split": "train", "lo')
+
+    resumed = trainer.train(cfg, workdir)
+    got = {r["step"]: r["loss"] for r in resumed.rows if r["split"] == "train"}
+    assert sorted(got) == [3, 4]  # from the last complete step, 2
+    for step in got:
+        assert got[step] == pytest.approx(full[step], rel=1e-6, abs=1e-7), step
+    assert [r["step"] for r in _rows(log)] == [1, 2, 3, 4]
+    assert "4" in os.listdir(ckpts)
+
+
+def _fake_state(step, shape=(3,)):
+    import jax.numpy as jnp
+
+    return {"step": jnp.int32(step), "params": {"w": jnp.full(shape, float(step), jnp.float32)},
+            "opt_state": {"m": jnp.zeros(shape, jnp.float32)}, "batch_stats": {}, "frozen": {}}  # fmt: skip
+
+
+def test_unreadable_committed_step_is_moved_aside(tmp_path):
+    import glob
+
+    from spider_jax.train.resume import restore_latest_intact
+
+    mgr = trainer.checkpoint_manager(str(tmp_path), keep=3)
+    for step in (2, 4):
+        trainer.save_train_state(mgr, _fake_state(step), {"iterator": {"n": step}, "pipeline": "p"})
+    mgr.close()
+    step4 = tmp_path / "checkpoints" / "4"
+    for f in glob.glob(str(step4 / "state" / "**" / "d" / "*"), recursive=True):
+        with open(f, "r+b") as fh:
+            fh.truncate(os.path.getsize(f) // 2)  # committed, then data lost (not what a SIGKILL does)
+
+    mgr = trainer.checkpoint_manager(str(tmp_path), keep=3)
+    with pytest.raises(ValueError, match="checkpoint 2 was written by a different input pipeline"):
+        restore_latest_intact(mgr, _fake_state(0), "other")  # the pipeline check still runs (on step 2)
+    mgr = trainer.checkpoint_manager(str(tmp_path), keep=3)
+    with pytest.raises((ValueError, OSError, TypeError)):  # another config: every step fails, none moved
+        restore_latest_intact(mgr, _fake_state(0, shape=(5,)), "p")
+    assert sorted(os.listdir(tmp_path / "checkpoints")) == ["2", "4.unreadable"]  # moved by the 1st call
+    mgr = trainer.checkpoint_manager(str(tmp_path), keep=3)
+    state, iterator = restore_latest_intact(mgr, _fake_state(0), "p")
+    assert int(state["step"]) == 2 and iterator == {"n": 2}
+    np.testing.assert_array_equal(state["params"]["w"], np.full(3, 2.0))
+    trainer.save_train_state(mgr, _fake_state(4), {"iterator": {"n": 4}, "pipeline": "p"})  # 4 again
+    assert mgr.latest_step() == 4
+    mgr.close()
