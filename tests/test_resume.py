@@ -92,7 +92,7 @@ def test_match_resume_rematches_a_torn_entry(tmp_path):
             np.testing.assert_array_equal(a, b)
 
 
-@pytest.mark.slow  # two tiny training runs: ~3 min on 2 free cores, 16 min on 2 cores shared with 4 other jobs
+@pytest.mark.slow  # two tiny training runs: 16 min measured on 2 CPU cores shared with 4 other jobs
 def test_step_killed_mid_write_resumes_from_the_previous_step(tmp_path):
     """Steps 2 and 4 saved, then step 4 is made what a SIGKILL during its save leaves (orbax's temporary
     directory) and the last metrics line is torn: the resumed run restarts from step 2 and logs the same
