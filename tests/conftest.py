@@ -3,9 +3,20 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import pytest
+
+# One persistent XLA compilation cache for the whole run (both pytest-xdist workers and the subprocesses the
+# tests start inherit it): the tiny model's programs are compiled by many tests in several processes, and an
+# identical program is compiled once. The cache key is the program, its options and the jax version, so a
+# stale entry is never used for changed code. SPIDER_TEST_JAX_CACHE="" turns it off.
+_CACHE = os.environ.setdefault(
+    "SPIDER_TEST_JAX_CACHE", str(Path(__file__).resolve().parents[1] / ".cache" / "jax_test_cache")
+)
+if _CACHE:
+    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _CACHE)
 
 DATA = Path(__file__).parent / "data"
 SHARED_FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures"

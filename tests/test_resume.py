@@ -3,7 +3,8 @@ entry cut short or a stray temporary of a killed writer, an orbax step killed be
 
 Orbax 0.12.13 on a POSIX file system writes a step into ``<step>.orbax-checkpoint-tmp-<n>`` and renames
 it to ``<step>`` when complete: a step killed mid-write is such a directory, which ``latest_step`` skips,
-so the trainer resumes from the previous complete step (tested through ``trainer.train`` below). A
+so the trainer resumes from the previous complete step (``tests/test_train.py::test_killed_run_resumes_identically``
+plants such a directory and a torn metrics line in its killed run, sharing that file's training compile). A
 *committed* step that cannot be read (data lost after the rename) is skipped by
 :func:`spider_jax.train.resume.restore_latest_intact`.
 """
@@ -90,34 +91,6 @@ def test_match_resume_rematches_a_torn_entry(tmp_path):
         got = cache.get(images[p[0]].name, images[p[1]].name)
         for a, b in zip(got, (k0, k1, c)):
             np.testing.assert_array_equal(a, b)
-
-
-@pytest.mark.slow  # two tiny training runs: 16 min measured on 2 CPU cores shared with 4 other jobs
-def test_step_killed_mid_write_resumes_from_the_previous_step(tmp_path):
-    """Steps 2 and 4 saved, then step 4 is made what a SIGKILL during its save leaves (orbax's temporary
-    directory) and the last metrics line is torn: the resumed run restarts from step 2 and logs the same
-    losses as the uninterrupted run."""
-    from spider_jax.train.config import apply_overrides, load_config
-
-    overrides = ["steps=4", "log_every=1", "ckpt_every=2", "eval_pairs=0", "data.sources.0.length=2",
-                 "data.jitter=(0, 0, 0, 0)"]  # fmt: skip
-    cfg = apply_overrides(load_config("warp_head_tiny"), overrides)
-    workdir = str(tmp_path)
-    full = {r["step"]: r["loss"] for r in trainer.train(cfg, workdir).rows if r["split"] == "train"}
-    ckpts = os.path.join(workdir, "checkpoints")
-    assert sorted(os.listdir(ckpts)) == ["2", "4"]
-    os.rename(os.path.join(ckpts, "4"), os.path.join(ckpts, "4.orbax-checkpoint-tmp-1766300000000000"))
-    log = os.path.join(workdir, "metrics.jsonl")
-    with open(log, "a") as f:
-        f.write('{"step": 5, "split": "train", "lo')
-
-    resumed = trainer.train(cfg, workdir)
-    got = {r["step"]: r["loss"] for r in resumed.rows if r["split"] == "train"}
-    assert sorted(got) == [3, 4]  # from the last complete step, 2
-    for step in got:
-        assert got[step] == pytest.approx(full[step], rel=1e-6, abs=1e-7), step
-    assert [r["step"] for r in _rows(log)] == [1, 2, 3, 4]
-    assert "4" in os.listdir(ckpts)
 
 
 def _fake_state(step, shape=(3,)):

@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
 import sys
 from pathlib import Path
 
@@ -60,6 +61,12 @@ def test_killed_run_resumes_identically(full_run, tmp_path):
     workdir = str(tmp_path)
     killed = trainer.train(_cfg(), workdir, stop_at=KILL)  # dies 3 steps after its checkpoint at CKPT
     assert max(_train_rows(killed.rows)) == KILL
+    # ... and as if SIGKILLed mid-write (#21.3): a step it was saving (orbax's temporary directory, which
+    # latest_step skips) and a torn last line of metrics.jsonl; the resume starts from CKPT all the same
+    ckpts = os.path.join(workdir, "checkpoints")
+    shutil.copytree(os.path.join(ckpts, str(CKPT)), os.path.join(ckpts, f"{KILL}.orbax-checkpoint-tmp-1766300000"))
+    with open(os.path.join(workdir, "metrics.jsonl"), "a") as f:
+        f.write(f'{{"step": {KILL + 1}, "split": "train", "lo')
     resumed = trainer.train(_cfg(), workdir)
     ref, got = _train_rows(full.rows), _train_rows(resumed.rows)
     assert sorted(got) == list(range(CKPT + 1, STEPS + 1))

@@ -31,6 +31,7 @@ from spider_jax.train import sharding as sh
 from spider_jax.train.config import TrainConfig, to_json
 from spider_jax.train.metrics import MetricsLog, Progress, mean_metrics
 from spider_jax.train.optim import make_optimizer
+from spider_jax.train.resume import restore_latest_intact
 from spider_jax.train.step import CHECKPOINTED, init_state, make_eval_step, make_train_step, step_fields
 
 log = logging.getLogger(__name__)
@@ -320,7 +321,7 @@ def train(
 
     # ---- Load checkpoint
     mgr = checkpoint_manager(workdir, cfg.keep_ckpts)
-    state, iterator_state = restore_latest(mgr, state, pipeline, same=(describe_before_hw(cfg.data),))
+    state, iterator_state = restore_latest_intact(mgr, state, pipeline, same=(describe_before_hw(cfg.data),))
     start = int(state["step"])
     if iterator_state is not None:
         data_iter.set_state(iterator_state)
