@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import ast
 import builtins
+import contextlib
 import io
 import json
 import os
@@ -304,18 +305,26 @@ def write_colmap_array(path, array) -> None:
 # ----------------------------------------------------------------------------------------- writers
 
 
-def atomic_write_bytes(path, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically (temporary name, fsync, ``os.replace``)."""
+@contextlib.contextmanager
+def atomic_writer(path):
+    """``with atomic_writer(path) as f:`` a binary file that becomes ``path`` only once the block completes
+    (temporary ``<path>.tmp<pid>``, fsync, ``os.replace``); an error or a kill leaves ``path`` as it was."""
     tmp = f"{path}.tmp{os.getpid()}"
     try:
         with open(tmp, "wb") as f:
-            f.write(data)
+            yield f
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
+
+
+def atomic_write_bytes(path, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically (:func:`atomic_writer`)."""
+    with atomic_writer(path) as f:
+        f.write(data)
 
 
 def atomic_write_text(path, text: str) -> None:

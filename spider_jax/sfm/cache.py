@@ -21,7 +21,7 @@ import zipfile
 
 import numpy as np
 
-from spider_jax.io import atomic_write_json
+from spider_jax.io import atomic_write_json, atomic_writer
 from spider_jax.sfm import CalibrationError
 
 _FIELDS = {"name0.npy", "name1.npy", "kpts0.npy", "kpts1.npy", "conf.npy"}
@@ -72,23 +72,15 @@ class MatchCache:
 
     def put(self, name0: str, name1: str, kpts0, kpts1, conf) -> None:
         path = self.path(name0, name1)
-        tmp = f"{path}.tmp{os.getpid()}"
-        try:
-            with open(tmp, "wb") as f:
-                np.savez(
-                    f,
-                    name0=np.array(name0),
-                    name1=np.array(name1),
-                    kpts0=np.asarray(kpts0, np.float32).reshape(-1, 2),
-                    kpts1=np.asarray(kpts1, np.float32).reshape(-1, 2),
-                    conf=np.asarray(conf, np.float32).reshape(-1),
-                )
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.remove(tmp)
+        with atomic_writer(path) as f:
+            np.savez(
+                f,
+                name0=np.array(name0),
+                name1=np.array(name1),
+                kpts0=np.asarray(kpts0, np.float32).reshape(-1, 2),
+                kpts1=np.asarray(kpts1, np.float32).reshape(-1, 2),
+                conf=np.asarray(conf, np.float32).reshape(-1),
+            )
 
     def get(self, name0: str, name1: str):
         """``(kpts0 [n, 2], kpts1 [n, 2], conf [n])`` of a cached pair."""
