@@ -63,6 +63,13 @@ def load_image(image) -> np.ndarray:
     return arr
 
 
+def normalize(img_uint8, xp=np):
+    """uint8 RGB ``[..., H, W, 3]`` -> float32 in ``[-1, 1]``: ``(x / 255 - 0.5) / 0.5``, the same float32 ops
+    as torchvision's ToTensor + Normalize(0.5, 0.5), so values match bit for bit. ``xp``: ``numpy`` or
+    ``jax.numpy`` (the exported pass normalises inside the graph, :mod:`spider_jax.export`)."""
+    return (xp.asarray(img_uint8).astype(xp.float32) / np.float32(255) - np.float32(0.5)) / np.float32(0.5)
+
+
 def resized_shape(h: int, w: int, size: int, patch_size: int = PATCH_SIZE) -> tuple[int, int]:
     """``(H2, W2)``: the long side scaled to ``size``, each side rounded, then floored to ``patch_size``."""
     scale = size / max(h, w)
@@ -86,8 +93,7 @@ def resize_image_with_intrinsics(img_uint8, size: int, K=None) -> ResizedImage:
     h1, w1 = img_uint8.shape[:2]
     h2, w2 = resized_shape(h1, w1, size)
     resized = Image.fromarray(img_uint8).resize((w2, h2), Image.Resampling.BICUBIC)
-    # Same float32 ops as torchvision's ToTensor + Normalize(0.5, 0.5), so values match bit for bit.
-    img = (np.asarray(resized).astype(np.float32) / np.float32(255) - np.float32(0.5)) / np.float32(0.5)
+    img = normalize(np.asarray(resized))
     K_new = None
     if K is not None:
         K_new = np.array(K, dtype=np.float64, copy=True)

@@ -21,7 +21,7 @@ FLOORS = {
     "checkpoint": 4, "inference": 4,
     "api": 5, "convert": 5, "train": 5,
     "matchers": 6, "fixtures": 6, "configs": 6,
-    "eval": 7, "sfm": 7, "parity": 7, "aot": 7, "bench": 7, "demo": 7,
+    "eval": 7, "sfm": 7, "parity": 7, "aot": 7, "bench": 7, "demo": 7, "export": 7,
     "testing": 8,
 }  # fmt: skip
 MAX_FLOORS = 9

@@ -1,0 +1,78 @@
+"""Export SPIDER's both-orders pass as a ``jax.export`` artefact (:mod:`spider_jax.export`).
+
+    python -m spider_jax.export --weights weights/spider_jax --size 384x512 --platforms cpu,cuda,tpu --out export/spider
+    python -m spider_jax.export --fixture tests/data/micro.json --size 48x64 --out export/micro
+    python -m spider_jax.export --random-weights --config released --size 384x512 --platforms cpu --out /tmp/released
+
+prints one JSON object (the folder, the platforms, the module's and the weights' bytes, the seconds taken).
+When the platforms do not lower together, each is lowered alone and the JSON says which fail and why.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m spider_jax.export", description=__doc__.split("\n\n")[0])
+    src = p.add_argument_group("weights (exactly one)")
+    src.add_argument("--weights", help="a converted checkpoint directory (spider_jax.checkpoint)")
+    src.add_argument("--fixture", help="a reference fixture's JSON (its deterministic weight rule)")
+    src.add_argument("--random-weights", action="store_true", help="random initialisation of --config")
+    p.add_argument("--config", choices=("tiny", "released"), help="architecture of --random-weights")
+    p.add_argument("--seed", type=int, default=0, help="seed of --random-weights")
+    p.add_argument("--size", required=True, help="HxW of the input images, multiples of 16 (e.g. 384x512)")
+    p.add_argument("--batch", type=int, default=1, help="pairs per call (default 1)")
+    p.add_argument("--precision", default="float32", choices=("float32", "official", "bfloat16"))
+    p.add_argument("--platforms", default="cpu,cuda,tpu", help="comma-separated jax.export platforms")
+    p.add_argument("--out", required=True, help="artefact folder (replaced)")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    from spider_jax.export import write  # flax and the model: only for the writer
+
+    try:
+        if args.random_weights != (args.config is not None):
+            raise write.ExportError("--random-weights and --config NAME go together")
+        size = write.parse_size(args.size)
+        platforms = tuple(p.strip() for p in args.platforms.split(",") if p.strip())
+        if args.batch < 1:
+            raise write.ExportError(f"--batch must be >= 1, got {args.batch}")
+        t0 = time.perf_counter()
+        matcher, source = write.make_matcher(
+            weights=args.weights, fixture=args.fixture, config=args.config, seed=args.seed,
+            precision=args.precision, size=size,
+        )  # fmt: skip
+        t1 = time.perf_counter()
+        try:
+            manifest = write.write(args.out, matcher, size, batch=args.batch, platforms=platforms, source=source)
+        except write.ExportError as err:
+            failed = {p: e for p, e in write.try_platforms(matcher, size, args.batch, platforms).items() if e}
+            print(json.dumps({"error": str(err).splitlines()[0], "platforms_failing": failed}, indent=1))
+            return 1
+    except write.ExportError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    summary = {
+        "out": args.out,
+        "platforms": manifest["platforms"],
+        "size": manifest["size"],
+        "batch": manifest["batch"],
+        "module_bytes": manifest["module"]["bytes"],
+        "weights_bytes": manifest["weights"]["bytes"],
+        "build_s": round(t1 - t0, 1),
+        "export_s": round(time.perf_counter() - t1, 1),
+        "versions": {k: manifest["versions"][k] for k in ("jax", "calling_convention", "serialization")},
+    }
+    print(json.dumps(summary, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
