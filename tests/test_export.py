@@ -181,3 +181,31 @@ def test_cli_refuses_bad_size(tmp_path, capsys):
 
     assert main(["--fixture", str(FIXTURE), "--size", "50x64", "--out", str(tmp_path / "x")]) == 2
     assert "multiples of 16" in capsys.readouterr().err
+
+
+def test_cg_solve_matches_cholesky(micro_model):
+    """The ONNX export's GP solver: on a GP-like kernel (``cos_kernel + 0.1 I``) of 40 tokens, 40 conjugate
+    gradient steps reach the Cholesky solution to float32 noise, and the solver is a model option."""
+    import jax
+    import jax.numpy as jnp
+
+    from spider_jax.models.warp_head import GP, GP_NOISE, cos_kernel, set_gp_solver
+    from spider_jax.ops.linalg import spd_solve
+
+    rng = np.random.default_rng(0)
+    y = jnp.asarray(rng.standard_normal((2, 40, 16)), jnp.float32)
+    k = cos_kernel(y, y) + GP_NOISE * jnp.eye(40)
+    b = jnp.asarray(rng.standard_normal((2, 40, 8)), jnp.float32)
+    want = spd_solve(k, b)
+    got = jax.jit(lambda k, b: spd_solve(k, b, method="cg", iterations=40))(k, b)
+    assert float(jnp.max(jnp.abs(got - want)) / jnp.max(jnp.abs(want))) < 1e-4
+    with pytest.raises(ValueError, match="iterations >= 1"):
+        spd_solve(k, b, method="cg")
+
+    gp = micro_model.warp_head.gp
+    assert isinstance(gp, GP) and (gp.solver, gp.cg_iterations) == ("cholesky", 0)
+    set_gp_solver(micro_model, "cg", 12)
+    assert (gp.solver, gp.cg_iterations) == ("cg", 12)
+    set_gp_solver(micro_model)
+    with pytest.raises(ValueError, match="solver must be one of"):
+        set_gp_solver(micro_model, "lu")

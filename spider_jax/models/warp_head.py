@@ -19,7 +19,7 @@ from spider_jax.config import SCALES, SpiderConfig
 from spider_jax.geometry.coords import linspace_centres, normalized_grid
 from spider_jax.models.layers import BatchNorm, at_least_f32, attention, call, conv, gelu, make_stack, scan_stack
 from spider_jax.ops.correlation import local_correlation
-from spider_jax.ops.linalg import spd_solve
+from spider_jax.ops.linalg import METHODS, spd_solve
 from spider_jax.ops.sampling import grid_sample, resize_bilinear
 
 REFINE_INIT = 4.0  # flow += s * delta / (4 * W): one output unit is s / 8 full-resolution pixels
@@ -38,6 +38,16 @@ class ProjBN(nnx.Module):
         return self.bn(self.conv(x))
 
 
+def set_gp_solver(model: nnx.Module, solver: str = "cholesky", iterations: int = 0) -> None:
+    """Every :class:`GP` of ``model`` solves with ``solver`` (``'cholesky'`` or ``'cg'`` with ``iterations``
+    steps, :func:`spider_jax.ops.linalg.spd_solve`); a graphdef attribute, so it travels into jit/export."""
+    if solver not in METHODS or (solver == "cg" and iterations < 1):
+        raise ValueError(f"solver must be one of {METHODS} (cg with iterations >= 1), got {solver!r}, {iterations}")
+    for _, m in nnx.iter_graph(model):
+        if isinstance(m, GP):
+            m.solver, m.cg_iterations = solver, iterations
+
+
 def cos_kernel(x, y):
     """``exp((cos(x, y) - 1) / T)`` for ``x [B, N, D]``, ``y [B, M, D]`` → ``[B, N, M]``."""
     c = jnp.einsum("bnd,bmd->bnm", x, y)
@@ -50,6 +60,9 @@ class GP(nnx.Module):
 
     def __init__(self, gp_dim: int, *, rngs: nnx.Rngs):
         self.pos_conv = conv(2, gp_dim, 1, rngs=rngs)
+        # The solve of K_yy alpha = basis (``spider_jax.ops.linalg.spd_solve``): 'cholesky', or 'cg' with
+        # ``cg_iterations`` steps (the ONNX export, where a Cholesky factorisation has no operator).
+        self.solver, self.cg_iterations = "cholesky", 0
 
     def __call__(self, f0, f1):
         """``f0 [B, h0, w0, C]``, ``f1 [B, h1, w1, C]`` → ``mu [B, h0, w0, gp_dim]`` (float32)."""
@@ -62,7 +75,8 @@ class GP(nnx.Module):
         y = f1.reshape(b, h1 * w1, c).astype(dt)
         k_yy = cos_kernel(y, y) + GP_NOISE * jnp.eye(h1 * w1, dtype=dt)
         # K_yy + sigma*I is symmetric positive definite: a Cholesky solve replaces the explicit inverse.
-        alpha = spd_solve(k_yy, jnp.broadcast_to(basis, (b, *basis.shape[1:])).astype(dt))
+        rhs = jnp.broadcast_to(basis, (b, *basis.shape[1:])).astype(dt)
+        alpha = spd_solve(k_yy, rhs, method=self.solver, iterations=self.cg_iterations)
         return (cos_kernel(x, y) @ alpha).reshape(b, h0, w0, -1)
 
 
