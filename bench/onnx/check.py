@@ -1,0 +1,130 @@
+"""ONNX export of SPIDER's both-orders pass with jax2onnx, checked in ONNX Runtime (CPU) against JAX (#22 part 3).
+
+    bash bench/onnx/setup.sh
+    .cache/venv_onnx/bin/python bench/onnx/check.py --fixture tests/data/micro.json --size 48x64 --cg 12
+    .cache/venv_onnx/bin/python bench/onnx/check.py --config tiny --size 384x512 --sweep 8,16,32,64,128
+
+The exported function is the artefact's (``spider_jax.export.write.pass_function``: uint8 images in,
+normalised in the graph, ``spider_jax.export.OUTPUTS`` out) with the weights as constants (ONNX
+initializers; external data above 2 GB) and the GP's Cholesky solve replaced by ``--cg`` steps of conjugate
+gradient (``warp_head.set_gp_solver``), the only operation of the pass ONNX has no operator for. Prints one
+JSON object: ONNX Runtime against the JAX pass (Cholesky, what ``SpiderMatcher`` runs) and against the JAX
+pass with the same CG solve (isolating the converter), the deviation as ``spider_jax.export.compare``
+measures it, and the same-run CPU seconds of both. ``--sweep``: JAX only, the finest-flow deviation of CG
+with each iteration count from Cholesky (how many steps the GP needs at that size).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from spider_jax.export import OUTPUTS
+from spider_jax.export.compare import deviation
+from spider_jax.export.write import make_matcher, pass_function, split_weights
+from spider_jax.models.warp_head import set_gp_solver
+
+
+def jax_pass(model, solver: str = "cholesky", iterations: int = 0):
+    """``f(img0, img1) -> tuple of OUTPUTS`` with the model's weights closed over, GP solve as given."""
+    set_gp_solver(model, solver, iterations)
+    graphdef, treedef, weights = split_weights(model)
+    set_gp_solver(model)
+    fn = pass_function(graphdef, treedef, list(weights))
+    return lambda img0, img1: tuple(fn(weights, img0, img1)[k] for k in OUTPUTS)
+
+
+def log(*args):
+    print(f"[{time.strftime('%H:%M:%S')}]", *args, file=sys.stderr, flush=True)
+
+
+def _timed(fn, *args, repeats: int = 2):
+    t = time.perf_counter()
+    out = [np.asarray(v) for v in fn(*args)]
+    first = time.perf_counter() - t
+    runs = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        [np.asarray(v) for v in fn(*args)]
+        runs.append(time.perf_counter() - t)
+    return dict(zip(OUTPUTS, out)), {"first_call_s": first, "run_s": runs}
+
+
+def images(args, size):
+    if args.fixture:  # the fixture's own pair (its size)
+        d = np.load(Path(args.fixture).with_suffix(".npz"))
+        return d["input/img1_uint8"][None], d["input/img2_uint8"][None]
+    rng = np.random.default_rng(0)
+    return tuple(rng.integers(0, 256, (1, *size, 3), dtype=np.uint8) for _ in range(2))
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--config", choices=("tiny", "released"))
+    p.add_argument("--fixture")
+    p.add_argument("--size", required=True)
+    p.add_argument("--cg", type=int, default=0, help="CG steps of the GP solve in the ONNX graph")
+    p.add_argument("--sweep", help="comma-separated CG step counts: JAX only, deviation from Cholesky")
+    p.add_argument("--opset", type=int, default=23)
+    p.add_argument("--out", default="/tmp/spider_onnx")
+    args = p.parse_args()
+    size = tuple(int(v) for v in args.size.split("x"))
+    matcher, _ = make_matcher(fixture=args.fixture, config=args.config, size=size)
+    model = matcher.model
+    a, b = images(args, size)
+    report: dict = {"size": list(size), "source": args.fixture or args.config}
+    log("jax, cholesky")
+    ref, report["jax_cholesky"] = _timed(jax.jit(jax_pass(model)), a, b)
+    if args.sweep:
+        report["sweep"] = {}
+        for n in (int(v) for v in args.sweep.split(",")):
+            got, _ = _timed(jax.jit(jax_pass(model, "cg", n)), a, b, repeats=0)
+            report["sweep"][n] = deviation(got, ref, size)
+            print(json.dumps({n: report["sweep"][n]}), file=sys.stderr)
+        print(json.dumps(report, indent=1))
+        return 0
+    if args.cg < 1:
+        raise SystemExit("--cg N (N >= 1): the ONNX graph needs the CG solve")
+    log("jax, cg")
+    cg, report["jax_cg"] = _timed(jax.jit(jax_pass(model, "cg", args.cg)), a, b)
+    report["jax_cg_vs_cholesky"] = deviation(cg, ref, size)
+
+    from jax2onnx import to_onnx
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "spider.onnx"
+    spec = jax.ShapeDtypeStruct(a.shape, jnp.uint8)
+    log("to_onnx")
+    t = time.perf_counter()
+    to_onnx(jax_pass(model, "cg", args.cg), [spec, spec], return_mode="file", output_path=str(path), opset=args.opset)
+    report["onnx_export_s"] = time.perf_counter() - t
+    report["onnx_bytes"] = sum(f.stat().st_size for f in out.iterdir())
+
+    import onnxruntime as ort
+
+    log("onnxruntime")
+    t = time.perf_counter()
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    report["ort_session_s"] = time.perf_counter() - t
+    names = [i.name for i in sess.get_inputs()]
+    ort_fn = lambda x0, x1: sess.run(None, {names[0]: x0, names[1]: x1})  # noqa: E731
+    got, report["ort"] = _timed(ort_fn, a, b)
+    report["ort_vs_jax_cholesky"] = deviation(got, ref, size)
+    report["ort_vs_jax_cg"] = deviation(got, cg, size)
+    import onnx
+
+    report["onnx_ops"] = sorted({n.op_type for n in onnx.load(str(path), load_external_data=False).graph.node})
+    print(json.dumps(report, indent=1, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
