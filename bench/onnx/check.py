@@ -57,8 +57,47 @@ def _timed(fn, *args, repeats: int = 2):
     return dict(zip(OUTPUTS, out)), {"first_call_s": first, "run_s": runs}
 
 
+def gp_sweep(model, a, b, counts) -> dict:
+    """The GP posterior of both orders with ``n`` CG steps against Cholesky, for each ``n`` of ``counts``:
+    max |difference| relative to max |posterior| (the encoders run once; only the solve is repeated)."""
+    from flax import nnx
+
+    from spider_jax.models.warp_head import GP_NOISE, cos_kernel
+    from spider_jax.ops.linalg import spd_solve
+    from spider_jax.preprocess import normalize
+
+    @nnx.jit
+    def proj16(model, a, b):
+        o = model.both_orders(normalize(a, jnp), normalize(b, jnp), heads=("warp",))
+        p0, p1 = o["warp_proj"]
+        return p0[16], p1[16]
+
+    f0, f1 = proj16(model, a, b)
+    gp = model.warp_head.gp
+    bsz, h0, w0, c = f0.shape
+    h1, w1 = f1.shape[1:3]
+    from spider_jax.geometry.coords import normalized_grid
+
+    basis = jnp.cos(8 * jnp.pi * gp.pos_conv(normalized_grid(h1, w1)[None])).reshape(1, h1 * w1, -1)
+    x, y = f0.reshape(bsz, h0 * w0, c), f1.reshape(bsz, h1 * w1, c)
+    k = cos_kernel(y, y) + GP_NOISE * jnp.eye(h1 * w1)
+    rhs = jnp.broadcast_to(basis, (bsz, *basis.shape[1:]))
+    kxy = cos_kernel(x, y)
+    want = kxy @ spd_solve(k, rhs)
+    eig = np.linalg.eigvalsh(np.asarray(k, np.float64))
+    out = {"tokens": h1 * w1, "condition_number": float((eig[:, -1] / eig[:, 0]).max())}
+    for n in counts:
+        got = kxy @ jax.jit(lambda k, r, n=n: spd_solve(k, r, method="cg", iterations=n))(k, rhs)
+        out[n] = float(jnp.max(jnp.abs(got - want)) / jnp.max(jnp.abs(want)))
+        log("gp sweep", n, out[n])
+    return out
+
+
 def images(args, size):
-    if args.fixture:  # the fixture's own pair (its size)
+    fixture_size = None
+    if args.fixture:
+        fixture_size = np.load(Path(args.fixture).with_suffix(".npz"))["input/img1_uint8"].shape[:2]
+    if fixture_size == size:  # the fixture's own pair
         d = np.load(Path(args.fixture).with_suffix(".npz"))
         return d["input/img1_uint8"][None], d["input/img2_uint8"][None]
     rng = np.random.default_rng(0)
@@ -72,6 +111,7 @@ def main() -> int:
     p.add_argument("--size", required=True)
     p.add_argument("--cg", type=int, default=0, help="CG steps of the GP solve in the ONNX graph")
     p.add_argument("--sweep", help="comma-separated CG step counts: JAX only, deviation from Cholesky")
+    p.add_argument("--gp-sweep", help="comma-separated CG step counts: the GP posterior alone against Cholesky")
     p.add_argument("--opset", type=int, default=23)
     p.add_argument("--out", default="/tmp/spider_onnx")
     args = p.parse_args()
@@ -80,6 +120,10 @@ def main() -> int:
     model = matcher.model
     a, b = images(args, size)
     report: dict = {"size": list(size), "source": args.fixture or args.config}
+    if args.gp_sweep:
+        report["gp_sweep"] = gp_sweep(model, a, b, [int(v) for v in args.gp_sweep.split(",")])
+        print(json.dumps(report, indent=1))
+        return 0
     log("jax, cholesky")
     ref, report["jax_cholesky"] = _timed(jax.jit(jax_pass(model)), a, b)
     if args.sweep:
