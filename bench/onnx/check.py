@@ -41,6 +41,17 @@ def jax_pass(model, solver: str = "cholesky", iterations: int = 0):
     return lambda img0, img1: tuple(fn(weights, img0, img1)[k] for k in OUTPUTS)
 
 
+def patch_jax2onnx() -> None:
+    """jax2onnx 0.17.1 checks, after lowering every equation, that each output value is produced by a node
+    of the graph by scanning all inputs, initializers and nodes (``converter/output_binding.py:
+    _value_is_graph_connected``): quadratic in the graph's size, more than 20 minutes on the micro model's
+    pass. Skip the scan (a value is bound once lowered); ONNX Runtime loading and the comparison below check
+    the graph instead."""
+    from jax2onnx.converter import output_binding
+
+    output_binding._outvar_needs_binding = lambda ctx, var: output_binding.get_bound_value(ctx, var) is None
+
+
 def log(*args):
     print(f"[{time.strftime('%H:%M:%S')}]", *args, file=sys.stderr, flush=True)
 
@@ -124,9 +135,9 @@ def main() -> int:
         report["gp_sweep"] = gp_sweep(model, a, b, [int(v) for v in args.gp_sweep.split(",")])
         print(json.dumps(report, indent=1))
         return 0
-    log("jax, cholesky")
-    ref, report["jax_cholesky"] = _timed(jax.jit(jax_pass(model)), a, b)
     if args.sweep:
+        log("jax, cholesky")
+        ref, report["jax_cholesky"] = _timed(jax.jit(jax_pass(model)), a, b)
         report["sweep"] = {}
         for n in (int(v) for v in args.sweep.split(",")):
             got, _ = _timed(jax.jit(jax_pass(model, "cg", n)), a, b, repeats=0)
@@ -136,24 +147,25 @@ def main() -> int:
         return 0
     if args.cg < 1:
         raise SystemExit("--cg N (N >= 1): the ONNX graph needs the CG solve")
-    log("jax, cg")
-    cg, report["jax_cg"] = _timed(jax.jit(jax_pass(model, "cg", args.cg)), a, b)
-    report["jax_cg_vs_cholesky"] = deviation(cg, ref, size)
 
     from jax2onnx import to_onnx
+
+    patch_jax2onnx()
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / "spider.onnx"
     spec = jax.ShapeDtypeStruct(a.shape, jnp.uint8)
-    log("to_onnx")
+    log("to_onnx")  # first: the step most likely to fail
     t = time.perf_counter()
     to_onnx(jax_pass(model, "cg", args.cg), [spec, spec], return_mode="file", output_path=str(path), opset=args.opset)
     report["onnx_export_s"] = time.perf_counter() - t
     report["onnx_bytes"] = sum(f.stat().st_size for f in out.iterdir())
 
+    import onnx
     import onnxruntime as ort
 
+    report["onnx_ops"] = sorted({n.op_type for n in onnx.load(str(path), load_external_data=False).graph.node})
     log("onnxruntime")
     t = time.perf_counter()
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
@@ -161,11 +173,13 @@ def main() -> int:
     names = [i.name for i in sess.get_inputs()]
     ort_fn = lambda x0, x1: sess.run(None, {names[0]: x0, names[1]: x1})  # noqa: E731
     got, report["ort"] = _timed(ort_fn, a, b)
+    log("jax, cholesky")
+    ref, report["jax_cholesky"] = _timed(jax.jit(jax_pass(model)), a, b)
+    log("jax, cg")
+    cg, report["jax_cg"] = _timed(jax.jit(jax_pass(model, "cg", args.cg)), a, b)
+    report["jax_cg_vs_cholesky"] = deviation(cg, ref, size)
     report["ort_vs_jax_cholesky"] = deviation(got, ref, size)
     report["ort_vs_jax_cg"] = deviation(got, cg, size)
-    import onnx
-
-    report["onnx_ops"] = sorted({n.op_type for n in onnx.load(str(path), load_external_data=False).graph.node})
     print(json.dumps(report, indent=1, default=float))
     return 0
 
