@@ -44,12 +44,16 @@ def jax_pass(model, solver: str = "cholesky", iterations: int = 0):
 def patch_jax2onnx() -> None:
     """jax2onnx 0.17.1 checks, after lowering every equation, that each output value is produced by a node
     of the graph by scanning all inputs, initializers and nodes (``converter/output_binding.py:
-    _value_is_graph_connected``): quadratic in the graph's size, more than 20 minutes on the micro model's
-    pass. Skip the scan (a value is bound once lowered); ONNX Runtime loading and the comparison below check
-    the graph instead."""
+    _value_is_graph_connected``, also run by ``assert_eqn_outputs_bound``): quadratic in the graph's size,
+    more than 20 minutes on the micro model's pass. Skip the scan (a value is bound once lowered); ONNX
+    Runtime loading and the comparison below check the graph instead."""
     from jax2onnx.converter import output_binding
 
-    output_binding._outvar_needs_binding = lambda ctx, var: output_binding.get_bound_value(ctx, var) is None
+    output_binding._value_is_graph_connected = lambda ctx, value: value is not None
+    # The same shape of scan, over every initializer, for each broadcast of a constant (an inlining shortcut).
+    from jax2onnx.plugins.jax.lax import broadcast_in_dim
+
+    broadcast_in_dim._materialize_constant_array = lambda ctx, value: None
 
 
 def log(*args):
@@ -119,6 +123,7 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--config", choices=("tiny", "released"))
     p.add_argument("--fixture")
+    p.add_argument("--weights", help="a converted checkpoint (orbax: the main venv, e.g. for --gp-sweep)")
     p.add_argument("--size", required=True)
     p.add_argument("--cg", type=int, default=0, help="CG steps of the GP solve in the ONNX graph")
     p.add_argument("--sweep", help="comma-separated CG step counts: JAX only, deviation from Cholesky")
@@ -127,10 +132,10 @@ def main() -> int:
     p.add_argument("--out", default="/tmp/spider_onnx")
     args = p.parse_args()
     size = tuple(int(v) for v in args.size.split("x"))
-    matcher, _ = make_matcher(fixture=args.fixture, config=args.config, size=size)
+    matcher, _ = make_matcher(weights=args.weights, fixture=args.fixture, config=args.config, size=size)
     model = matcher.model
     a, b = images(args, size)
-    report: dict = {"size": list(size), "source": args.fixture or args.config}
+    report: dict = {"size": list(size), "source": args.weights or args.fixture or args.config}
     if args.gp_sweep:
         report["gp_sweep"] = gp_sweep(model, a, b, [int(v) for v in args.gp_sweep.split(",")])
         print(json.dumps(report, indent=1))
