@@ -54,6 +54,11 @@ def patch_jax2onnx() -> None:
     from jax2onnx.plugins.jax.lax import broadcast_in_dim
 
     broadcast_in_dim._materialize_constant_array = lambda ctx, value: None
+    # And the graph optimizer's passes look up each value's producer through a set of every node's id
+    # (``optimizer_graph_utils._producer_node``): skip them (ONNX Runtime optimises the graph when it loads).
+    from jax2onnx.converter import conversion_api
+
+    conversion_api.optimize_graph = lambda model: model
 
 
 def log(*args):
