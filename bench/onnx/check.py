@@ -158,6 +158,13 @@ def main() -> int:
     if args.cg < 1:
         raise SystemExit("--cg N (N >= 1): the ONNX graph needs the CG solve")
 
+    # JAX first: importing jax2onnx patches jax.numpy (jnp.clip becomes a primitive XLA cannot lower).
+    log("jax, cholesky")
+    ref, report["jax_cholesky"] = _timed(jax.jit(jax_pass(model)), a, b)
+    log("jax, cg")
+    cg, report["jax_cg"] = _timed(jax.jit(jax_pass(model, "cg", args.cg)), a, b)
+    report["jax_cg_vs_cholesky"] = deviation(cg, ref, size)
+
     from jax2onnx import to_onnx
 
     patch_jax2onnx()
@@ -166,7 +173,7 @@ def main() -> int:
     out.mkdir(parents=True, exist_ok=True)
     path = out / "spider.onnx"
     spec = jax.ShapeDtypeStruct(a.shape, jnp.uint8)
-    log("to_onnx")  # first: the step most likely to fail
+    log("to_onnx")
     t = time.perf_counter()
     to_onnx(jax_pass(model, "cg", args.cg), [spec, spec], return_mode="file", output_path=str(path), opset=args.opset)
     report["onnx_export_s"] = time.perf_counter() - t
@@ -183,11 +190,6 @@ def main() -> int:
     names = [i.name for i in sess.get_inputs()]
     ort_fn = lambda x0, x1: sess.run(None, {names[0]: x0, names[1]: x1})  # noqa: E731
     got, report["ort"] = _timed(ort_fn, a, b)
-    log("jax, cholesky")
-    ref, report["jax_cholesky"] = _timed(jax.jit(jax_pass(model)), a, b)
-    log("jax, cg")
-    cg, report["jax_cg"] = _timed(jax.jit(jax_pass(model, "cg", args.cg)), a, b)
-    report["jax_cg_vs_cholesky"] = deviation(cg, ref, size)
     report["ort_vs_jax_cholesky"] = deviation(got, ref, size)
     report["ort_vs_jax_cg"] = deviation(got, cg, size)
     print(json.dumps(report, indent=1, default=float))
