@@ -137,7 +137,7 @@ def _desc_to_warp_scales(result: MatchResult):
 
 class SpiderMatcher:
     """SPIDER as a two-view matcher. Construct with :meth:`from_pretrained`, :meth:`from_config` (random
-    weights: a smoke test, not a matcher) or ``spider_jax.testing.fixtures.fixture_matcher`` (the reference
+    weights: a smoke test, not a matcher) or ``spider_jax.fixtures.fixture_matcher`` (the reference
     fixtures' weights). The passes, their padding and mesh placement are :mod:`spider_jax.inference`'s.
 
     Args:

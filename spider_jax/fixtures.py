@@ -1,14 +1,18 @@
 """Models of the reference fixtures: SPIDER built from a fixture's JSON (the official constructor string and
 the ``key -> shape`` manifest, so unseen depths and widths work) and filled with the fixture's deterministic
-weight rule (:mod:`spider_jax.convert.rule`). The parity tool, ``spider_jax.testing.fixtures.fixture_matcher``
-and the tests build their fixture models here.
+weight rule (:mod:`spider_jax.convert.rule`). The parity tool, the export tool's ``--fixture``
+and the tests build their fixture models and matchers (:func:`fixture_matcher`) here.
 """
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import jax
 import numpy as np
 
+from spider_jax.api import SpiderMatcher
 from spider_jax.config import config_from_meta
 from spider_jax.convert.load import torch_to_pure_dict
 from spider_jax.convert.rule import rule_state_dict
@@ -23,3 +27,12 @@ def fixture_model(meta: dict, x64: bool = False) -> SPIDER:
     if x64:
         pure = jax.tree.map(lambda a: a.astype(np.float64) if a.dtype == np.float32 else a, pure)
     return model_from_pure_dict(cfg, pure)
+
+
+def fixture_matcher(meta: dict | str | Path, **kwargs) -> SpiderMatcher:
+    """A matcher with the deterministic weights of a reference fixture; ``meta`` is its JSON (dict or path).
+    ``kwargs`` go to :class:`SpiderMatcher` (``compact_weights`` defaults to ``True``, as for the matchers
+    that load their own weights)."""
+    if not isinstance(meta, dict):
+        meta = json.loads(Path(meta).read_text())
+    return SpiderMatcher(fixture_model(meta), **{"compact_weights": True, **kwargs})

@@ -14,9 +14,9 @@ from PIL import Image
 
 from spider_jax.api import Matches, SpiderMatcher
 from spider_jax.data.synthetic import make_pair
+from spider_jax.fixtures import fixture_matcher
 from spider_jax.geometry.coords import normalized_grid
 from spider_jax.matching import ensemble as E
-from spider_jax.testing.fixtures import fixture_matcher
 
 from .conftest import DATA
 

@@ -290,7 +290,7 @@ def test_intrinsics_from_exif_prior_or_given(tmp_path):
         30 * 160 / np.hypot(36, 24), rel=1e-3
     )
     assert not cams["b.jpg"].has_prior_focal_length and cams["b.jpg"].params[0] == pytest.approx(1.2 * 128)
-    cams = cameras(camera_model="PINHOLE", single_camera=True, camera_params="100,101,64,48")
+    cams = cameras(camera_model="PINHOLE", camera_mode="single", camera_params="100,101,64,48")
     assert cams["a.jpg"].camera_id == cams["b.jpg"].camera_id
     np.testing.assert_allclose(cams["b.jpg"].params, [100, 101, 64, 48])
     K = np.array([[90.0, 0, 63.5], [0, 91, 47.5], [0, 0, 1]])

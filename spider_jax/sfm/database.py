@@ -44,13 +44,12 @@ def params_from_K(K, model: str) -> list[float]:
 
 
 def create_database(db_path, image_dir, images, *, camera_model="SIMPLE_RADIAL", camera_mode="auto",
-                    single_camera=False, camera_params: str = "", intrinsics: dict | None = None,
-                    groups=None) -> dict:  # fmt: skip
+                    camera_params: str = "", intrinsics: dict | None = None, groups=None) -> dict:  # fmt: skip
     """A new database with ``images`` (:class:`~spider_jax.sfm.images.ImageInfo`). Returns name -> image id.
 
     Args:
-      camera_mode: which images share a camera (:mod:`spider_jax.sfm.cameras`); ``single_camera=True``
-        is ``camera_mode='single'``. groups: :func:`~spider_jax.sfm.cameras.camera_groups`' result, when
+      camera_mode: which images share a camera (:mod:`spider_jax.sfm.cameras`: ``auto``, ``single``,
+        ``per-folder``, ``per-image``). groups: :func:`~spider_jax.sfm.cameras.camera_groups`' result, when
         already computed. Each group is imported with COLMAP's ``CameraMode.SINGLE``: one camera each.
       camera_params: COLMAP's parameter string of ``camera_model`` for every image (known intrinsics).
       intrinsics: name -> OpenCV ``K [3, 3]`` of known per-image intrinsics (overrides ``camera_params``).
@@ -68,7 +67,7 @@ def create_database(db_path, image_dir, images, *, camera_model="SIMPLE_RADIAL",
     if groups is None:
         from spider_jax.sfm.cameras import camera_groups
 
-        groups = camera_groups(images, "single" if single_camera else camera_mode, intrinsics)
+        groups = camera_groups(images, camera_mode, intrinsics)
     try:
         for _, names in groups:
             pycolmap.import_images(str(db_path), str(image_dir), pycolmap.CameraMode.SINGLE, names, options)

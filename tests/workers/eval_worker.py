@@ -13,8 +13,8 @@ import jax
 import numpy as np
 
 from spider_jax.data.synthetic import make_pair
+from spider_jax.fixtures import fixture_matcher
 from spider_jax.mesh import data_mesh
-from spider_jax.testing.fixtures import fixture_matcher
 
 DATA = Path(__file__).parents[1] / "data"
 FIELDS = ("warp_0to1", "certainty_0to1", "warp_1to0", "certainty_1to0", "desc0", "desc_conf1")
