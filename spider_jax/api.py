@@ -42,7 +42,7 @@ from spider_jax.geometry import coords
 from spider_jax.matching.dense import sample_threshold_balanced
 from spider_jax.matching.ensemble import ENSEMBLES, EnsembleMatches
 from spider_jax.matching.reciprocal import extract_correspondences
-from spider_jax.models.params import random_model
+from spider_jax.models.params import inference_dtypes, random_model
 from spider_jax.models.policy import set_precision, store_weights_in_compute_dtype
 from spider_jax.models.spider import SPIDER
 from spider_jax.preprocess import load_image, resize_image_with_intrinsics
@@ -130,6 +130,11 @@ class Matches:
         return len(self.conf)
 
 
+def _compact_precision(kwargs: dict) -> str | None:
+    """The precision whose bfloat16 kernels a matcher built with ``kwargs`` stores in bfloat16 (``None``: none)."""
+    return kwargs.get("precision", "float32") if kwargs["compact_weights"] else None
+
+
 def _desc_to_warp_scales(result: MatchResult):
     shapes = (result.warp_shape0, result.warp_shape1, result.desc_shape0, result.desc_shape1)
     return inference.desc_to_warp_scales(*shapes)
@@ -184,16 +189,23 @@ class SpiderMatcher:
 
     @classmethod
     def from_pretrained(cls, path, **kwargs) -> SpiderMatcher:
-        """Load a converted checkpoint directory (``spider_jax.checkpoint.load``)."""
+        """Load a converted checkpoint directory (``spider_jax.checkpoint.load``); with ``compact_weights``
+        (the default here) the kernels the precision computes in bfloat16 are restored straight into it."""
         from spider_jax import checkpoint  # orbax: imported only when a checkpoint is loaded
 
-        return cls(checkpoint.load(path), **{"compact_weights": True, **kwargs})
+        kwargs = {"compact_weights": True, **kwargs}
+        return cls(checkpoint.load(path, precision=_compact_precision(kwargs)), **kwargs)
 
     @classmethod
     def from_config(cls, cfg: SpiderConfig | None = None, seed: int = 0, **kwargs) -> SpiderMatcher:
         """Random initialisation of ``cfg`` (default: the released architecture): flax's default
-        initialisers drawn with numpy (``models.params.init_leaves``), which needs no XLA compilation."""
-        return cls(random_model(cfg or SpiderConfig(), seed=seed), **{"compact_weights": True, **kwargs})
+        initialisers drawn with numpy (``models.params.init_leaf``), which needs no XLA compilation; with
+        ``compact_weights`` (the default here) each kernel the precision computes in bfloat16 is drawn
+        straight into it (``models.params.inference_dtypes``), never as a float32 copy."""
+        cfg, kwargs = cfg or SpiderConfig(), {"compact_weights": True, **kwargs}
+        precision = _compact_precision(kwargs)
+        dtype = inference_dtypes(cfg, precision) if precision else None
+        return cls(random_model(cfg, seed=seed, dtype=dtype), **kwargs)
 
     # -- dense matching ---------------------------------------------------------------------------
     def match(self, image0, image1, K0=None, K1=None, res: str = "low") -> MatchResult:

@@ -34,8 +34,8 @@ import numpy as np
 from flax import nnx
 
 from spider_jax.config import SpiderConfig
-from spider_jax.models.params import random_model
-from spider_jax.models.policy import PRECISIONS, apply_policy, store_weights_in_compute_dtype
+from spider_jax.models.params import inference_dtypes, random_model
+from spider_jax.models.policy import PRECISIONS, apply_policy
 from spider_jax.models.spider import BothOrders
 
 OFFICIAL_FLOPS_384x512 = 4.244414548992e12
@@ -147,12 +147,12 @@ def make_model(
     precision: str = "float32", config: SpiderConfig | None = None, compact_weights: bool = True
 ) -> tuple[nnx.GraphDef, nnx.State]:
     """``config`` (default: the released architecture; random weights, BatchNorm eval) under ``precision``;
-    ``compact_weights`` stores the kernels it computes in bfloat16 in bfloat16, as the matcher does."""
-    model = random_model(config or SpiderConfig())
+    ``compact_weights`` draws the kernels it computes in bfloat16 straight into bfloat16 (no float32 copy),
+    as the matcher does."""
+    config = config or SpiderConfig()
+    model = random_model(config, dtype=inference_dtypes(config, precision) if compact_weights else None)
     model.set_bn_mode("eval")
     apply_policy(model, precision=precision)
-    if compact_weights:
-        store_weights_in_compute_dtype(model)
     return nnx.split(model)
 
 

@@ -30,7 +30,7 @@ from flax import nnx
 
 from spider_jax.config import SpiderConfig
 from spider_jax.io import atomic_write_json
-from spider_jax.models.params import DTYPES, flatten, merge, nest, shape_table, storage_dtype
+from spider_jax.models.params import DTYPES, flatten, inference_dtypes, leaf_dtype, merge, nest, shape_table
 
 FORMAT = "spider_jax-checkpoint"
 FORMAT_VERSION = 1
@@ -66,7 +66,7 @@ def _pure_state(model_or_pure, cfg: SpiderConfig, dtype: str) -> dict:
     for path, want in table.items():
         if tuple(flat[path].shape) != tuple(want.shape):
             raise CheckpointError(f"{'/'.join(map(str, path))}: shape {flat[path].shape}, config says {want.shape}")
-        value, dt = flat[path], storage_dtype(want.dtype, dtype)
+        value, dt = flat[path], leaf_dtype(path, want.dtype, dtype)
         if not isinstance(value, jax.Array):  # orbax restores numpy leaves badly: keep the tree all-jax
             value = jax.device_put(np.asarray(value))
         flat[path] = value if value.dtype == dt else value.astype(dt)
@@ -172,13 +172,22 @@ def _config_diff(got: SpiderConfig, want: SpiderConfig) -> str:
     )
 
 
-def load(path: str | Path, *, expect_config: SpiderConfig | None = None, dtype: str | None = None):
+def load(
+    path: str | Path,
+    *,
+    expect_config: SpiderConfig | None = None,
+    dtype: str | None = None,
+    precision: str | None = None,
+):
     """Restore a checkpoint into a ready SPIDER model (BatchNorm modes as ``SPIDER(cfg)`` sets them).
 
-    orbax restores into the shapes of an abstract (``nnx.eval_shape``) SPIDER(cfg) and the restored
-    arrays become the model's parameters as they are, so no parameter is allocated twice. ``dtype``
+    orbax restores into the shapes and dtypes of an abstract (``nnx.eval_shape``) SPIDER(cfg) and the
+    restored arrays become the model's parameters as they are, so no parameter is allocated twice. ``dtype``
     ('float32' / 'bfloat16') casts floating parameters on restore; the default keeps the stored
-    dtype. Raises ``FileNotFoundError`` for a missing directory and :class:`CheckpointError` for a
+    dtype. ``precision`` (a ``models.policy`` name; for inference only): the kernels that policy computes
+    in bfloat16 are restored straight into bfloat16 (``params.inference_dtypes``, what
+    ``policy.store_weights_in_compute_dtype`` would make of them), every other parameter as ``dtype``
+    says. Raises ``FileNotFoundError`` for a missing directory and :class:`CheckpointError` for a
     partial one or for a config other than ``expect_config``.
     """
     if dtype is not None and dtype not in DTYPES:
@@ -189,8 +198,9 @@ def load(path: str | Path, *, expect_config: SpiderConfig | None = None, dtype: 
         raise CheckpointError(f"{path} holds a different SPIDER configuration: {_config_diff(cfg, expect_config)}")
     sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
     stored = dtype or info["dtype"]
+    compact = inference_dtypes(cfg, precision) if precision is not None else {}
     target = nest({
-        p: jax.ShapeDtypeStruct(s.shape, storage_dtype(s.dtype, stored), sharding=sharding)
+        p: jax.ShapeDtypeStruct(s.shape, compact.get(p, leaf_dtype(p, s.dtype, stored)), sharding=sharding)
         for p, s in shape_table(cfg).items()
     })  # fmt: skip
     try:

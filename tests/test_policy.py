@@ -22,6 +22,7 @@ from flax import nnx
 
 from spider_jax.config import TINY_MODEL
 from spider_jax.data.pipeline import DataConfig, SourceConfig, fixed_batches, put_batch
+from spider_jax.models import params as P
 from spider_jax.models.layers import Conv2d, _einsum_attention
 from spider_jax.models.policy import set_precision, set_remat, store_weights_in_compute_dtype, validate
 from spider_jax.train import step as S
@@ -133,13 +134,26 @@ def test_lowered_program_runs_each_part_in_its_policy_dtype(micro_model):
     assert 0 < bf16[("dot_general", "f32")] < off[("dot_general", "f32")]  # the GP stays float32
 
 
+def _leaves(model) -> dict:
+    return dict(P.flatten(nnx.to_pure_dict(nnx.state(model))))
+
+
+def _assert_same_leaves(got: dict, want: dict) -> None:
+    assert got.keys() == want.keys()
+    for k in want:
+        assert got[k].dtype == want[k].dtype, k
+        np.testing.assert_array_equal(np.asarray(got[k]), np.asarray(want[k]), err_msg=str(k))
+
+
 def test_bfloat16_weights_stay_within_the_policy_bounds(micro_meta, micro_model):
     """Inference under ``bfloat16`` with the kernels stored in bfloat16 (the matcher's default) deviates
     from float32 within the policy's measured bounds, and saves half of the kernels' bytes; a float32
-    precision on the rounded weights is refused. It is not bit for bit the float32-stored bfloat16 pass:
-    measured on the micro pair, the encoder and VGG scales 1-2 are identical, from VGG scale 4 on they
-    differ by one bfloat16 rounding, which the refiners amplify (the two programs round differently
-    somewhere in XLA:CPU's bfloat16 convolutions, which it computes in float32; not traced further)."""
+    precision on the rounded weights is refused. The model built leaf by leaf in those dtypes
+    (``params.inference_dtypes``, what the matcher builds) is the cast one, bit for bit. It is not bit for
+    bit the float32-stored bfloat16 pass: measured on the micro pair, the encoder and VGG scales 1-2 are
+    identical, from VGG scale 4 on they differ by one bfloat16 rounding, which the refiners amplify (the two
+    programs round differently somewhere in XLA:CPU's bfloat16 convolutions, which it computes in float32;
+    not traced further)."""
     from spider_jax.fixtures import fixture_model
 
     img0, img1 = _fixture_pair()
@@ -152,9 +166,86 @@ def test_bfloat16_weights_stay_within_the_policy_bounds(micro_meta, micro_model)
     bf16 = [m for _, m in nnx.iter_graph(model) if isinstance(m, Conv2d | nnx.Linear) and m.dtype == jnp.bfloat16]
     assert store_weights_in_compute_dtype(model) == sum(m.kernel[...].nbytes for m in bf16) > 0  # half of float32
     assert all(m.kernel[...].dtype == jnp.bfloat16 for m in bf16)
-    _assert_within_bounds(jax.device_get(_sym(model, img0, img1)), ref, "bfloat16", *img0.shape[1:3])
+    cfg = micro_model.cfg
+    direct = P.model_from_pure_dict(
+        cfg, nnx.to_pure_dict(nnx.state(micro_model)), dtype=P.inference_dtypes(cfg, "bfloat16")
+    )
+    _assert_same_leaves(_leaves(direct), _leaves(model))
+    direct.set_bn_mode("official")
+    set_precision(direct, "bfloat16")
+    _assert_within_bounds(jax.device_get(_sym(direct, img0, img1)), ref, "bfloat16", *img0.shape[1:3])
     with pytest.raises(ValueError, match="stored in bfloat16"):
         set_precision(model, "official")  # the encoder back to float32
+
+
+def test_inference_weights_are_made_in_their_storage_dtype_leaf_by_leaf(monkeypatch):
+    """``random_model(cfg, dtype=inference_dtypes(cfg, precision))`` (``SpiderMatcher.from_config``, the
+    benchmark) draws each kernel the policy computes in bfloat16 straight into bfloat16: the same weights as
+    the float32 model cast by ``store_weights_in_compute_dtype``, with every leaf put on the device once, in
+    its storage dtype, and host memory never holding the float32 tree (what held the released model's build
+    at 2x its weights). Biases, norms, the GP and ``official``'s encoder and decoders stay float32."""
+    import gc
+    import tracemalloc
+
+    from spider_jax.api import SpiderMatcher
+
+    cfg, dtypes = TINY_MODEL, P.inference_dtypes(TINY_MODEL, "bfloat16")
+    official = P.inference_dtypes(cfg, "official")
+    table = P.shape_table(cfg)
+    assert set(official) < set(dtypes) < {p for p in table if p[-1] == "kernel"}
+    assert ("warp_head", "gp", "pos_conv", "kernel") not in dtypes  # the GP computes in float32
+    assert not any(p[0] == "backbone" for p in official) and any(p[0] == "warp_head" for p in official)
+    assert not P.inference_dtypes(cfg, "float32")
+    cast = P.random_model(cfg, seed=2)
+    set_precision(cast, "bfloat16")
+    store_weights_in_compute_dtype(cast)
+    want, f32_bytes = _leaves(cast), sum(np.prod(s.shape) * 4 for s in table.values())
+
+    puts = []
+    real_put = jax.device_put
+    monkeypatch.setattr(jax, "device_put", lambda x, *a, **k: puts.append((x.dtype, x.nbytes)) or real_put(x, *a, **k))
+    gc.collect()  # earlier tests' garbage must not be freed during the build
+    live0 = sum(a.nbytes for a in jax.live_arrays())
+    tracemalloc.start()
+    try:
+        model = P.random_model(cfg, seed=2, dtype=dtypes)
+        host_peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    monkeypatch.undo()
+    got = _leaves(model)
+    compact = sum(v.nbytes for v in got.values())
+    assert sum(a.nbytes for a in jax.live_arrays()) - live0 == compact  # no float32 copy left behind
+    assert compact < 0.6 * f32_bytes
+    assert len(puts) == len(table) and sum(n for _, n in puts) == compact  # one put per leaf, already narrow
+    _assert_same_leaves(got, want)  # (np.asarray of a bfloat16 array leaves a live copy: checked after)
+    # Measured: 3.2 MB (one leaf in flight plus the host buffers jax keeps), against 6.6 MB when the whole
+    # float32 tree was drawn first and cast afterwards; the float32 tree is 4.8 MB.
+    assert host_peak < f32_bytes, (host_peak, f32_bytes)
+    matcher = SpiderMatcher.from_config(cfg, seed=2, precision="bfloat16")
+    _assert_same_leaves(_leaves(matcher.model), want)
+    kept = SpiderMatcher.from_config(cfg, seed=2, precision="bfloat16", compact_weights=False)
+    assert all(v.dtype == jnp.float32 for v in _leaves(kept.model).values())
+
+
+def test_checkpoint_restores_inference_weights_in_their_storage_dtype(micro_model, tmp_path):
+    """``checkpoint.load(path, precision=)`` (``SpiderMatcher.from_pretrained``) restores the kernels the
+    policy computes in bfloat16 straight into bfloat16 (orbax casts on restore, into the target's dtype)
+    and every other leaf in its stored float32: the float32 model cast by ``store_weights_in_compute_dtype``."""
+    from spider_jax import checkpoint
+    from spider_jax.api import SpiderMatcher
+
+    cfg = micro_model.cfg
+    checkpoint.save(tmp_path / "ckpt", micro_model, cfg)
+    for precision in ("official", "bfloat16"):
+        want = checkpoint.load(tmp_path / "ckpt")
+        set_precision(want, precision)
+        store_weights_in_compute_dtype(want)
+        got = _leaves(checkpoint.load(tmp_path / "ckpt", precision=precision))
+        _assert_same_leaves(got, _leaves(want))
+        assert {k for k, v in got.items() if v.dtype == jnp.bfloat16} == set(P.inference_dtypes(cfg, precision))
+    matcher = SpiderMatcher.from_pretrained(tmp_path / "ckpt", precision="bfloat16")
+    _assert_same_leaves(_leaves(matcher.model), got)
 
 
 def test_policy_names_are_checked(micro_model):

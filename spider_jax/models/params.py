@@ -112,55 +112,107 @@ def storage_dtype(model_dtype: np.dtype, dtype: str | None) -> np.dtype:
     return DTYPES[dtype]
 
 
-def _lecun_normal(rng: np.random.Generator, shape: tuple, stacked: bool) -> np.ndarray:
-    """flax's default kernel init (``variance_scaling(1, 'fan_in', 'truncated_normal')``) in numpy."""
+LeafDtypes = str | Mapping[tuple, np.dtype] | None
+"""A storage dtype: one name for every floating parameter (``'float32'`` / ``'bfloat16'``), a
+``path -> dtype`` mapping of the leaves stored otherwise than their model dtype
+(:func:`inference_dtypes`), or ``None`` (the model's dtypes)."""
+
+
+def leaf_dtype(path: tuple, model_dtype: np.dtype, dtype: LeafDtypes) -> np.dtype:
+    """The storage dtype of parameter ``path`` (model dtype ``model_dtype``) under ``dtype`` (:data:`LeafDtypes`)."""
+    if isinstance(dtype, Mapping):
+        return np.dtype(dtype.get(path, model_dtype))
+    return storage_dtype(model_dtype, dtype)
+
+
+@functools.lru_cache(maxsize=16)
+def inference_dtypes(cfg: SpiderConfig, precision: str) -> Mapping[tuple, np.dtype]:
+    """``path -> bfloat16`` of every kernel that ``precision`` computes in bfloat16 (read-only, cached): the
+    storage dtypes of inference-only weights (``policy.store_weights_in_compute_dtype``), known from the
+    abstract model, so a model can be initialised or restored in them leaf by leaf. Every other parameter
+    (biases, normalisation, the GP, the float32 parts of ``official``) keeps its model dtype."""
+    from spider_jax.models.policy import bf16_kernel_paths  # policy imports the layers, not this module
+
+    model = nnx.merge(_structure(cfg)[0], nest(dict(shape_table(cfg))))  # abstract leaves: nothing allocated
+    return types.MappingProxyType(dict.fromkeys(sorted(bf16_kernel_paths(model, precision)), DTYPES["bfloat16"]))
+
+
+_CHUNK = 1 << 20  # values drawn at once: a leaf's float64 draws never exceed 8 MB, whatever its size
+
+
+def _lecun_normal(rng: np.random.Generator, shape: tuple, stacked: bool, dtype: np.dtype) -> np.ndarray:
+    """flax's default kernel init (``variance_scaling(1, 'fan_in', 'truncated_normal')``) in numpy, written
+    straight into ``dtype``: drawn in float64 chunks, each rounded to float32 (the model's dtype) and then to
+    ``dtype``, so a bfloat16 leaf equals the float32 one cast to bfloat16. The values are those of one
+    whole-array draw (a generator's stream does not depend on how it is split); values beyond two standard
+    deviations are redrawn afterwards, in array order, as a whole-array draw would redraw them."""
     per_block = shape[1:] if stacked else shape
     fan_in = math.prod(per_block[:-1])  # HWIO / (in, out): every axis but the output one
-    x = rng.standard_normal(shape)
-    while (out := np.abs(x) > 2).any():  # truncate at two standard deviations by redrawing
-        x[out] = rng.standard_normal(int(out.sum()))
-    return x * (math.sqrt(1.0 / fan_in) / 0.87962566103423978)
+    std = math.sqrt(1.0 / fan_in) / 0.87962566103423978
+    out, far = np.empty(math.prod(shape), dtype), []
+    for start in range(0, out.size, _CHUNK):
+        x = rng.standard_normal(min(_CHUNK, out.size - start))
+        far.append(np.flatnonzero(np.abs(x) > 2) + start)
+        out[start : start + x.size] = (x * std).astype(np.float32)
+    redo = np.concatenate(far) if far else np.zeros(0, np.int64)
+    while redo.size:  # truncate at two standard deviations by redrawing
+        x = rng.standard_normal(redo.size)
+        ok = np.abs(x) <= 2
+        out[redo[ok]] = (x[ok] * std).astype(np.float32)
+        redo = redo[~ok]
+    return out.reshape(shape)
 
 
 _INIT = {  # leaf name -> initial value: the defaults of nnx.Linear / nnx.Conv / nnx.LayerNorm / BatchNorm
     "kernel": _lecun_normal,
-    "bias": lambda rng, shape, stacked: np.zeros(shape),
-    "scale": lambda rng, shape, stacked: np.ones(shape),
-    "mean": lambda rng, shape, stacked: np.zeros(shape),
-    "var": lambda rng, shape, stacked: np.ones(shape),
+    "bias": lambda rng, shape, stacked, dtype: np.zeros(shape, dtype),
+    "scale": lambda rng, shape, stacked, dtype: np.ones(shape, dtype),
+    "mean": lambda rng, shape, stacked, dtype: np.zeros(shape, dtype),
+    "var": lambda rng, shape, stacked, dtype: np.ones(shape, dtype),
 }
 
 
-def init_leaves(cfg: SpiderConfig, paths: Iterable[tuple], *, seed: int = 0, dtype: str | None = None) -> dict:
-    """A fresh initialisation of the parameters ``paths`` of SPIDER(cfg), as a nested dict of numpy arrays.
+def init_leaf(cfg: SpiderConfig, path: tuple, *, seed: int = 0, dtype: LeafDtypes = None) -> np.ndarray:
+    """A fresh initialisation of parameter ``path`` of SPIDER(cfg) in its storage dtype (:func:`leaf_dtype`).
 
-    Draws flax's default initialisers with numpy, one generator per parameter (seeded by ``seed`` and
-    the path), so no XLA compilation is needed (``SPIDER(cfg, rngs=nnx.Rngs(seed))`` compiles a
-    truncated-normal kernel per distinct shape). A parameter's value depends only on ``seed`` and its
-    path, not on which other paths are asked for.
+    Draws flax's default initialiser with numpy, one generator per parameter (seeded by ``seed`` and the
+    path), so no XLA compilation is needed (``SPIDER(cfg, rngs=nnx.Rngs(seed))`` compiles a
+    truncated-normal kernel per distinct shape). Its value depends only on ``seed`` and ``path``; a
+    bfloat16 leaf is the float32 one rounded to bfloat16, and no float32 copy of it is made.
     """
-    table, out = shape_table(cfg), {}
-    for path in paths:
-        want = table[path]
-        if path[-1] not in _INIT:
-            raise ValueError(f"no initialiser for {path_name(path)}: the model has a parameter kind this loader lacks")
-        rng = np.random.default_rng([seed, zlib.crc32(path_name(path).encode())])
-        value = _INIT[path[-1]](rng, want.shape, is_stacked(path))
-        out[path] = value.astype(storage_dtype(want.dtype, dtype))
-    return nest(out)
+    want = shape_table(cfg)[path]
+    if path[-1] not in _INIT:
+        raise ValueError(f"no initialiser for {path_name(path)}: the model has a parameter kind this loader lacks")
+    rng = np.random.default_rng([seed, zlib.crc32(path_name(path).encode())])
+    return _INIT[path[-1]](rng, want.shape, is_stacked(path), leaf_dtype(path, want.dtype, dtype))
 
 
-def model_from_pure_dict(cfg: SpiderConfig, pure: dict, *, seed: int = 0) -> SPIDER:
-    """A concrete SPIDER(cfg) whose parameters come from ``pure``; missing ones get :func:`init_leaves`."""
-    have = dict(flatten(pure))
-    missing = [p for p in shape_table(cfg) if p not in have]
-    leaves = {**have, **dict(flatten(init_leaves(cfg, missing, seed=seed)))}
-    return merge(cfg, jax.device_put(nest(leaves)))
+def init_leaves(cfg: SpiderConfig, paths: Iterable[tuple], *, seed: int = 0, dtype: LeafDtypes = None) -> dict:
+    """:func:`init_leaf` of each of ``paths``, as a nested dict of numpy arrays (which do not depend on which
+    other paths are asked for)."""
+    return nest({path: init_leaf(cfg, path, seed=seed, dtype=dtype) for path in paths})
 
 
-def random_model(cfg: SpiderConfig, *, seed: int = 0) -> SPIDER:
-    """A concrete SPIDER(cfg) with random weights from ``seed``: every parameter from :func:`init_leaves`.
+def model_from_pure_dict(cfg: SpiderConfig, pure: dict, *, seed: int = 0, dtype: LeafDtypes = None) -> SPIDER:
+    """A concrete SPIDER(cfg) whose parameters come from ``pure``, each in its storage dtype under ``dtype``
+    (:data:`LeafDtypes`); missing ones get :func:`init_leaf`. Leaf by leaf: each is cast (or drawn) and put
+    on the device before the next, so the build holds the weights once, in their storage dtypes, plus one
+    leaf in flight."""
+    leaves = {}
+    for path, value in flatten(pure):  # a given leaf keeps its own dtype unless ``dtype`` names another
+        dt = leaf_dtype(path, value.dtype, dtype)
+        leaves[path] = jax.device_put(value if value.dtype == dt else value.astype(dt))
+    for path in shape_table(cfg):
+        if path not in leaves:
+            leaves[path] = jax.device_put(init_leaf(cfg, path, seed=seed, dtype=dtype))
+    return merge(cfg, nest(leaves))
+
+
+def random_model(cfg: SpiderConfig, *, seed: int = 0, dtype: LeafDtypes = None) -> SPIDER:
+    """A concrete SPIDER(cfg) with random weights from ``seed``: every parameter from :func:`init_leaf`, in
+    its storage dtype under ``dtype`` (``inference_dtypes(cfg, precision)``: the inference-only bfloat16
+    kernels of a policy, made without a float32 copy).
 
     Not traceable (it builds numpy arrays); under ``jax.eval_shape`` / ``jit`` use
     ``SPIDER(cfg, rngs=nnx.Rngs(seed))``, which draws other weights (module docstring)."""
-    return model_from_pure_dict(cfg, {}, seed=seed)
+    return model_from_pure_dict(cfg, {}, seed=seed, dtype=dtype)

@@ -79,10 +79,23 @@ def _set_dtype(path, m: nnx.Module, dtype) -> None:
     m.dtype = dtype
 
 
+def _bf16_modules(model: nnx.Module, precision: str) -> set[int]:
+    """``id`` of every module under the parts that ``precision`` computes in bfloat16."""
+    validate(precision=precision)
+    return {id(m) for name in _BF16_PARTS[precision] for _, m in nnx.iter_graph(getattr(model, name))}
+
+
+def bf16_kernel_paths(model: nnx.Module, precision: str) -> frozenset[tuple]:
+    """Pure-dict paths of the kernels that ``precision`` computes in bfloat16 (those
+    :func:`store_weights_in_compute_dtype` rounds). Reads only the module graph, so an abstract model
+    (``nnx.eval_shape``) answers it without allocating a parameter (``params.inference_dtypes``)."""
+    bf16 = _bf16_modules(model, precision)
+    return frozenset((*path, "kernel") for path, m in _compute_modules(model) if id(m) in bf16)
+
+
 def set_precision(model: nnx.Module, precision: str) -> None:
     """Apply a precision policy (module docstring) to a :class:`~spider_jax.models.spider.SPIDER`."""
-    validate(precision=precision)
-    bf16 = {id(m) for name in _BF16_PARTS[precision] for _, m in nnx.iter_graph(getattr(model, name))}
+    bf16 = _bf16_modules(model, precision)
     for path, m in _compute_modules(model):
         _set_dtype(path, m, jnp.bfloat16 if id(m) in bf16 else None)
 
@@ -91,7 +104,10 @@ def store_weights_in_compute_dtype(model: nnx.Module) -> int:
     """Keep each matmul / convolution kernel in its module's compute dtype (set by :func:`set_precision`):
     under ``bfloat16`` the released model's weights take half the memory (1.33 instead of 2.65 GB).
 
-    For inference only (training keeps a float32 master copy). Each such kernel is cast to that dtype before
+    For inference only (training keeps a float32 master copy). This casts a built model, which held its
+    float32 kernels until now; to build one in these dtypes from the start, leaf by leaf, pass
+    ``params.inference_dtypes(cfg, precision)`` to ``params.random_model`` or ``precision`` to
+    ``checkpoint.load`` (``SpiderMatcher`` does). Each such kernel is cast to that dtype before
     its matmul anyway, so the outputs stay within the policy's measured deviation from float32; they are not
     bit for bit those of the float32-stored model (XLA:CPU rounds the two programs differently from the VGG
     trunks' scale 4 on, ``tests/test_policy.py``). The float32 weights are gone: setting a wider precision
