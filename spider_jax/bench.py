@@ -2,10 +2,11 @@
 
     python -m spider_jax.bench [--size 384x512] [--runs 3] [--precision float32|official|bfloat16] [--stages]
                                [--batch 1,max] [--model full|tiny] [--matmul-precision P] [--cache-dir DIR]
-                               [--out FILE]
+                               [--no-loop-hoisting] [--out FILE]
 
 BothOrders inference (both orders, both heads) on ``--batch`` pairs per call: compile time, median wall time
-of ``--runs`` runs, pairs/s, peak RSS, peak device memory (``memory_stats()``, accelerators only), the
+of ``--runs`` runs, pairs/s, peak RSS (and what it was after the model's build, the compile and the first
+run), peak device memory (``memory_stats()``, accelerators only), the
 compiled program's memory analysis, and achieved TFLOP/s against the official pass's 4.24 TFLOP per pair
 at 384x512 (``perf_flops_384x512.json``: FLOPs of matmuls and convolutions only), with the MFU against the
 device's dense peak for the precision that ran (:func:`peak_tflops`; ``null`` where unknown, e.g. CPU).
@@ -21,6 +22,7 @@ same-run ratios mean anything on a shared machine); on a GPU host: ``bench/gpu/r
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import resource
@@ -49,6 +51,12 @@ PEAK_TFLOPS = {
 }
 
 
+# XLA:CPU computes bfloat16 dots and convolutions in float32 and hoists the float32 copy of each scanned
+# stack's kernels out of its loop: a float32 copy of the encoder's and decoders' weights among the
+# temporaries. Without that pass each block is widened inside the loop (README, "Performance").
+NO_LOOP_HOISTING = {"xla_disable_hlo_passes": "while-loop-invariant-code-motion"}
+
+
 def peak_rss_gb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
 
@@ -62,14 +70,20 @@ def timed(fn, *args, runs: int):
     return timed_compiled(fn, *args, runs=runs)[:3]
 
 
-def timed_compiled(fn, *args, runs: int):
-    """:func:`timed` plus the compiled executable (for its cost and memory analysis)."""
+def timed_compiled(fn, *args, runs: int, rss: dict | None = None, compiler_options: dict | None = None):
+    """:func:`timed` plus the compiled executable (for its cost and memory analysis); ``rss`` (a dict) gets
+    the process's peak RSS (GiB) after the compile and after the first run, to tell which sets the peak;
+    ``compiler_options`` go to XLA (:data:`NO_LOOP_HOISTING`)."""
     t0 = time.perf_counter()
-    compiled = fn.lower(*args).compile()
+    compiled = fn.lower(*args).compile(compiler_options)
     compile_s = time.perf_counter() - t0
+    if rss is not None:
+        rss["peak_rss_after_compile_gb"] = round(peak_rss_gb(), 2)
     t0 = time.perf_counter()
     jax.block_until_ready(compiled(*args))
     first_s, times = time.perf_counter() - t0, []
+    if rss is not None:
+        rss["peak_rss_after_first_run_gb"] = round(peak_rss_gb(), 2)
     for _ in range(runs):
         t0 = time.perf_counter()
         jax.block_until_ready(compiled(*args))
@@ -234,6 +248,11 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--max-batch", type=int, default=64, help="cap of 'max' (its value without a memory limit)")
     ap.add_argument("--model", choices=("full", "tiny"), default="full", help="tiny: the micro fixture's widths")
     ap.add_argument("--matmul-precision", help="set jax_default_matmul_precision (e.g. highest: no TF32 on GPU)")
+    ap.add_argument(
+        "--no-loop-hoisting",
+        action="store_true",
+        help="compile the pass without XLA's while-loop invariant code motion (bench.NO_LOOP_HOISTING)",
+    )
     ap.add_argument("--cache-dir", help="persistent compilation cache directory")
     ap.add_argument("--out", help="also append every JSON line to this file")
     return ap
@@ -244,10 +263,13 @@ def _bench_batch(fns, state, spec: str, args, mem1: dict, rng, emit, base: dict)
     ``(report, x0, x1)``, or ``(None, None, None)`` after emitting an error row."""
     h, w = base["size"]
     batch = int(spec) if spec != "max" else _max_batch(mem1, args.max_batch)
+    rss: dict = {}
     while True:
         x0, x1 = (jnp.asarray(rng.uniform(-1, 1, (batch, h, w, 3)), jnp.float32) for _ in range(2))
         try:
-            comp, first, times, compiled = timed_compiled(fns["total"], state, x0, x1, runs=args.runs)
+            opts = NO_LOOP_HOISTING if args.no_loop_hoisting else None
+            run = functools.partial(timed_compiled, runs=args.runs, rss=rss, compiler_options=opts)
+            comp, first, times, compiled = run(fns["total"], state, x0, x1)
             break
         except Exception as err:  # XlaRuntimeError: out of memory at compile or run time
             if spec != "max" or batch == 1 or not _is_oom(err):
@@ -277,6 +299,7 @@ def _bench_batch(fns, state, spec: str, args, mem1: dict, rng, emit, base: dict)
         "xla_tflop_per_call": round(xf / 1e12, 3) if xf else None,
         "mfu": round(total / med / 1e12 / peak, 4) if total and peak else None,
         "peak_rss_gb": round(peak_rss_gb(), 2),
+        **rss,
         **mem,
     }
     return report, x0, x1
@@ -315,7 +338,7 @@ def main(argv=None) -> int:
 
     t0 = time.perf_counter()
     graphdef, state = make_model(args.precision, _model_config(args.model), compact_weights=not args.float32_weights)
-    init_s = time.perf_counter() - t0
+    init_s, build_rss = time.perf_counter() - t0, peak_rss_gb()
     rng = np.random.default_rng(0)
     fns = stage_fns(graphdef)
     kind = str(jax.devices()[0].device_kind)
@@ -331,6 +354,7 @@ def main(argv=None) -> int:
         "model": args.model,
         **matmul,
         "init_s": round(init_s, 2),
+        "peak_rss_after_build_gb": round(build_rss, 2),
         "weights_gb": round(sum(x.nbytes for x in jax.tree.leaves(state)) / 1e9, 2),
         "peak_tflops": peak,
         "peak_basis": basis,
