@@ -18,6 +18,23 @@ _CACHE = os.environ.setdefault(
 if _CACHE:
     os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _CACHE)
 
+# XLA:CPU's backend (LLVM) optimisation level for the whole run, subprocesses included (xla_flags below):
+# level 0 compiles the same HLO program (the same partitioning, collectives and memory plan) in ~55% of the
+# CPU time, and its code runs up to ~2.5x slower; the tiny programs of the tests are compile-bound. Results
+# agree with the default build to float32 rounding (a train loss moved by 1 ulp), far inside every numeric
+# check's tolerance; `.ci/run` also checks the micro parity fixture at XLA's defaults. SPIDER_TEST_XLA_FLAGS=""
+# restores the defaults.
+TEST_XLA_FLAGS = os.environ.setdefault("SPIDER_TEST_XLA_FLAGS", "--xla_backend_optimization_level=0")
+
+
+def xla_flags(devices: int | None = None) -> str:
+    """``XLA_FLAGS`` for a test's process: the run's flags, and ``devices`` fake CPU devices."""
+    fake = f" --xla_force_host_platform_device_count={devices}" if devices else ""
+    return f"{TEST_XLA_FLAGS}{fake}".strip()
+
+
+os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
+
 DATA = Path(__file__).parent / "data"
 SHARED_FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures"
 
@@ -40,3 +57,18 @@ def micro_model(micro_meta):
     from spider_jax.fixtures import fixture_model
 
     return fixture_model(micro_meta)
+
+
+# The files that take longest (measured: CI's --durations), first: `pytest -n 2 --dist loadfile` hands whole
+# files to its two workers in collection order, so a long file collected last (test_train_mesh.py sorts
+# late) would run alone at the end while the other worker idles. Longest first keeps both busy to the end.
+LONGEST_FIRST = (
+    "test_aot.py", "test_train.py", "test_compat.py", "test_sharding.py", "test_model.py", "test_policy.py",
+    "test_parity.py", "test_train_mesh.py", "test_export.py", "test_calibrate_distributed.py",
+    "test_eval_distributed.py", "test_calibrate.py", "test_api.py",
+)  # fmt: skip
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: each file keeps its order

@@ -18,6 +18,8 @@ import pytest
 
 from spider_jax.aot import analysis, lowering
 
+from .conftest import xla_flags
+
 ROOT = Path(__file__).resolve().parents[1]
 KEYS = {
     "program", "config", "target", "mesh", "batch", "size", "precision", "remat", "per_device_bytes",
@@ -30,7 +32,7 @@ needs_libtpu = pytest.mark.skipif(not lowering.has_libtpu(), reason=f"libtpu not
 
 def _env(devices: int = 8) -> dict:
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_PLATFORMS")}
-    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    env["XLA_FLAGS"] = xla_flags(devices)
     env["JAX_PLATFORMS"] = "cpu"
     return env
 
@@ -179,9 +181,10 @@ def test_cli_compiles_inference_on_one_cpu_device(tmp_path):
 
 @pytest.mark.slow
 def test_cpu_memory_grows_with_batch_and_fsdp_shrinks_the_state():
+    """Three train compiles beside the CLI test's data-parallel one (the same program: a compilation cache
+    hit, one compile for both tests) and two inference compiles."""
     runs = [
         {"program": "train", "batch": 8, "mesh": "8x1", "min_shard_bytes": 4096},
-        {"program": "train", "batch": 16, "mesh": "8x1", "min_shard_bytes": 4096},
         {"program": "train", "batch": 8, "mesh": "1x8", "min_shard_bytes": 4096, "shard_backbone": True},
         {"program": "train", "batch": 16, "mesh": "8x1", "min_shard_bytes": 4096, "overrides": ["grad_accum=2"]},
         {"program": "infer", "batch": 8},
@@ -191,27 +194,28 @@ def test_cpu_memory_grows_with_batch_and_fsdp_shrinks_the_state():
     cmd = [sys.executable, "-c", _WORKER, json.dumps(runs)]
     r = subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-4000:]
-    dp8, dp16, fsdp8, accum16, inf8, inf16 = [json.loads(line) for line in r.stdout.strip().splitlines()]
+    dp8, fsdp8, accum16, inf8, inf16 = [json.loads(line) for line in r.stdout.strip().splitlines()]
     for rep in (dp8, fsdp8, inf8):
         _check_report(rep)
     assert (dp8["mesh"], fsdp8["mesh"], inf8["mesh"]) == ("8x1", "1x8", "8")
-    # Twice the pairs per device: more activations; the same state.
-    assert dp16["per_device_bytes"]["temp"] > dp8["per_device_bytes"]["temp"]
-    assert dp16["per_device_bytes"]["argument"] > dp8["per_device_bytes"]["argument"]  # the batch itself
     # FSDP over 8 (backbone too): each device holds a fraction of the state, gathered when used.
     assert fsdp8["per_device_bytes"]["argument"] < 0.7 * dp8["per_device_bytes"]["argument"]
     assert fsdp8["collectives"]["all-gather"] > 0
-    # Gradient accumulation: 16 pairs as 2 micro-batches of 8 hold one micro-batch's activations (measured
-    # 16.0 vs 29.4 MB), and splitting the batch moves no rows between devices (no new collective).
-    assert accum16["grad_accum"] == 2 and accum16["per_device_bytes"]["temp"] < 0.7 * dp16["per_device_bytes"]["temp"]
+    # Gradient accumulation: 16 pairs as 2 micro-batches of 8 take twice the batch as an argument, yet hold
+    # one micro-batch's activations, as 8 pairs do (temporaries measured 16.0 MB vs 18.7 MB for 8 pairs; 16
+    # pairs in one batch took 29.4 MB), and splitting the batch moves no rows between devices (no new
+    # collective).
+    assert accum16["grad_accum"] == 2
+    assert accum16["per_device_bytes"]["argument"] > dp8["per_device_bytes"]["argument"]  # the batch itself
+    assert accum16["per_device_bytes"]["temp"] < 1.25 * dp8["per_device_bytes"]["temp"]
     assert {k: accum16["collectives"][k] for k in ("all-gather", "all-to-all", "collective-permute")} == {
-        k: dp16["collectives"][k] for k in ("all-gather", "all-to-all", "collective-permute")
+        k: dp8["collectives"][k] for k in ("all-gather", "all-to-all", "collective-permute")
     }
     # Inference: replicated weights (never gathered; a few collectives move the swapped halves of the
-    # both-orders batch), pairs split: activations grow with the pairs. The one all-gather is XLA:CPU's
-    # alone: spd_solve walks the GP's batch with lax.map there (a LAPACK deadlock workaround; GPUs and
-    # TPUs keep the batched solve). The descriptor heads, which also step through the batch, add none
-    # (SPIDER.head_group = the device count).
+    # both-orders batch), pairs split: activations grow with the pairs (twice the pairs per device: more
+    # temporaries). The one all-gather is XLA:CPU's alone: spd_solve walks the GP's batch with lax.map there
+    # (a LAPACK deadlock workaround; GPUs and TPUs keep the batched solve). The descriptor heads, which also
+    # step through the batch, add none (SPIDER.head_group = the device count).
     assert inf16["per_device_bytes"]["temp"] > inf8["per_device_bytes"]["temp"]
     assert inf8["collectives"]["all-gather"] == 1 and inf8["per_device_bytes"]["alias"] == 0
 

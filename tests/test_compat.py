@@ -43,7 +43,11 @@ def test_imports_without_grain():
 
 def test_gpu_run_dry_run(tmp_path):
     """``bash bench/gpu/run.sh --dry-run OUT``: every measurement of the GPU run leaves its JSON lines."""
-    env = {**os.environ, "PYTHON": sys.executable, "JAX_CACHE_DIR": str(ROOT / ".cache" / "jax_cache_dry_run")}
+    # The suite's compilation cache (tests/conftest.py): the dry run's train step is the program that
+    # test_one_train_step_without_grain compiles (the tiny config, bfloat16, remat heads, 2 micro-batches of
+    # 32x32 pairs), so one of the two is a cache hit.
+    cache = os.environ.get("JAX_COMPILATION_CACHE_DIR") or str(ROOT / ".cache" / "jax_cache_dry_run")
+    env = {**os.environ, "PYTHON": sys.executable, "JAX_CACHE_DIR": cache}
     env.pop("OUT", None)
     proc = subprocess.run(["bash", str(ROOT / "bench/gpu/run.sh"), "--dry-run", str(tmp_path)], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=3600)  # fmt: skip

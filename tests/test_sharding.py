@@ -25,6 +25,7 @@ from spider_jax import distributed
 from spider_jax import mesh as meshes
 from spider_jax.train import sharding as sh
 
+from .conftest import xla_flags
 from .workers.processes import free_port, run_processes
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -195,6 +196,7 @@ def test_maybe_initialize_reads_the_environment(monkeypatch, env, expected):
 # -- subprocesses with fake devices ------------------------------------------------------------------
 def _env() -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["XLA_FLAGS"] = xla_flags()  # the worker adds its device count
     env["PYTHONPATH"] = f"{ROOT}{os.pathsep}{env.get('PYTHONPATH', '')}"
     return env
 
@@ -202,7 +204,7 @@ def _env() -> dict[str, str]:
 def test_smaller_mesh_uses_the_first_devices():
     """``train.py --mesh 1x1`` (or 2x1) on a host with 4 devices uses the first ones instead of refusing."""
     code = "from spider_jax import mesh; print([mesh.make_mesh(s).devices.size for s in ('1x1', '2x1')])"
-    env = {**_env(), "XLA_FLAGS": "--xla_force_host_platform_device_count=4", "JAX_PLATFORMS": "cpu"}
+    env = {**_env(), "XLA_FLAGS": xla_flags(4), "JAX_PLATFORMS": "cpu"}
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0 and proc.stdout.strip() == "[1, 2]", proc.stderr[-2000:]
 
