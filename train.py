@@ -27,6 +27,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, help="total number of steps (overrides the config's)")
     parser.add_argument("--mesh", help="shard over all devices: data x fsdp, e.g. 4x2, 8, auto (docs/SCALING.md)")
     parser.add_argument("--shard-backbone", action="store_true", help="FSDP-shard the frozen backbone too")
+    parser.add_argument("--min-shard-bytes", type=int, help="FSDP-split leaves of this size or more (default 1 MiB)")
     distributed.add_arguments(parser)
     parser.add_argument("overrides", nargs="*", help="config overrides, key=value")
     args = parser.parse_args(argv)
@@ -39,7 +40,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     try:
-        train(cfg, args.workdir, mesh=args.mesh, shard_backbone=args.shard_backbone)
+        sharding = {"mesh": args.mesh, "shard_backbone": args.shard_backbone, "min_shard_bytes": args.min_shard_bytes}
+        train(cfg, args.workdir, **sharding)
     except NonFiniteError as err:
         print(f"training stopped: {err}", file=sys.stderr)
         return 1

@@ -18,22 +18,21 @@ _CACHE = os.environ.setdefault(
 if _CACHE:
     os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _CACHE)
 
-# XLA:CPU's backend (LLVM) optimisation level for the whole run, subprocesses included (xla_flags below):
-# level 0 compiles the same HLO program (the same partitioning, collectives and memory plan) in ~55% of the
-# CPU time, and its code runs up to ~2.5x slower; the tiny programs of the tests are compile-bound. Results
-# agree with the default build to float32 rounding (a train loss moved by 1 ulp), far inside every numeric
-# check's tolerance; `.ci/run` also checks the micro parity fixture at XLA's defaults. SPIDER_TEST_XLA_FLAGS=""
-# restores the defaults.
-TEST_XLA_FLAGS = os.environ.setdefault("SPIDER_TEST_XLA_FLAGS", "--xla_backend_optimization_level=0")
+# Compile-only subprocesses (the AOT tool's memory and collective read-outs, which never run the program)
+# compile at XLA:CPU's backend (LLVM) optimisation level 0: the same HLO program, partitioning, collectives
+# and memory plan (checked: the same temporaries to the byte) in ~55% of the CPU time. Programs that run
+# keep XLA's defaults: at level 0 the tiny warp-head train step's gradient came out NaN where the default
+# build's is finite, so level 0 is not the program users run.
+COMPILE_ONLY_XLA_FLAGS = "--xla_backend_optimization_level=0"
 
 
-def xla_flags(devices: int | None = None) -> str:
-    """``XLA_FLAGS`` for a test's process: the run's flags, and ``devices`` fake CPU devices."""
-    fake = f" --xla_force_host_platform_device_count={devices}" if devices else ""
-    return f"{TEST_XLA_FLAGS}{fake}".strip()
+def xla_flags(devices: int | None = None, *, compile_only: bool = False) -> str:
+    """``XLA_FLAGS`` for a test's subprocess: ``devices`` fake CPU devices, and for a process that only
+    compiles, :data:`COMPILE_ONLY_XLA_FLAGS`."""
+    flags = [COMPILE_ONLY_XLA_FLAGS] if compile_only else []
+    flags += [f"--xla_force_host_platform_device_count={devices}"] if devices else []
+    return " ".join(flags)
 
-
-os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
 
 DATA = Path(__file__).parent / "data"
 SHARED_FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures"

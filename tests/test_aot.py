@@ -32,7 +32,7 @@ needs_libtpu = pytest.mark.skipif(not lowering.has_libtpu(), reason=f"libtpu not
 
 def _env(devices: int = 8) -> dict:
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_PLATFORMS")}
-    env["XLA_FLAGS"] = xla_flags(devices)
+    env["XLA_FLAGS"] = xla_flags(devices, compile_only=True)  # nothing here runs the program
     env["JAX_PLATFORMS"] = "cpu"
     return env
 

@@ -22,7 +22,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from .conftest import xla_flags
 from .workers.processes import free_port, run_processes
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -31,7 +30,7 @@ pycolmap = pytest.importorskip("pycolmap")
 
 def _env() -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_")}
-    return env | {"XLA_FLAGS": xla_flags(1), "PYTHONPATH": str(ROOT)}
+    return env | {"XLA_FLAGS": "--xla_force_host_platform_device_count=1", "PYTHONPATH": str(ROOT)}
 
 
 def _cmd(root: Path, out: Path) -> list[str]:

@@ -19,7 +19,7 @@ import pytest
 
 from spider_jax.testing import layouts as S
 
-from .conftest import DATA, xla_flags
+from .conftest import DATA
 from .workers.processes import free_port, run_processes
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def _env(devices: int) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_")}
-    return env | {"XLA_FLAGS": xla_flags(devices), "PYTHONPATH": str(ROOT)}
+    return env | {"XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}", "PYTHONPATH": str(ROOT)}
 
 
 @pytest.mark.slow

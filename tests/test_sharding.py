@@ -25,7 +25,6 @@ from spider_jax import distributed
 from spider_jax import mesh as meshes
 from spider_jax.train import sharding as sh
 
-from .conftest import xla_flags
 from .workers.processes import free_port, run_processes
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -196,7 +195,6 @@ def test_maybe_initialize_reads_the_environment(monkeypatch, env, expected):
 # -- subprocesses with fake devices ------------------------------------------------------------------
 def _env() -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    env["XLA_FLAGS"] = xla_flags()  # the worker adds its device count
     env["PYTHONPATH"] = f"{ROOT}{os.pathsep}{env.get('PYTHONPATH', '')}"
     return env
 
@@ -204,7 +202,7 @@ def _env() -> dict[str, str]:
 def test_smaller_mesh_uses_the_first_devices():
     """``train.py --mesh 1x1`` (or 2x1) on a host with 4 devices uses the first ones instead of refusing."""
     code = "from spider_jax import mesh; print([mesh.make_mesh(s).devices.size for s in ('1x1', '2x1')])"
-    env = {**_env(), "XLA_FLAGS": xla_flags(4), "JAX_PLATFORMS": "cpu"}
+    env = {**_env(), "XLA_FLAGS": "--xla_force_host_platform_device_count=4", "JAX_PLATFORMS": "cpu"}
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0 and proc.stdout.strip() == "[1, 2]", proc.stderr[-2000:]
 
@@ -298,29 +296,3 @@ def test_two_processes_match_one_process(tmp_path):
         got = _load(tmp_path / f"restored_{spec}.npz")
         assert bool(got["placed"])
         _assert_same_run(got, ref, f"2-process checkpoint on {spec}")
-
-
-@pytest.mark.slow
-def test_real_warp_train_step_4x2_matches_one_device(tmp_path):
-    """``spider_jax.train.step`` on the tiny config: 2 steps on 4x2 (backbone sharded too) vs 1 device.
-
-    Conv biases that feed a train-mode BatchNorm have a gradient that is exactly zero in real arithmetic,
-    so theirs is rounding noise, which Adam normalises into lr-sized steps of random sign; those leaves
-    (Adam first moment < 1e-7 on one device) are excluded from the parameter comparison. ~3 min on an
-    idle 2-core machine (two compiles of the whole model).
-    """
-    _worker("real_step", tmp_path, timeout=1200)
-    ref, got = _load(tmp_path / "real_step_1x1.npz"), _load(tmp_path / "real_step_4x2.npz")
-    assert int(got["n_sharded"]) > 0
-    np.testing.assert_allclose(got["losses"], ref["losses"], rtol=RTOL)
-
-    def leaf(key):  # the parameter a params / mu / nu entry belongs to
-        return next((key.split(m, 1)[1] for m in ("state['params']", ".mu", ".nu") if m in key), key)
-
-    noise = {leaf(k) for k in ref if ".mu" in k and np.abs(ref[k]).max() < 1e-7}
-    checked = 0
-    for k in ref:
-        if k.startswith("state") and leaf(k) not in noise:
-            np.testing.assert_allclose(got[k], ref[k], rtol=1e-4, atol=5e-5, err_msg=k)  # lr 1e-3: 5 % of a step
-            checked += 1
-    assert checked > 50 and len(noise) < 40

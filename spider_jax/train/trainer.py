@@ -134,12 +134,15 @@ class Steps(NamedTuple):
     n_local_devices: int  # devices of this process that every batch is split over
 
 
-def compile_steps(graphdef, eval_graphdef, cfg: TrainConfig, tx, state: dict, grid=None, shard_backbone=False) -> Steps:
+def compile_steps(
+    graphdef, eval_graphdef, cfg: TrainConfig, tx, state: dict, grid=None, shard_backbone=False, min_shard_bytes=None
+) -> Steps:
     """The train and eval steps of ``cfg`` under ``jax.jit`` (train step donated), on the first device
     (``grid=None``) or with their shardings fixed at the boundary of ``grid`` (a ``('data', 'fsdp')`` mesh,
     ``state`` sharded by :func:`~spider_jax.train.sharding.state_shardings`). ``tx`` is the optimizer of
     ``state``'s ``opt_state``. Compiled steps are shared by every run in this process with the same model, step
-    settings and mesh (tests, sweeps, resumes compile once)."""
+    settings and mesh (tests, sweeps, resumes compile once). ``min_shard_bytes``: leaves under it stay replicated
+    (default :data:`~spider_jax.train.sharding.MIN_SHARD_BYTES`)."""
     if grid is None:
         # Commit every leaf to the device, as a restored checkpoint is: fresh and resumed runs then share
         # one compiled step (jit keys on committedness).
@@ -154,14 +157,17 @@ def compile_steps(graphdef, eval_graphdef, cfg: TrainConfig, tx, state: dict, gr
                 f"does not split over the {n_local} devices of this process: make it a multiple "
                 f"of {cfg.grad_accum * n_local}"
             )
-        shardings = sh.state_shardings(jax.eval_shape(lambda: state), grid, shard_frozen=shard_backbone)
+        min_bytes = sh.MIN_SHARD_BYTES if min_shard_bytes is None else min_shard_bytes
+        shardings = sh.state_shardings(
+            jax.eval_shape(lambda: state), grid, shard_frozen=shard_backbone, min_bytes=min_bytes
+        )
         state = sh.shard_state(state, shardings)  # restore reads these shardings from the live state
         batch_sharding = meshes.batch_sharding(grid)
 
         def to_device(batch):
             return sh.global_batch(batch, grid)
 
-    key = (graphdef, eval_graphdef, *step_fields(cfg), grid, shard_backbone)
+    key = (graphdef, eval_graphdef, *step_fields(cfg), grid, shard_backbone, min_shard_bytes)
     if key not in _STEPS:
         if len(_STEPS) >= 4:
             _STEPS.pop(next(iter(_STEPS)))
@@ -293,14 +299,21 @@ def held_out_metrics(eval_step, state, batches, to_device=put_batch) -> dict:
 
 
 def train(
-    cfg: TrainConfig, workdir: str, *, stop_at: int | None = None, mesh: str | None = None, shard_backbone: bool = False
+    cfg: TrainConfig,
+    workdir: str,
+    *,
+    stop_at: int | None = None,
+    mesh: str | None = None,
+    shard_backbone: bool = False,
+    min_shard_bytes: int | None = None,
 ) -> TrainResult:
     """Train (or resume) ``cfg`` in ``workdir`` up to ``cfg.steps``.
 
     ``stop_at``: return after that step without a final checkpoint, as a killed or time-sliced job does.
     ``mesh``: a ``spider_jax.train.sharding.MeshSpec`` string (``"4x2"`` = data x fsdp, ``"auto"``) to
     shard the state and every global batch over all devices of all processes (``docs/SCALING.md``);
-    ``None`` runs on the first device. ``shard_backbone`` shards the frozen backbone too.
+    ``None`` runs on the first device. ``shard_backbone`` shards the frozen backbone too; ``min_shard_bytes``:
+    the smallest leaf that is FSDP-split (default 1 MiB, so a tiny model stays replicated).
     Raises :class:`NonFiniteError` when a step is not finite.
     """
     # ---- Workdir record
@@ -315,7 +328,7 @@ def train(
     tx = make_optimizer(cfg.optim, cfg.steps)
     graphdef, eval_graphdef, state = init_state(build_model(cfg), cfg, tx)
     grid = None if mesh is None else meshes.make_mesh(mesh)
-    steps = compile_steps(graphdef, eval_graphdef, cfg, tx, state, grid, shard_backbone)
+    steps = compile_steps(graphdef, eval_graphdef, cfg, tx, state, grid, shard_backbone, min_shard_bytes)
     train_step, eval_step, to_device, state = steps.train_step, steps.eval_step, steps.to_device, steps.state
     eval_sets = held_out_batches(cfg, steps.n_local_devices) if cfg.eval_pairs else []
 

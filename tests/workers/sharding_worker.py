@@ -8,7 +8,6 @@ so every multi-device check runs this file in a fresh interpreter::
     python tests/workers/sharding_worker.py multiprocess OUT_DIR PID PORT   # one of 2 gloo processes (4 devices each)
     python tests/workers/sharding_worker.py reference OUT_DIR       # 1 process, 1 device, the global batch
     python tests/workers/sharding_worker.py restore_multiprocess OUT_DIR    # the 2-process checkpoint on 2x4 / 1 device
-    python tests/workers/sharding_worker.py real_step OUT_DIR       # spider_jax.train.step on 4x2 vs 1 device
 
 Results go to ``OUT_DIR/<mode>*.npz`` and the test compares them.
 """
@@ -21,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from spider_jax.testing.workloads import build_real, build_standin, standin_batch, standin_train_step
+from spider_jax.testing.workloads import build_standin, standin_batch, standin_train_step
 
 STEPS = 3
 
@@ -204,37 +203,6 @@ def restore_multiprocess(out: Path) -> None:
         save(out, f"restored_{spec}", losses, host, placed=placed)
 
 
-def run_real(mesh_spec: str, devices, train_step, state, batches, *, shard_frozen: bool = False):
-    import jax
-
-    from spider_jax import mesh as meshes
-    from spider_jax.train import sharding as sh
-
-    mesh = meshes.make_mesh(mesh_spec, devices)
-    shardings = sh.state_shardings(jax.eval_shape(lambda: state), mesh, shard_frozen=shard_frozen, min_bytes=4096)
-    placed = sh.shard_state(state, shardings)
-    step = sh.jit_step(train_step, shardings, meshes.batch_sharding(mesh))
-    losses = []
-    with jax.transfer_guard("disallow"):
-        for b in batches:
-            placed, metrics = step(placed, sh.global_batch(b, mesh))
-            losses.append(jax.device_get(metrics["loss"]))
-    kept = {k: v for k, v in placed.items() if k != "frozen"}
-    return np.array(losses), host_copy(kept, mesh), n_fsdp_sharded(shardings)
-
-
-def real_step(out: Path) -> None:
-    """``spider_jax.train.step`` (warp head, tiny config): 4x2 with a sharded backbone vs 1 device."""
-    # The whole SPIDER fwd+bwd takes minutes to compile on 2 cores; cheaper LLVM passes for both runs.
-    _setup(8, "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true")
-    import jax
-
-    train_step, state, batches = build_real()
-    for spec, devs in (("1x1", jax.devices()[:1]), ("4x2", jax.devices())):
-        losses, host, n_sharded = run_real(spec, devs, train_step, state, batches, shard_frozen=spec != "1x1")
-        save(out, f"real_step_{spec}", losses, host, n_sharded=n_sharded)
-
-
 if __name__ == "__main__":
     sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
     mode, out_dir, *rest = sys.argv[1:]
@@ -243,5 +211,5 @@ if __name__ == "__main__":
     if mode == "multiprocess":
         multiprocess(out_dir, int(rest[0]), int(rest[1]))
     else:
-        modes = {f.__name__: f for f in (equivalence, checkpoint, reference, restore_multiprocess, real_step)}
+        modes = {f.__name__: f for f in (equivalence, checkpoint, reference, restore_multiprocess)}
         modes[mode](out_dir)
