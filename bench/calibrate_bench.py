@@ -4,6 +4,13 @@
         --size 192x256 --pairs sequential:3 --workdir /tmp/calib_bench
     PYTHONPATH=. python bench/calibrate_bench.py --views 20 50 --matchers spider-tiny --coarse-size 256
 
+``spider`` is the released architecture with random weights, timed on the matching stage only
+(``match_pairs_to_cache``, no mapping: random matches do not register), once pair by pair and once encoding
+each image once (``--encode pairs once``, issue #21), each in its own process:
+
+    nice -n 10 env PYTHONPATH=. python bench/calibrate_bench.py --matchers spider --views 6 \
+        --size 384x512 --coarse-size 512 --pairs sequential:2 exhaustive --batch 1
+
 Each (matcher, number of views) runs in its own process (so its peak RSS is its own) on a synthetic
 arc of views (:func:`spider_jax.testing.scenes.make_multiview_scene`, rendered once per size and kept in
 ``--workdir``), with the true model as ``--gt``. ``spider-tiny`` is the tiny architecture with random
@@ -17,9 +24,12 @@ import argparse
 import json
 import os
 import resource
+import shutil
 import subprocess
 import sys
 import time
+
+import numpy as np
 
 
 def _scene(workdir, n, H, W):
@@ -31,8 +41,47 @@ def _scene(workdir, n, H, W):
     return root
 
 
+def run_matching(args) -> dict:
+    """``--matchers spider``: the matching stage alone (``match_pairs_to_cache`` into a fresh cache) of the
+    released architecture with random weights, pair by pair (``--encode pairs``) or encoding each image once
+    (``once``). Retrieval pairs come from colour thumbnails (random weights retrieve nothing meaningful)."""
+    from spider_jax.sfm.cache import MatchCache
+    from spider_jax.sfm.images import list_images
+    from spider_jax.sfm.matching import make_calibration_matcher, match_pairs_to_cache
+    from spider_jax.sfm.pairs import make_pairs, thumbnail_descriptor
+
+    H, W = (int(v) for v in args.size.split("x"))
+    root = _scene(args.workdir, args.n, H, W)
+    images = list_images(os.path.join(root, "images"))
+    desc = None
+    if args.pairs.startswith("retrieval"):
+        from spider_jax.preprocess import load_image
+
+        desc = np.stack([thumbnail_descriptor(load_image(im.path)) for im in images])
+    pairs = make_pairs(args.pairs, len(images), desc)
+    t0 = time.perf_counter()
+    matcher, _ = make_calibration_matcher(
+        "spider", random_weights=True, config=None, coarse_size=args.coarse_size, num=args.num,
+        encode_once=args.encode == "once",
+    )  # fmt: skip
+    build_s = time.perf_counter() - t0
+    out = os.path.join(args.workdir, f"out_spider_{args.encode}_{args.n}_{H}x{W}_{args.pairs.replace(':', '')}")
+    shutil.rmtree(out, ignore_errors=True)
+    stats = match_pairs_to_cache(images, pairs, matcher, MatchCache(out, {}), batch=args.batch)
+    row = {"matcher": f"spider/{args.encode}", "views": args.n, "size": args.size, "pairs_spec": args.pairs}
+    row |= {"pairs": len(pairs), "build_s": build_s, "seconds": {"matching": stats["seconds"]}}
+    row["pairs_per_s"] = {"matching": len(pairs) / stats["seconds"]}
+    row["images_per_s"] = {"matching": args.n / stats["seconds"]}
+    if matcher.cache is not None:
+        row |= {"encodes": matcher.cache.encodes, "cache_hits": matcher.cache.hits}
+    row["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return row
+
+
 def run_one(args) -> dict:
     """One run in this process (``--child``): returns the row of the table."""
+    if args.matcher == "spider":
+        return run_matching(args)
     from spider_jax.sfm import CalibrationError
     from spider_jax.sfm.matching import make_calibration_matcher
     from spider_jax.sfm.pipeline import calibrate
@@ -74,9 +123,11 @@ def run_one(args) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--views", type=int, nargs="+", default=[20, 50, 100, 200])
-    ap.add_argument("--matchers", nargs="+", default=["sift"], choices=("sift", "spider-tiny"))
+    ap.add_argument("--matchers", nargs="+", default=["sift"], choices=("sift", "spider-tiny", "spider"))
     ap.add_argument("--size", default="192x256", help="HxW of the rendered views")
-    ap.add_argument("--pairs", default="sequential:3")
+    ap.add_argument("--pairs", nargs="+", default=["sequential:3"])
+    ap.add_argument("--encode", nargs="+", default=["pairs", "once"], choices=("pairs", "once"),
+                    help="spider: pair by pair and/or each image once (issue #21)")  # fmt: skip
     ap.add_argument("--coarse-size", type=int, default=256, help="spider-tiny: matcher resolution")
     ap.add_argument("--num", type=int, default=2000, help="spider-tiny: warp samples per pair")
     ap.add_argument("--batch", type=int, default=4)
@@ -88,25 +139,39 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     os.makedirs(args.workdir, exist_ok=True)
     if args.child:
+        args.pairs, args.encode = args.pairs[0], args.encode[0]
         print("ROW " + json.dumps(run_one(args), default=float), flush=True)
         return 0
     rows = []
-    for matcher in args.matchers:
-        for n in args.views:
-            cmd = [sys.executable, __file__, "--child", "--n", str(n), "--matcher", matcher, "--size", args.size,
-                   "--pairs", args.pairs, "--coarse-size", str(args.coarse_size), "--num", str(args.num),
-                   "--batch", str(args.batch), "--workdir", args.workdir]  # fmt: skip
-            proc = subprocess.run(cmd, capture_output=True, text=True)
-            lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("ROW ")]
-            if proc.returncode or not lines:
-                print(proc.stderr[-3000:], file=sys.stderr)
-                return 1
-            row = json.loads(lines[-1][4:])
-            print(json.dumps(row), flush=True)
-            rows.append(row)
+    runs = [(m, n, p, e) for m in args.matchers for p in args.pairs for n in args.views
+            for e in (args.encode if m == "spider" else ["pairs"])]  # fmt: skip
+    for matcher, n, pairs, encode in runs:
+        cmd = [sys.executable, __file__, "--child", "--n", str(n), "--matcher", matcher, "--size", args.size,
+               "--pairs", pairs, "--coarse-size", str(args.coarse_size), "--num", str(args.num),
+               "--batch", str(args.batch), "--workdir", args.workdir, "--encode", encode]  # fmt: skip
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("ROW ")]
+        if proc.returncode or not lines:
+            print(proc.stderr[-3000:], file=sys.stderr)
+            return 1
+        row = json.loads(lines[-1][4:])
+        print(json.dumps(row), flush=True)
+        rows.append(row)
     if args.out:
         with open(args.out, "w") as f:
             json.dump(rows, f, indent=1)
+    if any(r["matcher"].startswith("spider/") for r in rows):
+        print("\n| matcher | views | pairs spec | pairs | encodes | match s | match pairs/s | peak RSS MB |")
+        print("|---|---|---|---|---|---|---|---|")
+        for r in rows:
+            if r["matcher"].startswith("spider/"):
+                cells = [r["matcher"], r["views"], r["pairs_spec"], r["pairs"], r.get("encodes", 2 * r["pairs"]),
+                         f"{r['seconds']['matching']:.1f}", f"{r['pairs_per_s']['matching']:.4f}",
+                         f"{r['peak_rss_mb']:.0f}"]  # fmt: skip
+                print("| " + " | ".join(str(c) for c in cells) + " |")
+        rows = [r for r in rows if not r["matcher"].startswith("spider/")]
+        if not rows:
+            return 0
     print("\n| matcher | views | pairs | registered | match pairs/s | keypoints pairs/s | verify pairs/s | "
           "mapping s | total s | total images/s | peak RSS MB |")  # fmt: skip
     print("|---|---|---|---|---|---|---|---|---|---|---|")

@@ -200,13 +200,19 @@ class SpiderMatcher:
         """Dense matching of one pair; see :meth:`match_batch` for the arguments."""
         return self.match_batch([image0], [image1], [K0], [K1], res)[0]
 
-    def match_batch(self, images0: Sequence, images1: Sequence, K0s=None, K1s=None, res="low") -> list[MatchResult]:
+    # size: the pairs, their intrinsics, the resolution and the optional per-image cache
+    def match_batch(
+        self, images0: Sequence, images1: Sequence, K0s=None, K1s=None, res="low", cache=None
+    ) -> list[MatchResult]:
         """Dense matching of several pairs; pairs whose resized shapes agree run as one batch.
 
         Args:
           images0, images1: per pair, a path, a uint8 ``[H, W, 3]`` RGB or ``[H, W]`` grayscale array.
           K0s, K1s: per pair an optional ``[3, 3]`` intrinsics of the original image (pixels).
           res: ``'low'`` or ``'high'`` (module docstring).
+          cache: an optional :class:`spider_jax.inference.ImageCache`: the per-image work of the 512 pass
+            comes from it, so an image shared by several pairs (in this call or an earlier one) is encoded
+            once while the cache holds it; the results are those without it, to float32 rounding.
 
         Returns:
           one :class:`MatchResult` per pair, in order.
@@ -223,7 +229,7 @@ class SpiderMatcher:
             groups.setdefault(tuple(a.shape for a in p["arrays"]), []).append(i)
         results: list = [None] * n
         for idx in groups.values():
-            for i, out in zip(idx, self._run([prepared[i]["arrays"] for i in idx], res)):
+            for i, out in zip(idx, self._run([prepared[i]["arrays"] for i in idx], res, cache)):
                 p = prepared[i]
                 r = MatchResult(**out, shape0=p["shape0"], shape1=p["shape1"], K0=p["K0"], K1=p["K1"], res=res)
                 if res == "high" and self.crops:
@@ -241,9 +247,9 @@ class SpiderMatcher:
             arrays += [r[0].img, r[1].img]
         return {"arrays": arrays, "shape0": img0.shape[:2], "shape1": img1.shape[:2], "K0": r[0].K, "K1": r[1].K}
 
-    def _run(self, batch: list, res: str) -> list[dict]:
+    def _run(self, batch: list, res: str, cache=None) -> list[dict]:
         """:func:`spider_jax.inference.dense_pass` on same-shape pairs; per-pair dicts of MatchResult's arrays."""
-        out = inference.dense_pass(self.model, [np.stack(a) for a in zip(*batch)], self.mesh)
+        out = inference.dense_pass(self.model, [np.stack(a) for a in zip(*batch)], self.mesh, cache)
         return [{k: v[i] for k, v in out.items()} for i in range(len(batch))]
 
     def _with_crop_matches(self, result: MatchResult, big0: np.ndarray, big1: np.ndarray) -> MatchResult:

@@ -6,12 +6,21 @@ the same pure passes (:func:`low_pass`, :func:`high_pass`, :func:`crop_pass`) fo
 them. The passes are jitted once per process (:data:`low_pass_jit`, ...), so every matcher of the same
 architecture and BatchNorm mode shares the compiled programs.
 
+Encode once (calibration): :class:`ImageCache` keeps the per-image work of the 512 pass
+(:meth:`SPIDER.per_image_keys`: the ViT encoder tokens, and the VGG trunks under ``'eval'`` BatchNorm) of
+recent images, keyed by the preprocessed image's bytes, in a bounded LRU; :func:`dense_pass` with a cache
+encodes each image of a batch that it does not hold (:func:`image_pass`, one image at a time) and runs the
+per-pair rest (:func:`low_pass` with ``cached``) on the batch, with the same maths as without a cache.
+
 Mesh: an optional 1-D ``'data'`` mesh (:func:`spider_jax.mesh.data_mesh`). :func:`place_model` replicates the
 weights on it; :func:`put_batch` pads a batch to a multiple of its size by repeating the last pair (per-pair
 BatchNorm statistics keep the padding from touching real pairs) and splits it over the devices.
 """
 
 from __future__ import annotations
+
+import collections
+import hashlib
 
 import jax
 import jax.numpy as jnp
@@ -39,11 +48,12 @@ def dense_warp(corresps: dict, cert16, inverse: bool):
     return match_single(corresps[1]["flow"], corresps[1]["certainty"], cert16, inverse=inverse)
 
 
-def low_pass(model: SPIDER, img0, img1) -> dict:
+def low_pass(model: SPIDER, img0, img1, cached=None) -> dict:
     """The 512 pass in both orders (:meth:`SPIDER.both_orders`) reduced to what matching needs: the dense warps
     and certainties of both directions (:data:`DENSE_KEYS`), the descriptors of both orders stacked on axis 1
-    (:data:`DESC_KEYS`), and the scale-1 / scale-16 outputs :func:`high_pass` is seeded with."""
-    both = model.both_orders(img0, img1)
+    (:data:`DESC_KEYS`), and the scale-1 / scale-16 outputs :func:`high_pass` is seeded with.
+    ``cached``: ``(c0, c1)``, :func:`image_pass` of ``img0`` and ``img1`` (then only the per-pair work runs)."""
+    both = model.both_orders(img0, img1, cached=cached)
     c01, c10 = both.warp_0to1, both.warp_1to0
     out = {"cert16_0to1": c01[16]["certainty"], "cert16_1to0": c10[16]["certainty"]}
     out["warp_0to1"], out["certainty_0to1"] = dense_warp(c01, out["cert16_0to1"], False)
@@ -72,7 +82,16 @@ def crop_pass(model: SPIDER, crops0, crops1):
     return r0["desc"], r0["desc_conf"], r1["desc"], r1["desc_conf"]
 
 
+def image_pass(model: SPIDER, img, keys: tuple[str, ...]) -> dict:
+    """The per-image work of :func:`low_pass` on its own: :meth:`SPIDER.encode`'s entries ``keys`` (a subset
+    of :meth:`SPIDER.per_image_keys`) of ``img [B, H, W, 3]``, each image by itself."""
+    heads = ("warp", "desc") if set(keys) - {"enc"} else ()
+    e = model.encode(img, heads=heads)
+    return {k: e[k] for k in keys}
+
+
 low_pass_jit = nnx.jit(low_pass)
+image_pass_jit = nnx.jit(image_pass, static_argnames="keys")
 high_pass_jit = nnx.jit(high_pass)
 crop_pass_jit = nnx.jit(crop_pass)
 
@@ -111,14 +130,92 @@ def put_batch(arrays: list[np.ndarray], mesh: jax.sharding.Mesh | None = None, s
 # ----------------------------------------------------------------------------------------------------------
 
 
-def dense_pass(model: SPIDER, arrays: list[np.ndarray], mesh=None) -> dict:
+def put_cached(entries: list[dict], mesh: jax.sharding.Mesh | None = None):
+    """Per-image :func:`image_pass` entries (each of batch 1) as one batch, padded and split as
+    :func:`put_batch` pads and splits the images they belong to."""
+    size = len(entries) + (-len(entries) % mesh.size if mesh is not None else 0)
+    entries = entries + [entries[-1]] * (size - len(entries))
+    tree = jax.tree.map(lambda *xs: jnp.concatenate(xs), *entries)
+    return tree if mesh is None else jax.device_put(tree, batch_sharding(mesh))
+
+
+def dense_pass(model: SPIDER, arrays: list[np.ndarray], mesh=None, cache: ImageCache | None = None) -> dict:
     """The dense outputs of a batch of same-shape pairs: ``arrays`` = ``[img0_512, img1_512]`` (low) or
     ``[img0_512, img1_512, img0_1600, img1_1600]`` (high, warps refined at the fine size); returns the
-    batched :data:`DENSE_KEYS` and :data:`DESC_KEYS` arrays (padding rows included)."""
+    batched :data:`DENSE_KEYS` and :data:`DESC_KEYS` arrays (padding rows included). ``cache``: the 512
+    pass's per-image work comes from it (:class:`ImageCache`), each image encoded once while it holds it."""
     batch = put_batch(arrays, mesh)
-    out = low_pass_jit(model, batch[0], batch[1])
+    cached = None
+    if cache is not None:
+        cached = tuple(put_cached([cache.get(model, img) for img in side], mesh) for side in arrays[:2])
+    out = low_pass_jit(model, batch[0], batch[1], cached)
     dense = high_pass_jit(model, batch[2], batch[3], out) if len(batch) == 4 else out
     return {k: dense[k] for k in DENSE_KEYS} | {k: out[k] for k in DESC_KEYS}
+
+
+DEFAULT_CACHE_BYTES = 1 << 30
+
+
+class ImageCache:
+    """A bounded LRU of per-image work (:func:`image_pass`), so that an image shared by many pairs is encoded
+    once while the cache holds it.
+
+    Keyed by the SHA-1 of the preprocessed image (its bytes, shape and dtype), so an entry is only ever
+    reused for the very same model input. Bounded by ``max_bytes`` (default :data:`DEFAULT_CACHE_BYTES`,
+    1 GiB) and optionally ``max_images``; the newest entry is always kept. What an entry weighs depends on
+    the image size and the BatchNorm mode (:meth:`entry_bytes`): at 384x512 with the released architecture
+    the encoder tokens alone are 3 MiB (``'official'``: 341 images per GiB), with the VGG trunks and the
+    warp head's projections (``'eval'``) 220 MiB (4 images per GiB). A cache belongs to one model (and BatchNorm mode): make a new
+    one when either changes.
+
+    ``encodes`` and ``hits`` count the images computed and the ones served from the cache.
+    """
+
+    def __init__(self, max_bytes: int | None = DEFAULT_CACHE_BYTES, max_images: int | None = None):
+        self.max_bytes, self.max_images = max_bytes, max_images
+        self._lru: collections.OrderedDict = collections.OrderedDict()
+        self.nbytes, self.encodes, self.hits = 0, 0, 0
+
+    def __len__(self) -> int:
+        return len(self._lru)
+
+    @staticmethod
+    def key(img: np.ndarray) -> str:
+        img = np.ascontiguousarray(img)
+        return hashlib.sha1(f"{img.shape}{img.dtype}".encode() + img.tobytes()).hexdigest()
+
+    @staticmethod
+    def entry_bytes(model: SPIDER, hw: tuple[int, int]) -> int:
+        """Bytes of one entry for an ``H x W`` model input (from the shapes alone, nothing runs)."""
+        keys = model.per_image_keys()
+        img = jax.ShapeDtypeStruct((1, *hw, 3), jnp.float32)
+        shapes = nnx.eval_shape(lambda m, x: image_pass(m, x, keys), model, img)
+        return sum(leaf.size * leaf.dtype.itemsize for leaf in jax.tree.leaves(shapes))
+
+    def capacity(self, model: SPIDER, hw: tuple[int, int]) -> int:
+        """How many entries of ``H x W`` inputs the cache holds (at least 1)."""
+        n = self.max_bytes // self.entry_bytes(model, hw) if self.max_bytes else 1 << 30
+        return max(1, min(n, self.max_images or n))
+
+    def get(self, model: SPIDER, img: np.ndarray) -> dict:
+        """:func:`image_pass` of one ``[H, W, 3]`` image, from the cache or computed (and kept)."""
+        keys = model.per_image_keys()
+        k = (self.key(img), id(model), keys)
+        if k in self._lru:
+            self._lru.move_to_end(k)
+            self.hits += 1
+            return self._lru[k][0]
+        entry = image_pass_jit(model, jnp.asarray(img)[None], keys)
+        size = sum(leaf.nbytes for leaf in jax.tree.leaves(entry))
+        self._lru[k] = (entry, size)
+        self.nbytes += size
+        self.encodes += 1
+        while len(self._lru) > 1 and (
+            (self.max_bytes is not None and self.nbytes > self.max_bytes)
+            or (self.max_images is not None and len(self._lru) > self.max_images)
+        ):
+            self.nbytes -= self._lru.popitem(last=False)[1][1]
+        return entry
 
 
 def crop_descriptors(model: SPIDER, crops0: np.ndarray, crops1: np.ndarray, mesh=None, crop_batch: int = 16):

@@ -16,18 +16,36 @@ import time
 import cv2
 import numpy as np
 
+from spider_jax import inference
 from spider_jax.api import Matches, SpiderMatcher
 from spider_jax.config import TINY_MODEL, SpiderConfig, load_model_config
-from spider_jax.preprocess import load_image
+from spider_jax.preprocess import load_image, resized_shape
 
 
 class SpiderPairMatcher:
-    """SPIDER for pairs: :meth:`SpiderMatcher.match_batch` then ``match_keypoints`` per pair."""
+    """SPIDER for pairs: :meth:`SpiderMatcher.match_batch` then ``match_keypoints`` per pair.
+
+    ``encode_once``: keep the per-image work of the 512 pass (:class:`spider_jax.inference.ImageCache`,
+    bounded by ``cache_bytes``, default 1 GiB) across calls, so an image shared by several pairs is encoded
+    once while the cache holds it (calibration, where each image is in many pairs); the matches are those
+    of the pair-by-pair pass to float32 rounding. :meth:`cache_capacity` tells a pair schedule
+    (:func:`spider_jax.sfm.matching.schedule_pairs`) how many images it holds.
+    """
 
     name = "spider"
 
-    def __init__(self, matcher: SpiderMatcher, res: str = "low", num: int = 5000, ensemble: str = "concat"):
+    # size: the matcher, its sparse-match settings and the encode-once cache's two settings
+    def __init__(self, matcher: SpiderMatcher, res="low", num=5000, ensemble="concat", encode_once=False,
+                 cache_bytes=inference.DEFAULT_CACHE_BYTES):  # fmt: skip
         self.matcher, self.res, self.num, self.ensemble = matcher, res, num, ensemble
+        self.cache = inference.ImageCache(cache_bytes) if encode_once else None
+
+    def cache_capacity(self, height: int, width: int) -> int | None:
+        """Images of an original ``height x width`` the encode-once cache holds (``None``: no cache)."""
+        if self.cache is None:
+            return None
+        hw = resized_shape(height, width, self.matcher.coarse_size, self.matcher.model.cfg.patch_size)
+        return self.cache.capacity(self.matcher.model, hw)
 
     def describe(self) -> dict:
         m = self.matcher
@@ -47,7 +65,8 @@ class SpiderPairMatcher:
     def match_pairs(self, pairs, keys) -> list[Matches]:
         K0s = [getattr(p, "K0", None) for p in pairs]
         K1s = [getattr(p, "K1", None) for p in pairs]
-        results = self.matcher.match_batch([p.image0 for p in pairs], [p.image1 for p in pairs], K0s, K1s, self.res)
+        images0, images1 = [p.image0 for p in pairs], [p.image1 for p in pairs]
+        results = self.matcher.match_batch(images0, images1, K0s, K1s, self.res, cache=self.cache)
         return [self.matcher.match_keypoints(r, k, self.num, self.ensemble) for r, k in zip(results, keys)]
 
 
@@ -127,7 +146,8 @@ def make_matcher(name="spider", weights=None, random_weights=False, config=None,
 
     Args:
       spider_kw: ``bn_mode``, ``coarse_size``, ``fine_size``, ``mesh``, ``crops``, ``precision``
-        (:class:`SpiderMatcher`), ``num``, ``ensemble``.
+        (:class:`SpiderMatcher`), ``num``, ``ensemble``, ``encode_once``, ``cache_bytes``
+        (:class:`SpiderPairMatcher`).
     Raises:
       ValueError: a refused or contradictory combination, with the reason.
     """
@@ -145,8 +165,9 @@ def make_matcher(name="spider", weights=None, random_weights=False, config=None,
             "Use --matcher sift for a baseline without weights, or --random-weights for a smoke test."
         )
     num, ensemble = spider_kw.pop("num", 5000), spider_kw.pop("ensemble", "concat")
+    once = {k: spider_kw.pop(k) for k in ("encode_once", "cache_bytes") if k in spider_kw}
     if weights:
         matcher = SpiderMatcher.from_pretrained(weights, **spider_kw)
     else:
         matcher = SpiderMatcher.from_config(model_config(config), seed=0, **spider_kw)
-    return SpiderPairMatcher(matcher, res=res, num=num, ensemble=ensemble)
+    return SpiderPairMatcher(matcher, res=res, num=num, ensemble=ensemble, **once)

@@ -146,15 +146,32 @@ class SPIDER(nnx.Module):
         set_bn_mode(self, mode)
 
     # -- per-image work -------------------------------------------------------------------------
-    def encode(self, img, *, groups: int = 1, collect: bool = False, heads: tuple[str, ...] = HEADS) -> dict:
+    def per_image_keys(self) -> tuple[str, ...]:
+        """The :meth:`encode` entries that depend on their own image only, whatever image it is paired with
+        (what :meth:`encode`'s ``cached`` may hold): the ViT encoder's ``'enc'`` always; the VGG trunks
+        (``'vgg_warp'``, ``'warp_proj'``, ``'vgg_desc'``) only when their BatchNorms use running statistics
+        (``'eval'``): in ``'official'`` mode a same-size pair pools their statistics over both images."""
+        bns = [m for trunk in (self.cnn1, self.cnn2) for _, m in nnx.iter_graph(trunk) if isinstance(m, BatchNorm)]
+        vgg = ("vgg_warp", "warp_proj", "vgg_desc") if all(m.mode == "eval" for m in bns) else ()
+        return ("enc", *vgg)
+
+    # size: the pass's own options plus ``cached`` (per-image entries computed once, :meth:`per_image_keys`)
+    def encode(
+        self, img, *, groups: int = 1, collect: bool = False, heads: tuple[str, ...] = HEADS, cached: dict | None = None
+    ) -> dict:
         """Everything that depends on one image only: the ViT encoder, and for each of ``heads`` its VGG
         trunk (``'warp'``: ``cnn1`` and the warp head's per-level projections; ``'desc'``: ``cnn2``).
 
         ``groups = 2`` when ``img`` stacks ``[images0; images1]`` of the same size, so that official-mode
         BatchNorm in the VGG trunks pools each pair, as the released code does.
+        ``cached``: entries of an earlier ``encode`` of the same images (a subset of :meth:`per_image_keys`),
+        used instead of recomputing them (``collect`` must then be off).
         """
-        p = self.cfg.patch_size
-        enc = self.backbone.encode(img, collect=collect)
+        p, cached = self.cfg.patch_size, cached or {}
+        if cached and collect:
+            raise ValueError("encode: collect needs every stage run, not cached entries")
+        enc = {"out": cached["enc"], "patch_tokens": None, "blocks": None} if "enc" in cached else None
+        enc = enc or self.backbone.encode(img, collect=collect)
         out = {
             "grid": (img.shape[1] // p, img.shape[2] // p),
             "enc": enc["out"],
@@ -162,16 +179,22 @@ class SPIDER(nnx.Module):
             "enc_blocks": enc["blocks"],
         }
         if "warp" in heads:
-            out["vgg_warp"] = self.cnn1(img, groups)
-            out["warp_proj"] = {s: self.warp_head.project(s, f) for s, f in zip(FINE_SCALES, out["vgg_warp"])}
+            out["vgg_warp"] = cached.get("vgg_warp") or self.cnn1(img, groups)
+            proj = cached.get("warp_proj") or {
+                s: self.warp_head.project(s, f) for s, f in zip(FINE_SCALES, out["vgg_warp"])
+            }
+            out["warp_proj"] = proj
         if "desc" in heads:
-            out["vgg_desc"] = self.cnn2(img, groups)
+            out["vgg_desc"] = cached.get("vgg_desc") or self.cnn2(img, groups)
         return out
 
-    def _encode_pair(self, img0, img1, collect: bool, heads: tuple[str, ...] = HEADS):
-        """Encode both images, batched when they have the same size. Returns ``(e0, e1, e_both)``."""
+    def _encode_pair(self, img0, img1, collect: bool, heads: tuple[str, ...] = HEADS, cached=None):
+        """Encode both images, batched when they have the same size. Returns ``(e0, e1, e_both)``.
+        ``cached``: ``(c0, c1)``, :meth:`encode`'s ``cached`` of each side."""
+        c0, c1 = cached or ({}, {})
         if img0.shape == img1.shape:
-            both = self.encode(jnp.concatenate([img0, img1]), groups=2, collect=collect, heads=heads)
+            c = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), c0, c1)
+            both = self.encode(jnp.concatenate([img0, img1]), groups=2, collect=collect, heads=heads, cached=c)
             grid = both.pop("grid")
             e0, e1 = _half(both, 0), _half(both, 1)
             for e in (e0, e1, both):
@@ -179,7 +202,8 @@ class SPIDER(nnx.Module):
             if collect:  # per-block outputs are stacked [depth, 2B, ...]: split the batch axis
                 e0["enc_blocks"], e1["enc_blocks"] = jnp.split(both["enc_blocks"], 2, axis=1)
             return e0, e1, both
-        return self.encode(img0, collect=collect, heads=heads), self.encode(img1, collect=collect, heads=heads), None
+        e0 = self.encode(img0, collect=collect, heads=heads, cached=c0)
+        return e0, self.encode(img1, collect=collect, heads=heads, cached=c1), None
 
     # -- per-order work -------------------------------------------------------------------------
     def _order(self, e0: dict, e1: dict, *, collect: bool = False, heads: tuple[str, ...] = HEADS) -> dict:
@@ -213,7 +237,10 @@ class SPIDER(nnx.Module):
         out["encodings"] = (e0, e1)
         return out
 
-    def both_orders_stacked(self, img0, img1, *, heads: tuple[str, ...] = HEADS, collect: bool = False) -> dict:
+    # size: the pass's options plus ``cached`` (see :meth:`both_orders`)
+    def both_orders_stacked(
+        self, img0, img1, *, heads: tuple[str, ...] = HEADS, collect: bool = False, cached=None
+    ) -> dict:
         """Both orders of same-size pairs as one batch of ``2B`` ordered pairs ``[(0 → 1); (1 → 0)]``, each
         image encoded once: the pass :meth:`both_orders` splits, and the one training computes its losses on.
 
@@ -224,18 +251,22 @@ class SPIDER(nnx.Module):
         check_images(img0, img1, self.cfg.patch_size)
         if img0.shape != img1.shape:
             raise ValueError(f"both_orders_stacked needs same-size images, got {img0.shape} and {img1.shape}")
-        e0, e1, both = self._encode_pair(img0, img1, collect, heads)
+        e0, e1, both = self._encode_pair(img0, img1, collect, heads, cached)
         swapped = swap_halves({k: v for k, v in both.items() if k not in ("grid", "enc_blocks")})
         swapped["grid"] = both["grid"]
         out = self._order(both, swapped, collect=collect, heads=heads)
         out["encodings"] = (e0, e1, both)
         return out
 
-    def both_orders(self, img0, img1, *, collect: bool = False) -> BothOrders:
-        """Both orders, as the official ``two_symmetric_inference``; see :class:`BothOrders`."""
+    def both_orders(self, img0, img1, *, collect: bool = False, cached=None) -> BothOrders:
+        """Both orders, as the official ``two_symmetric_inference``; see :class:`BothOrders`.
+
+        ``cached``: ``(c0, c1)``, per-image entries (:meth:`per_image_keys`) of ``img0`` and ``img1`` from an
+        earlier :meth:`encode` of each image on its own, used instead of recomputing them (calibration encodes
+        an image once for all its pairs, :mod:`spider_jax.inference`)."""
         check_images(img0, img1, self.cfg.patch_size)
         if img0.shape == img1.shape:  # same size: both orders as one batch [order (0, 1); order (1, 0)]
-            o = self.both_orders_stacked(img0, img1, collect=collect)
+            o = self.both_orders_stacked(img0, img1, collect=collect, cached=cached)
             e0, e1, _ = o.pop("encodings")
             return BothOrders(
                 warp_0to1=_half(o["corresps"], 0),
@@ -247,7 +278,7 @@ class SPIDER(nnx.Module):
                 encodings=(e0, e1),
                 orders=(o,),
             )
-        e0, e1, _ = self._encode_pair(img0, img1, collect)
+        e0, e1, _ = self._encode_pair(img0, img1, collect, cached=cached)
         o01, o10 = self._order(e0, e1, collect=collect), self._order(e1, e0, collect=collect)
         return BothOrders(
             warp_0to1=o01["corresps"],

@@ -1,15 +1,17 @@
 """Matching stage: pairs through a pair matcher, a batch at a time, into the on-disk cache.
 
 A pair matcher (:mod:`spider_jax.matchers`) has ``match_pairs(pairs, keys) -> list[Matches]`` and
-``describe()``: SPIDER (:class:`~spider_jax.matchers.SpiderPairMatcher`,
-whose ``match_batch`` runs same-size pairs as one forward, split over the data mesh of all local
-devices), SIFT (:class:`CachedSiftMatcher`) or the synthetic oracle. Pairs are sorted by image sizes
-before batching so that same-size pairs share a forward. Each batch's dense outputs are reduced to
-sparse matches and written to disk before the next batch runs, so memory stays flat in the number of
-images and pairs. Under ``jax.distributed`` every process lists the missing pairs (before a barrier, so
-that all see the same cache), matches every ``process_count``-th of them into the same cache (``OUT``
-must be on a file system all hosts share), then all wait at a barrier. A resumed run (any number of
-processes) matches only what is missing, so a run whose process was killed resumes where it stopped.
+``describe()``: SPIDER (:class:`~spider_jax.matchers.SpiderPairMatcher`, whose ``match_batch`` runs same-size
+pairs as one forward, split over the data mesh of all local devices), SIFT (:class:`CachedSiftMatcher`) or the
+synthetic oracle. Pairs are sorted by image sizes before batching so that same-size pairs share a forward, and
+within a size by :func:`schedule_pairs`, so that consecutive batches share images: SPIDER's calibration
+matcher encodes each image once while its per-image cache holds it (``encode_once``,
+:class:`spider_jax.inference.ImageCache`). Each batch's dense outputs are reduced to sparse matches and
+written to disk before the next batch runs, so memory stays flat in the number of images and pairs. Under
+``jax.distributed`` every process lists the missing pairs (before a barrier, so that all see the same cache),
+matches its contiguous ``1 / process_count`` share of the scheduled list into the same cache (``OUT`` must be
+on a file system all hosts share), then all wait at a barrier. A resumed run (any number of processes) matches
+only what is missing, so a run whose process was killed resumes where it stopped.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from spider_jax.inference import DEFAULT_CACHE_BYTES
 from spider_jax.matchers import SiftPairMatcher, make_matcher
 from spider_jax.sfm import CalibrationError
 
@@ -55,11 +58,16 @@ class CachedSiftMatcher(SiftPairMatcher):
         return feats
 
 
+# size: the matcher's choice (name, weights, architecture) and its calibration settings
 def make_calibration_matcher(name="spider", weights=None, random_weights=False, config=None, *, res="low",
-                             num=5000, coarse_size=512, n_devices=1):  # fmt: skip
+                             num=5000, coarse_size=512, n_devices=1, encode_once=True,
+                             cache_bytes=DEFAULT_CACHE_BYTES):  # fmt: skip
     """The matcher of ``calibrate.py`` and its cache-key entries: SIFT, or SPIDER with its batches split
     over the first ``n_devices`` local devices (:func:`spider_jax.mesh.data_mesh`). ``config='tiny'`` is
-    the tiny CPU architecture (:data:`spider_jax.config.TINY_MODEL`) for ``random_weights`` runs."""
+    the tiny CPU architecture (:data:`spider_jax.config.TINY_MODEL`) for ``random_weights`` runs.
+    ``encode_once`` (default): each image's per-image work is computed once while a cache of
+    ``cache_bytes`` (default 1 GiB) holds it (:class:`~spider_jax.matchers.SpiderPairMatcher`); ``False``
+    encodes both images of every pair (the pair-by-pair pass; the same matches to float32 rounding)."""
     if name == "sift":
         return CachedSiftMatcher(), {}
     import json
@@ -70,9 +78,36 @@ def make_calibration_matcher(name="spider", weights=None, random_weights=False, 
     from spider_jax.mesh import data_mesh
 
     mesh = data_mesh(jax.local_devices()[:n_devices]) if n_devices > 1 else None
-    matcher = make_matcher(name, weights, random_weights, config, res, num=num, coarse_size=coarse_size, mesh=mesh)
+    kw = {"num": num, "coarse_size": coarse_size, "mesh": mesh, "encode_once": encode_once, "cache_bytes": cache_bytes}
+    matcher = make_matcher(name, weights, random_weights, config, res, **kw)
     extra = {"weights": os.path.abspath(weights) if weights else "random", "config_arg": json.dumps(config)}
     return matcher, extra
+
+
+def schedule_pairs(pairs, capacity: int | None = None) -> list:
+    """``pairs`` ``(i, j)`` ordered so that an LRU cache of ``capacity`` images (``None``: unbounded) computes
+    each image few times: blocks of ``b = capacity - 2`` images by the smaller index (room is left for the
+    other image in use and the one before it), and within a block the pairs by their other image, so that
+    each other image's pairs are contiguous while the block stays cached. Every image is then encoded once
+    when the cache holds all images, and ``N + N^2 / (2 b)`` times or fewer for ``N`` images exhaustively,
+    matched one pair at a time (``tests/test_encode_once.py`` simulates it); sequential pairs come out by
+    their later image, a working set of ``K + 1`` images."""
+    b = max(capacity - 2, 1) if capacity else 1 << 30
+    return sorted(pairs, key=lambda p: (min(p) // b, max(p), min(p)))
+
+
+def _schedule(images, todo, matcher) -> list:
+    """``todo`` ``(k, i, j)`` sorted by image sizes (same-size pairs share forwards) and within one pair of
+    sizes by :func:`schedule_pairs` with the matcher's per-image cache capacity (``cache_capacity``)."""
+    groups: dict = {}
+    for t in todo:
+        groups.setdefault(tuple((images[x].height, images[x].width) for x in t[1:]), []).append(t)
+    out = []
+    for sizes in sorted(groups):
+        capacity = getattr(matcher, "cache_capacity", lambda h, w: None)(*sizes[0])
+        by_pair = {(i, j): (k, i, j) for k, i, j in groups[sizes]}
+        out += [by_pair[p] for p in schedule_pairs(list(by_pair), capacity)]
+    return out
 
 
 def match_pairs_to_cache(images, pairs, matcher, cache, *, batch: int = 1, seed: int = 0, progress=None) -> dict:
@@ -85,8 +120,8 @@ def match_pairs_to_cache(images, pairs, matcher, cache, *, batch: int = 1, seed:
     rank, count = jax.process_index(), jax.process_count()
     todo = [(k, i, j) for k, (i, j) in enumerate(pairs) if not cache.has(images[i].name, images[j].name)]
     distributed.barrier()  # every process lists the missing pairs before any writes one: one list, split once
-    todo.sort(key=lambda t: ((images[t[1]].height, images[t[1]].width), (images[t[2]].height, images[t[2]].width)))
-    mine = todo[rank::count]
+    todo = _schedule(images, todo, matcher)
+    mine = todo[rank * len(todo) // count : (rank + 1) * len(todo) // count]
     bar = progress(len(mine), "match") if progress and mine else None
     key = jax.random.key(seed)
     t0 = time.perf_counter()

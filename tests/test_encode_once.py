@@ -1,0 +1,177 @@
+"""Calibration encodes each image once (issue #21): the per-image cache of the 512 pass
+(:class:`spider_jax.inference.ImageCache`) and the pair schedule of :mod:`spider_jax.sfm.matching`.
+
+The micro fixture model at a 64-pixel coarse size (96x128 views -> 48x64). Tolerances come from the float32
+noise of the pass itself: the same pairs run as one batch and one pair at a time (another XLA program, other
+summation orders) differ by that much, and the cached pass must stay within a few times it.
+"""
+
+from __future__ import annotations
+
+import collections
+
+import jax
+import numpy as np
+import pytest
+from PIL import Image
+
+from spider_jax.data.synthetic import make_pair
+from spider_jax.fixtures import fixture_matcher
+from spider_jax.inference import ImageCache
+from spider_jax.matchers import SpiderPairMatcher
+from spider_jax.sfm.cache import MatchCache
+from spider_jax.sfm.images import ImageInfo
+from spider_jax.sfm.matching import PairJob, match_pairs_to_cache, schedule_pairs
+from spider_jax.sfm.pairs import exhaustive_pairs, sequential_pairs
+
+KEYS = ("warp_0to1", "certainty_0to1", "warp_1to0", "certainty_1to0", "desc0", "desc1", "desc_conf0", "desc_conf1")
+NOISE_FACTOR = 4  # the cached pass may differ from the batched one by this many times the batch-vs-single noise
+
+
+@pytest.fixture(scope="module")
+def views():
+    """Four views: three 96x128 and one 128x96 (a pair of two sizes takes the model's other branch)."""
+    out = [make_pair(k, H=96, W=128)["image0"] for k in range(3)]
+    return out + [np.ascontiguousarray(make_pair(3, H=96, W=128)["image1"].transpose(1, 0, 2))]
+
+
+PAIRS = [(0, 1), (1, 2), (0, 2), (0, 3)]  # three same-size pairs (one batch) and one of two sizes
+
+
+@pytest.fixture(scope="module", params=["official", "eval"])
+def runs(request, micro_meta, views):
+    """Per BatchNorm mode: the batched pass, the pair-by-pair pass (its noise) and the cached pass."""
+    m = fixture_matcher(micro_meta, coarse_size=64, fine_size=128, bn_mode=request.param)
+    a0, a1 = [views[i] for i, _ in PAIRS], [views[j] for _, j in PAIRS]
+    cache = ImageCache()
+    return {
+        "mode": request.param,
+        "matcher": m,
+        "batched": m.match_batch(a0, a1),
+        "single": [m.match(x, y) for x, y in zip(a0, a1)],
+        "cached": m.match_batch(a0, a1, cache=cache),
+        "cache": cache,
+    }
+
+
+def _max_diff(rs, qs, key, rel: bool):
+    d = [np.abs(np.asarray(getattr(r, key)) - np.asarray(getattr(q, key))) for r, q in zip(rs, qs)]
+    if rel:  # descriptor confidences are unbounded (exp): compare relatively
+        d = [x / np.maximum(np.abs(np.asarray(getattr(r, key))), 1.0) for x, r in zip(d, rs)]
+    return max(float(x.max()) for x in d)
+
+
+def test_per_image_keys_follow_the_batchnorm_mode(runs):
+    keys = runs["matcher"].model.per_image_keys()
+    # 'official' BatchNorm pools a same-size pair's statistics in the VGG trunks: only the ViT is per image
+    assert keys == (("enc",) if runs["mode"] == "official" else ("enc", "vgg_warp", "warp_proj", "vgg_desc"))
+
+
+def test_cached_pass_equals_pair_by_pair(runs):
+    batched, single, cached = runs["batched"], runs["single"], runs["cached"]
+    for key in KEYS:
+        rel = key.startswith("desc_conf")
+        noise = _max_diff(batched, single, key, rel)
+        scale = max(float(np.abs(np.asarray(getattr(r, key))).max()) for r in batched)
+        tol = max(NOISE_FACTOR * noise, 16 * np.finfo(np.float32).eps * (1.0 if rel else scale))
+        diff = _max_diff(batched, cached, key, rel)
+        assert diff <= tol, f"{runs['mode']} {key}: cached pass differs by {diff:.3g} > {tol:.3g} (noise {noise:.3g})"
+    # four distinct images, four pairs: four encodes, four of the eight image slots served from the cache
+    assert (runs["cache"].encodes, runs["cache"].hits) == (4, 4)
+
+
+def test_cache_is_bounded_evicts_and_stays_equal(runs, views):
+    m, batched, single = runs["matcher"], runs["batched"], runs["single"]
+    entry = ImageCache.entry_bytes(m.model, (48, 64))
+    assert entry == sum(x.nbytes for x in jax.tree.leaves(runs["cache"].get(m.model, np.zeros((48, 64, 3)))))
+    cache = ImageCache(max_bytes=2 * entry)
+    assert cache.capacity(m.model, (48, 64)) == 2
+    out = m.match_batch([views[i] for i, _ in PAIRS], [views[j] for _, j in PAIRS], cache=cache)
+    assert len(cache) == 2 and cache.nbytes <= 2 * entry
+    # an LRU of two along images 0 1 0 | 1 2 2 (the batch's first images, then its second), then 0 3
+    assert (cache.encodes, cache.hits) == (5, 3)
+    for key in KEYS:
+        rel = key.startswith("desc_conf")
+        noise = _max_diff(batched, single, key, rel)
+        scale = max(float(np.abs(np.asarray(getattr(r, key))).max()) for r in batched)
+        tol = max(NOISE_FACTOR * noise, 16 * np.finfo(np.float32).eps * (1.0 if rel else scale))
+        assert _max_diff(batched, out, key, rel) <= tol, key
+    assert ImageCache(max_images=1).capacity(m.model, (48, 64)) == 1
+
+
+def test_pair_matcher_matches_equal(micro_meta, views, tmp_path):
+    """The sparse matches (descriptor reciprocity + warp samples) of ``encode_once`` and pair by pair."""
+    paths = []
+    for k, v in enumerate(views[:3]):
+        paths.append(str(tmp_path / f"v{k}.png"))
+        Image.fromarray(v).save(paths[-1])
+    jobs = [PairJob(f"{i} {j}", paths[i], paths[j]) for i, j in PAIRS[:3]]
+    keys = [jax.random.key(k) for k in range(len(jobs))]
+    m = fixture_matcher(micro_meta, coarse_size=64, fine_size=128)
+    ref = SpiderPairMatcher(m, num=500).match_pairs(jobs, keys)
+    once = SpiderPairMatcher(m, num=500, encode_once=True)
+    got = once.match_pairs(jobs, keys)
+    assert (once.cache.encodes, once.cache.hits) == (3, 3)
+    again = once.match_pairs(jobs, keys)  # a later call finds every image
+    assert (once.cache.encodes, once.cache.hits) == (3, 9)
+    for r, g in zip(ref + ref, got + again):
+        assert len(r) == len(g) and len(r) > 0
+        np.testing.assert_array_equal(r.source, g.source)
+        # matched pixels: the warp noise (~1e-6 normalized) times the image size, well under 0.01 px
+        for a, b in ((r.kpts0, g.kpts0), (r.kpts1, g.kpts1)):
+            np.testing.assert_allclose(a, b, atol=1e-2)
+
+
+def _lru_encodes(pairs, capacity: int, batch: int = 1) -> int:
+    """Images an LRU of ``capacity`` computes along ``pairs`` matched ``batch`` at a time (a batch fetches its
+    first images, then its second ones, as ``inference.dense_pass``)."""
+    lru, n = collections.OrderedDict(), 0
+    for start in range(0, len(pairs), batch):
+        chunk = pairs[start : start + batch]
+        for x in [i for i, _ in chunk] + [j for _, j in chunk]:
+            if x in lru:
+                lru.move_to_end(x)
+                continue
+            n += 1
+            lru[x] = None
+            if len(lru) > capacity:
+                lru.popitem(last=False)
+    return n
+
+
+def test_schedule_encodes_few_times():
+    n = 12
+    ex = exhaustive_pairs(n)
+    for c in (4, 5, 8):
+        got = _lru_encodes(schedule_pairs(ex, c), c)
+        assert got <= n + n * n / (2 * (c - 2)), (c, got)
+        assert got < _lru_encodes(ex, c)  # row-major order thrashes an LRU smaller than the scene
+    assert sorted(schedule_pairs(ex, 4)) == sorted(ex)  # a permutation
+    for pairs in (ex, sequential_pairs(n, 3), [(5, 1), (2, 9), (1, 2)]):
+        assert _lru_encodes(schedule_pairs(pairs, n), n) == len({x for p in pairs for x in p})
+        assert _lru_encodes(schedule_pairs(pairs), n) == len({x for p in pairs for x in p})
+    # sequential pairs by their later image: a cache of K + 1 images encodes each image once
+    assert _lru_encodes(schedule_pairs(sequential_pairs(n, 3), 4), 4) == n
+
+
+@pytest.mark.parametrize("capacity", [None, 4])
+def test_calibration_matching_counts_encodes(micro_meta, tmp_path, capacity):
+    """``match_pairs_to_cache`` through an ``encode_once`` matcher: each image encoded once when the cache
+    holds the scene, and what the LRU simulation of the schedule says when it holds four images."""
+    n = 6
+    images = []
+    for k in range(n):
+        path = tmp_path / f"v{k}.png"
+        Image.fromarray(make_pair(k, H=96, W=128)["image0"]).save(path)
+        images.append(ImageInfo(path.name, str(path), 128, 96))
+    m = fixture_matcher(micro_meta, coarse_size=64, fine_size=128)
+    entry = ImageCache.entry_bytes(m.model, (48, 64))
+    matcher = SpiderPairMatcher(m, num=200, encode_once=True, cache_bytes=capacity and capacity * entry)
+    assert matcher.cache_capacity(96, 128) == (capacity or 1 << 30)
+    pairs = exhaustive_pairs(n)
+    stats = match_pairs_to_cache(images, pairs, matcher, MatchCache(tmp_path / "out", {}), batch=3)
+    assert stats["matched_now"] == len(pairs)
+    want = n if capacity is None else _lru_encodes(schedule_pairs(pairs, capacity), capacity, batch=3)
+    assert matcher.cache.encodes == want and matcher.cache.hits == 2 * len(pairs) - want
+    if capacity:
+        assert n < want < _lru_encodes(pairs, capacity, batch=3) < 2 * len(pairs)
