@@ -161,12 +161,13 @@ class ImageCache:
     once while the cache holds it.
 
     Keyed by the SHA-1 of the preprocessed image (its bytes, shape and dtype), so an entry is only ever
-    reused for the very same model input. Bounded by ``max_bytes`` (default :data:`DEFAULT_CACHE_BYTES`,
-    1 GiB) and optionally ``max_images``; the newest entry is always kept. What an entry weighs depends on
-    the image size and the BatchNorm mode (:meth:`entry_bytes`): at 384x512 with the released architecture
-    the encoder tokens alone are 3 MiB (``'official'``: 341 images per GiB), with the VGG trunks and the
-    warp head's projections (``'eval'``) 220 MiB (4 images per GiB). A cache belongs to one model (and BatchNorm mode): make a new
-    one when either changes.
+    reused for the very same model input (an image file shared by many pairs resizes to the same bytes).
+    Bounded by ``max_bytes`` (default :data:`DEFAULT_CACHE_BYTES`, 1 GiB) and optionally ``max_images``;
+    the newest entry is always kept. What an entry weighs depends on the image size and the BatchNorm
+    mode (:meth:`entry_bytes`): at 384x512 with the released architecture the encoder tokens alone are 3
+    MiB (``'official'``: 341 images per GiB), with the VGG trunks and the warp head's projections
+    (``'eval'``) 220 MiB (4 images per GiB). The key also holds the model's identity and its per-image
+    keys (which follow its BatchNorm mode).
 
     ``encodes`` and ``hits`` count the images computed and the ones served from the cache.
     """
