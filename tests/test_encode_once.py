@@ -42,7 +42,8 @@ PAIRS = [(0, 1), (1, 2), (0, 2), (0, 3)]  # three same-size pairs (one batch) an
 def runs(request, micro_meta, views):
     """Per BatchNorm mode: the batched pass, the pair-by-pair pass (its noise) and the cached pass."""
     m = fixture_matcher(micro_meta, coarse_size=64, fine_size=128, bn_mode=request.param)
-    a0, a1 = [views[i] for i, _ in PAIRS], [views[j] for _, j in PAIRS]
+    pairs = PAIRS if request.param == "official" else PAIRS[:3]  # (the two-size branch once: compiles are slow)
+    a0, a1 = [views[i] for i, _ in pairs], [views[j] for _, j in pairs]
     cache = ImageCache()
     return {
         "mode": request.param,
@@ -51,6 +52,7 @@ def runs(request, micro_meta, views):
         "single": [m.match(x, y) for x, y in zip(a0, a1)],
         "cached": m.match_batch(a0, a1, cache=cache),
         "cache": cache,
+        "pairs": pairs,
     }
 
 
@@ -76,8 +78,9 @@ def test_cached_pass_equals_pair_by_pair(runs):
         tol = max(NOISE_FACTOR * noise, 16 * np.finfo(np.float32).eps * (1.0 if rel else scale))
         diff = _max_diff(batched, cached, key, rel)
         assert diff <= tol, f"{runs['mode']} {key}: cached pass differs by {diff:.3g} > {tol:.3g} (noise {noise:.3g})"
-    # four distinct images, four pairs: four encodes, four of the eight image slots served from the cache
-    assert (runs["cache"].encodes, runs["cache"].hits) == (4, 4)
+    # four images in four pairs (three in three): each encoded once, the other image slots served by the cache
+    n = len(runs["pairs"])
+    assert (runs["cache"].encodes, runs["cache"].hits) == (n, n)
 
 
 def test_cache_is_bounded_evicts_and_stays_equal(runs, views):
@@ -86,10 +89,11 @@ def test_cache_is_bounded_evicts_and_stays_equal(runs, views):
     assert entry == sum(x.nbytes for x in jax.tree.leaves(runs["cache"].get(m.model, np.zeros((48, 64, 3)))))
     cache = ImageCache(max_bytes=2 * entry)
     assert cache.capacity(m.model, (48, 64)) == 2
-    out = m.match_batch([views[i] for i, _ in PAIRS], [views[j] for _, j in PAIRS], cache=cache)
+    pairs = runs["pairs"]
+    out = m.match_batch([views[i] for i, _ in pairs], [views[j] for _, j in pairs], cache=cache)
     assert len(cache) == 2 and cache.nbytes <= 2 * entry
     # an LRU of two along images 0 1 0 | 1 2 2 (the batch's first images, then its second), then 0 3
-    assert (cache.encodes, cache.hits) == (5, 3)
+    assert (cache.encodes, cache.hits) == ((5, 3) if len(pairs) == 4 else (3, 3))
     for key in KEYS:
         rel = key.startswith("desc_conf")
         noise = _max_diff(batched, single, key, rel)
@@ -171,7 +175,7 @@ def test_calibration_matching_counts_encodes(micro_meta, tmp_path, capacity):
     pairs = exhaustive_pairs(n)
     stats = match_pairs_to_cache(images, pairs, matcher, MatchCache(tmp_path / "out", {}), batch=3)
     assert stats["matched_now"] == len(pairs)
-    want = n if capacity is None else _lru_encodes(schedule_pairs(pairs, capacity), capacity, batch=3)
+    want = n if capacity is None else _lru_encodes(schedule_pairs(pairs, capacity, 3), capacity, batch=3)
     assert matcher.cache.encodes == want and matcher.cache.hits == 2 * len(pairs) - want
     if capacity:
         assert n < want < _lru_encodes(pairs, capacity, batch=3) < 2 * len(pairs)

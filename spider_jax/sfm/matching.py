@@ -84,19 +84,40 @@ def make_calibration_matcher(name="spider", weights=None, random_weights=False, 
     return matcher, extra
 
 
-def schedule_pairs(pairs, capacity: int | None = None) -> list:
-    """``pairs`` ``(i, j)`` ordered so that an LRU cache of ``capacity`` images (``None``: unbounded) computes
-    each image few times: blocks of ``b = capacity - 2`` images by the smaller index (room is left for the
-    other image in use and the one before it), and within a block the pairs by their other image, so that
-    each other image's pairs are contiguous while the block stays cached. Every image is then encoded once
-    when the cache holds all images, and ``N + N^2 / (2 b)`` times or fewer for ``N`` images exhaustively,
-    matched one pair at a time (``tests/test_encode_once.py`` simulates it); sequential pairs come out by
-    their later image, a working set of ``K + 1`` images."""
-    b = max(capacity - 2, 1) if capacity else 1 << 30
-    return sorted(pairs, key=lambda p: (min(p) // b, max(p), min(p)))
+def schedule_pairs(pairs, capacity: int | None = None, batch: int = 1) -> list:
+    """``pairs`` ``(i, j)`` ordered so that an LRU cache of ``capacity`` images (``None``: unbounded), fed
+    ``batch`` pairs at a time, computes each image few times. Two orders are simulated and the one with
+    fewer computed images kept: by the later image (sequential pairs then keep a working set of ``K + 1``
+    images), and in blocks of ``b = capacity - 2`` images by the earlier index, within a block by the
+    later image, so that each later image's pairs are contiguous while the block stays cached (room is
+    left for the later image in use and the one before it; exhaustive pairs of ``N`` images then cost
+    ``N + N^2 / (2 b)`` images or fewer one pair at a time). Every image is computed once when the cache
+    holds them all."""
+    orders = [sorted(pairs, key=lambda p: (max(p), min(p)))]
+    if capacity:
+        b = max(capacity - 2, 1)
+        orders.append(sorted(pairs, key=lambda p: (min(p) // b, max(p), min(p))))
+    return min(orders, key=lambda o: _lru_encodes(o, capacity, batch))
 
 
-def _schedule(images, todo, matcher) -> list:
+def _lru_encodes(pairs, capacity: int | None, batch: int) -> int:
+    """Images an LRU of ``capacity`` computes along ``pairs`` in batches (first images, then second ones,
+    as :func:`spider_jax.inference.dense_pass` fetches them)."""
+    lru, n = collections.OrderedDict(), 0
+    for start in range(0, len(pairs), batch):
+        chunk = pairs[start : start + batch]
+        for x in [p[0] for p in chunk] + [p[1] for p in chunk]:
+            if x in lru:
+                lru.move_to_end(x)
+                continue
+            n += 1
+            lru[x] = None
+            if capacity and len(lru) > capacity:
+                lru.popitem(last=False)
+    return n
+
+
+def _schedule(images, todo, matcher, batch: int) -> list:
     """``todo`` ``(k, i, j)`` sorted by image sizes (same-size pairs share forwards) and within one pair of
     sizes by :func:`schedule_pairs` with the matcher's per-image cache capacity (``cache_capacity``)."""
     groups: dict = {}
@@ -106,7 +127,7 @@ def _schedule(images, todo, matcher) -> list:
     for sizes in sorted(groups):
         capacity = getattr(matcher, "cache_capacity", lambda h, w: None)(*sizes[0])
         by_pair = {(i, j): (k, i, j) for k, i, j in groups[sizes]}
-        out += [by_pair[p] for p in schedule_pairs(list(by_pair), capacity)]
+        out += [by_pair[p] for p in schedule_pairs(list(by_pair), capacity, batch)]
     return out
 
 
@@ -120,7 +141,7 @@ def match_pairs_to_cache(images, pairs, matcher, cache, *, batch: int = 1, seed:
     rank, count = jax.process_index(), jax.process_count()
     todo = [(k, i, j) for k, (i, j) in enumerate(pairs) if not cache.has(images[i].name, images[j].name)]
     distributed.barrier()  # every process lists the missing pairs before any writes one: one list, split once
-    todo = _schedule(images, todo, matcher)
+    todo = _schedule(images, todo, matcher, max(batch, 1))
     mine = todo[rank * len(todo) // count : (rank + 1) * len(todo) // count]
     bar = progress(len(mine), "match") if progress and mine else None
     key = jax.random.key(seed)
