@@ -44,7 +44,8 @@ def _scene(workdir, n, H, W):
 def run_matching(args) -> dict:
     """``--matchers spider``: the matching stage alone (``match_pairs_to_cache`` into a fresh cache) of the
     released architecture with random weights, pair by pair (``--encode pairs``) or encoding each image once
-    (``once``). Retrieval pairs come from colour thumbnails (random weights retrieve nothing meaningful)."""
+    (``once``), timed after a warm-up pair (compilation). Retrieval pairs come from colour thumbnails (random
+    weights retrieve nothing meaningful)."""
     from spider_jax.sfm.cache import MatchCache
     from spider_jax.sfm.images import list_images
     from spider_jax.sfm.matching import make_calibration_matcher, match_pairs_to_cache
@@ -66,10 +67,16 @@ def run_matching(args) -> dict:
     )  # fmt: skip
     build_s = time.perf_counter() - t0
     out = os.path.join(args.workdir, f"out_spider_{args.encode}_{args.n}_{H}x{W}_{args.pairs.replace(':', '')}")
+    # warm-up: compile (and XLA:CPU's slow first run) on one pair outside the timing, then an empty cache
     shutil.rmtree(out, ignore_errors=True)
+    t0 = time.perf_counter()
+    match_pairs_to_cache(images, pairs[:1], matcher, MatchCache(out + "_warmup", {}), batch=args.batch)
+    warmup_s = time.perf_counter() - t0
+    if matcher.cache is not None:
+        matcher.cache = type(matcher.cache)(matcher.cache.max_bytes)
     stats = match_pairs_to_cache(images, pairs, matcher, MatchCache(out, {}), batch=args.batch)
     row = {"matcher": f"spider/{args.encode}", "views": args.n, "size": args.size, "pairs_spec": args.pairs}
-    row |= {"pairs": len(pairs), "build_s": build_s, "seconds": {"matching": stats["seconds"]}}
+    row |= {"pairs": len(pairs), "build_s": build_s, "warmup_s": warmup_s, "seconds": {"matching": stats["seconds"]}}
     row["pairs_per_s"] = {"matching": len(pairs) / stats["seconds"]}
     row["images_per_s"] = {"matching": args.n / stats["seconds"]}
     if matcher.cache is not None:
