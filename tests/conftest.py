@@ -63,7 +63,7 @@ def micro_model(micro_meta):
 # late) would run alone at the end while the other worker idles. Longest first keeps both busy to the end.
 LONGEST_FIRST = (
     "test_aot.py", "test_train.py", "test_compat.py", "test_sharding.py", "test_model.py", "test_policy.py",
-    "test_parity.py", "test_train_mesh.py", "test_export.py", "test_calibrate_distributed.py",
+    "test_parity.py", "test_train_mesh.py", "test_encode_once.py", "test_export.py", "test_calibrate_distributed.py",
     "test_eval_distributed.py", "test_calibrate.py", "test_api.py",
 )  # fmt: skip
 
