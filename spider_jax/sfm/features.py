@@ -13,7 +13,10 @@ already shared across pairs.
 
 Two streaming passes over the cached pairs (:class:`KeypointIndex`): :meth:`add` accumulates the cells
 of each image, :meth:`finalize` fixes the keypoints, :meth:`pair_matches` turns a pair's matches into
-index pairs. Memory grows with the number of keypoints, never with the number of pairs.
+index pairs. Memory grows with the number of keypoints, never with the number of pairs: each image's
+pending match ends are compacted into its cells when they outgrow its cells, and all images' are when
+their total passes ``max_pending`` (so that a long capture, whose every image gets a few pairs' worth of
+ends, never holds the matches of every pair until :meth:`KeypointIndex.finalize`).
 """
 
 from __future__ import annotations
@@ -40,21 +43,27 @@ class _Accumulator:
         self.pending: list = []
         self.pending_n = 0
 
-    def add(self, keys, xy, w):
+    def add(self, keys, xy, w) -> int:
+        """Returns the change of the pending count (negative when this call compacted)."""
         self.pending.append((keys, np.concatenate([xy * w[:, None], w[:, None]], 1)))
+        before = self.pending_n
         self.pending_n += len(keys)
         if self.pending_n > 4 * max(len(self.keys), 1 << 16):
             self._compact()
+        return self.pending_n - before
 
-    def _compact(self):
+    def _compact(self) -> int:
+        """Fold the pending ends into the cells; returns how many were pending."""
         if not self.pending:
-            return
+            return 0
+        n = self.pending_n
         keys = np.concatenate([self.keys, *[k for k, _ in self.pending]])
         sums = np.concatenate([self.sums, *[s for _, s in self.pending]])
         self.keys, inverse = np.unique(keys, return_inverse=True)
         self.sums = np.zeros((len(self.keys), 3))
         np.add.at(self.sums, inverse, sums)
         self.pending, self.pending_n = [], 0
+        return n
 
     def finish(self):
         self._compact()
@@ -67,13 +76,18 @@ class KeypointIndex:
     Args:
       cell: grid cell in pixels of each image (a scalar or one per image); 0 = exact coordinates.
       min_conf: matches below this confidence are dropped.
+      max_pending: match ends held uncompacted over all images (32 bytes each) before every image's
+        pending ends are compacted (the default: 128 MB).
     """
 
-    def __init__(self, widths, cell=4.0, min_conf: float = 0.0):
+    def __init__(self, widths, cell=4.0, min_conf: float = 0.0, max_pending: int = 1 << 22):
         n = len(widths)
         self.widths = [int(w) for w in widths]
         self.cell = np.broadcast_to(np.asarray(cell, np.float64), (n,)).copy()
         self.min_conf = min_conf
+        self.max_pending = max_pending
+        self.pending = 0  # match ends not yet compacted, over all images
+        self.peak_pending = 0
         self._acc = [_Accumulator() for _ in range(n)]
         self.keys: list | None = None
         self.keypoints: list | None = None
@@ -93,7 +107,13 @@ class KeypointIndex:
         kpts0, kpts1, conf = self._filter(kpts0, kpts1, conf)
         w = np.maximum(conf.astype(np.float64), 1e-6)
         for img, xy in ((i, kpts0), (j, kpts1)):
-            self._acc[img].add(cell_keys(xy, self.cell[img], self.widths[img]), xy.astype(np.float64), w)
+            self.pending += self._acc[img].add(
+                cell_keys(xy, self.cell[img], self.widths[img]), xy.astype(np.float64), w
+            )
+        self.peak_pending = max(self.peak_pending, self.pending)
+        if self.pending > self.max_pending:
+            for acc in self._acc:
+                self.pending -= acc._compact()
 
     def finalize(self) -> None:
         """Fix every image's keypoints: ``keypoints[i] [n_i, 2]`` float32 and ``scores[i] [n_i]``."""

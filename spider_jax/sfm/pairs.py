@@ -42,15 +42,26 @@ def sequential_pairs(n: int, k: int) -> list[tuple[int, int]]:
     return _canonical((i, j) for i in range(n) for j in range(i + 1, min(n, i + k + 1)))
 
 
-def retrieval_pairs(descriptors: np.ndarray, k: int) -> list[tuple[int, int]]:
-    """Each image with its ``k`` most similar others (cosine); the union of both directions."""
+def retrieval_pairs(descriptors: np.ndarray, k: int, max_block: int = 1 << 24) -> list[tuple[int, int]]:
+    """Each image with its ``k`` most similar others (cosine); the union of both directions.
+
+    The similarities are computed a block of rows at a time (at most ``max_block`` of them, 128 MB of
+    float64): memory is O(N) per row, never the O(N^2) matrix. Ties go to the lower index.
+    """
     d = np.asarray(descriptors, np.float64)
     d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
-    sim = d @ d.T
-    np.fill_diagonal(sim, -np.inf)
-    k = min(k, len(d) - 1)
-    top = np.argsort(-sim, axis=1, kind="stable")[:, :k]
-    return _canonical((i, int(j)) for i in range(len(d)) for j in top[i])
+    n = len(d)
+    k = min(k, n - 1)
+    rows = max(1, max_block // max(n, 1))
+    pairs = set()
+    for start in range(0, n, rows):
+        stop = min(n, start + rows)
+        # One row at a time through BLAS (matrix-vector): a row's similarities do not depend on the block.
+        sim = np.stack([d @ d[i] for i in range(start, stop)])
+        sim[np.arange(stop - start), np.arange(start, stop)] = -np.inf
+        top = np.argsort(-sim, axis=1, kind="stable")[:, :k]
+        pairs.update((min(i, int(j)), max(i, int(j))) for i, row in zip(range(start, stop), top) for j in row)
+    return sorted(pairs)
 
 
 def make_pairs(spec: str, n: int, descriptors=None) -> list[tuple[int, int]]:

@@ -159,3 +159,132 @@ class OracleMatcher:
             conf, src = np.ones(len(k0), np.float32), np.ones(len(k0), np.int8)
             out.append(Matches(k0, k1, k0, k1, conf, src, None, None))
         return out
+
+
+# ------------------------------------------------------------------------------------------ corridor
+# A long capture: a camera walking down a corridor, looking ahead-left at a textured wall with boxes on
+# the floor, so that view i overlaps only the views a few steps before and after it (as a video of a walk
+# does), unlike the arc of make_multiview_scene where every view sees every other one.
+CORRIDOR_SEGMENT = 3.0  # corridor length of one block of textured quads (its own textures, its own seed)
+_CORRIDOR_X, _CORRIDOR_TOP = 2.0, -1.5  # walls at x = +-2; ceiling at y = -1.5, floor at y = _FLOOR_Y
+
+
+def corridor_segment(seed: int, s: int) -> list:
+    """The quads of block ``s`` of the corridor (z in ``[s L, (s + 1) L]``): floor, ceiling, both walls
+    and 0-2 boxes against the left wall; deterministic in ``(seed, s)``, so any block is made on demand."""
+    from spider_jax.data.synthetic import _FLOOR_Y, _box, _rect
+
+    rng = np.random.default_rng([seed, 7717, s])
+    L, X, top = CORRIDOR_SEGMENT, _CORRIDOR_X, _CORRIDOR_TOP
+    z = s * L
+    quads = [
+        _rect(rng, (-X, _FLOOR_Y, z), (0, 0, L), (2 * X, 0, 0)),  # floor
+        _rect(rng, (-X, top, z), (0, 0, L), (2 * X, 0, 0)),  # ceiling
+        _rect(rng, (-X, top, z), (0, 0, L), (0, _FLOOR_Y - top, 0)),  # left wall
+        _rect(rng, (X, top, z), (0, 0, L), (0, _FLOOR_Y - top, 0)),  # right wall
+    ]
+    for _ in range(int(rng.integers(0, 3))):
+        size = rng.uniform(0.4, 1.0, 3)
+        quads += _box(rng, -X + 0.6 + rng.uniform(0, 0.6), z + rng.uniform(0.5, L - 0.5), size, rng.uniform(0, 1.5))
+    return quads
+
+
+def corridor_K(H: int, W: int) -> np.ndarray:
+    """OpenCV ``K`` of the corridor views (focal 0.9 W, a 58 degree horizontal field of view)."""
+    f = 0.9 * W
+    return np.array([[f, 0.0, W / 2 - 0.5], [0.0, f, H / 2 - 0.5], [0.0, 0.0, 1.0]])
+
+
+def corridor_poses(n_views: int, step: float = 0.5, seed: int = 0, yaw_deg: float = 55.0) -> np.ndarray:
+    """``[n, 4, 4]`` camera-to-world poses: ``step`` apart along the corridor (+z), looking ``yaw_deg``
+    to the left of it and slightly down, with a little jitter of position, direction and roll."""
+    from spider_jax.data.synthetic import look_at
+
+    rng = np.random.default_rng([seed, 9151])
+    poses = []
+    for i in range(n_views):
+        eye = np.array([0.8 + rng.uniform(-0.2, 0.2), 0.2 + rng.uniform(-0.15, 0.15), 1.0 + i * step])
+        a = np.deg2rad(yaw_deg + rng.uniform(-5, 5))
+        ahead = np.array([-np.sin(a), 0.15 + rng.uniform(-0.05, 0.05), np.cos(a)])
+        poses.append(look_at(eye, eye + ahead, np.deg2rad(rng.uniform(-3, 3))))
+    return np.stack(poses)
+
+
+def corridor_view(seed, T, K, H, W, supersample=1, segments: dict | None = None):
+    """``(image, depth)`` of the corridor of ``seed`` from the camera-to-world pose ``T``: only the blocks
+    a view can see (1 unit behind the camera to 7.5 ahead; it looks ahead-left, at most ~6.5 units far)
+    are made and ray-cast. ``segments``: a cache of blocks, pruned to the ones this view sees."""
+    from spider_jax.data.synthetic import render
+
+    segments = {} if segments is None else segments
+    z = T[2, 3]
+    near = range(max(0, int((z - 1.0) // CORRIDOR_SEGMENT)), int((z + 7.5) // CORRIDOR_SEGMENT) + 1)
+    for s in [s for s in segments if s not in near]:
+        del segments[s]
+    quads = [q for s in near for q in segments.setdefault(s, corridor_segment(seed, s))]
+    return render(quads, K, T, H, W, supersample)
+
+
+class LazyStack:
+    """A ``[n, ...]`` stack of per-view ``.npy`` files read on indexing (the oracle's depth maps): a long
+    scene's depths are never all in memory. ``stack[[i, j]]`` -> ``[2, ...]``."""
+
+    def __init__(self, paths, shape):
+        self.paths, self.shape = list(paths), (len(paths), *shape)
+
+    def __len__(self):
+        return len(self.paths)
+
+    def __getitem__(self, idx):
+        if isinstance(idx, (int, np.integer)):
+            return np.load(self.paths[idx])
+        return np.stack([np.load(self.paths[i]) for i in idx])
+
+
+def write_corridor_scene(root, n_views: int, H: int = 144, W: int = 192, seed: int = 0, step: float = 0.5,
+                         supersample: int = 1) -> MultiViewScene:  # fmt: skip
+    """Render ``n_views`` corridor views into ``root``: ``images/view_NNNN.png``, ``depth/view_NNNN.npy``,
+    the true model in ``gt/`` (COLMAP text) and ``scene.json``; returns the scene with lazy images and
+    depths (:class:`LazyStack`), so memory stays flat in ``n_views``. Views already on disk (same
+    ``scene.json``) are kept: a longer scene of the same seed and step extends a shorter one's prefix."""
+    import json
+
+    from PIL import Image
+
+    K = corridor_K(H, W)
+    poses = corridor_poses(n_views, step, seed)
+    names = [f"view_{k:04d}.png" for k in range(n_views)]
+    img_dir, depth_dir = os.path.join(root, "images"), os.path.join(root, "depth")
+    os.makedirs(img_dir, exist_ok=True)
+    os.makedirs(depth_dir, exist_ok=True)
+    meta = {"H": H, "W": W, "seed": seed, "step": step, "supersample": supersample}
+    meta_path = os.path.join(root, "scene.json")
+    fresh = not os.path.exists(meta_path) or json.load(open(meta_path)) != meta
+    with open(meta_path, "w") as fh:
+        json.dump(meta, fh)
+    segments: dict = {}
+    for name, T in zip(names, poses):
+        img_path, depth_path = os.path.join(img_dir, name), os.path.join(depth_dir, name[:-4] + ".npy")
+        if not fresh and os.path.exists(img_path) and os.path.exists(depth_path):
+            continue
+        image, depth = corridor_view(seed, T, K, H, W, supersample, segments)
+        Image.fromarray(image).save(img_path)
+        np.save(depth_path, depth)
+    write_colmap_text_model(os.path.join(root, "gt"), names, poses, K, H, W)
+    return read_corridor_scene(root, n_views)
+
+
+def read_corridor_scene(root, n_views: int | None = None) -> MultiViewScene:
+    """The scene that :func:`write_corridor_scene` wrote (its first ``n_views`` views), images and depths lazy."""
+    import json
+
+    with open(os.path.join(root, "scene.json")) as fh:
+        meta = json.load(fh)
+    H, W = meta["H"], meta["W"]
+    names = sorted(os.listdir(os.path.join(root, "images")))[:n_views]
+    n = len(names)
+    K = corridor_K(H, W)
+    depths = LazyStack([os.path.join(root, "depth", nm[:-4] + ".npy") for nm in names], (H, W))
+    images = LazyStack([], (H, W, 3))
+    images.shape = (n, H, W, 3)
+    return MultiViewScene(images, depths, K, corridor_poses(n, meta["step"], meta["seed"]), names)

@@ -1,0 +1,190 @@
+"""calibrate.py at 100 to 1,000 views of a long capture: per-stage time and peak RSS, registered fraction
+and AUC@30 against the truth.
+
+    PYTHONPATH=. python bench/calibrate_scale.py --render 1000 --workdir /tmp/calib_scale
+    PYTHONPATH=. python bench/calibrate_scale.py --views 300 --matcher oracle --pairs sequential:5 \\
+        --mapper global --workdir /tmp/calib_scale
+
+The scene is :func:`spider_jax.testing.scenes.write_corridor_scene`: a camera walking down a textured
+corridor (0.5 units a view) looking ahead-left at a wall with boxes, so view i overlaps only its ~8
+neighbours on each side. It is rendered once (``--render N``, flat memory: views are written as they
+are rendered) and the first ``--views`` views are calibrated (their own folder of symlinks and true
+model). One run per process (its peak RSS is its own); prints one JSON line: the summary's stage
+timings, ``peak_rss_mb`` per stage (``/proc/self/status`` VmRSS sampled every 20 ms by a thread while
+each stage of :func:`spider_jax.sfm.pipeline.calibrate` runs; the process's RSS, so a stage also carries
+what earlier stages left allocated), ``rss_start_mb`` per stage, the process's ``VmHWM``, the registered
+fraction and ``scores`` (AUC@30 etc., :func:`spider_jax.sfm.scores.score_poses`).
+
+``--matcher oracle`` is :class:`spider_jax.testing.scenes.OracleMatcher` through the pair-matcher
+(SPIDER) interface: true dense matches every ``--stride`` pixels, ``--noise`` px of noise, keypoint cell
+= stride. ``--matcher sift`` is OpenCV SIFT (:class:`spider_jax.sfm.matching.CachedSiftMatcher`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import resource
+import sys
+import threading
+import time
+
+
+def _rss_kb(field: str = "VmRSS") -> int:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(field + ":"):
+                return int(line.split()[1])
+    return 0
+
+
+class StageRSS:
+    """Peak VmRSS per stage: a thread samples while :meth:`stage` says which stage runs."""
+
+    def __init__(self, period_s: float = 0.02):
+        self.period_s, self.current = period_s, "setup"
+        self.peak: dict = {}
+        self.start: dict = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, daemon=True)
+        self._thread.start()
+
+    def _sample(self):
+        rss = _rss_kb()
+        self.peak[self.current] = max(self.peak.get(self.current, 0), rss)
+
+    def _loop(self):
+        while not self._stop.wait(self.period_s):
+            self._sample()
+
+    @contextlib.contextmanager
+    def stage(self, name: str):
+        prev = self.current
+        self._sample()
+        self.current = name
+        self.start[name] = _rss_kb()
+        self._sample()
+        try:
+            yield
+        finally:
+            self._sample()
+            self.current = prev
+
+    def stop(self) -> dict:
+        self._stop.set()
+        self._thread.join()
+        mb = lambda d: {k: round(v / 1024, 1) for k, v in d.items()}  # noqa: E731
+        return {"peak_rss_mb": mb(self.peak), "rss_start_mb": mb(self.start), "vm_hwm_mb": _rss_kb("VmHWM") / 1024}
+
+
+def _scene_root(args) -> str:
+    return os.path.join(args.workdir, f"corridor_{args.size}_step{args.step}_seed{args.seed}")
+
+
+def render(args) -> dict:
+    from spider_jax.testing.scenes import write_corridor_scene
+
+    H, W = (int(v) for v in args.size.split("x"))
+    t0 = time.perf_counter()
+    write_corridor_scene(_scene_root(args), args.render, H=H, W=W, seed=args.seed, step=args.step)
+    return {"rendered": args.render, "seconds": time.perf_counter() - t0, "vm_hwm_mb": _rss_kb("VmHWM") / 1024}
+
+
+def _views(args):
+    """The first ``args.views`` views: ``(scene, image dir of symlinks, gt dir)``."""
+    from spider_jax.testing.scenes import read_corridor_scene, write_colmap_text_model
+
+    root = _scene_root(args)
+    scene = read_corridor_scene(root, args.views)
+    if len(scene.names) < args.views:
+        raise SystemExit(f"{root} has {len(scene.names)} views: run --render {args.views} first")
+    sub = os.path.join(args.workdir, f"views_{args.views}_{args.size}_step{args.step}_seed{args.seed}")
+    img_dir = os.path.join(sub, "images")
+    os.makedirs(img_dir, exist_ok=True)
+    for name in scene.names:
+        link = os.path.join(img_dir, name)
+        if not os.path.lexists(link):
+            os.symlink(os.path.join(root, "images", name), link)
+    H, W = scene.images.shape[1:3]
+    gt = write_colmap_text_model(os.path.join(sub, "gt"), scene.names, scene.cam2world, scene.K, H, W)
+    return scene, img_dir, gt
+
+
+def run_one(args) -> dict:
+    from spider_jax.sfm import CalibrationError, pipeline
+    from spider_jax.sfm.matching import make_calibration_matcher
+    from spider_jax.testing.scenes import OracleMatcher
+
+    rss = StageRSS()
+    orig_timed = pipeline._Run.timed
+
+    @contextlib.contextmanager
+    def timed(self, stage):
+        with rss.stage(stage), orig_timed(self, stage):
+            yield
+
+    pipeline._Run.timed = timed
+    scene, img_dir, gt = _views(args)
+    if args.matcher == "oracle":
+        matcher, extra, cell = (
+            OracleMatcher(scene, stride=args.stride, noise_px=args.noise, seed=args.seed),
+            {},
+            float(args.stride),
+        )
+    else:
+        (matcher, extra), cell = make_calibration_matcher("sift"), None
+    tag = f"{args.matcher}_{args.pairs.replace(':', '')}_{args.mapper}"
+    out = os.path.join(args.workdir, f"out_{args.views}_{tag}")
+    row = {"matcher": args.matcher, "views": args.views, "pairs_spec": args.pairs, "mapper": args.mapper,
+           "size": args.size, "step": args.step, "cell": cell}  # fmt: skip
+    t0 = time.perf_counter()
+    try:
+        s = pipeline.calibrate(
+            img_dir, out, matcher, pairs=args.pairs, mapper=args.mapper, camera_model="PINHOLE", single_camera=True,
+            gt_dir=gt, batch=args.batch, progress=False, config=extra, rematch=True, cell=cell,
+        )  # fmt: skip
+        sc = s["scores"]
+        row |= {"registered": s["registered"], "registered_frac": s["registered"] / args.views, "n_pairs": s["n_pairs"]}
+        row |= {"auc30": sc["auc30"], "rra5": sc["rra5"], "rta5": sc["rta5"], "seconds": s["seconds"]}
+        row |= {k: s[k] for k in ("n_keypoints", "raw_matches", "matches", "n_verified_pairs", "points3d", "n_models")}
+        row["mean_track_length"] = s["mean_track_length"]
+    except CalibrationError as e:
+        row |= {"error": str(e).splitlines()[0][:200], "seconds": getattr(e, "seconds", {})}
+    row["wall_s"] = time.perf_counter() - t0
+    row |= rss.stop()
+    row["ru_maxrss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    if os.path.exists(os.path.join(out, "database.db")):
+        row["database_mb"] = os.path.getsize(os.path.join(out, "database.db")) / 2**20
+    return row
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--render", type=int, help="render this many views (once) and exit")
+    ap.add_argument("--views", type=int, default=100)
+    ap.add_argument("--matcher", default="oracle", choices=("oracle", "sift"))
+    ap.add_argument("--pairs", default="sequential:5")
+    ap.add_argument("--mapper", default="global", choices=("incremental", "global"))
+    ap.add_argument("--size", default="144x192", help="HxW of the rendered views")
+    ap.add_argument("--step", type=float, default=0.5, help="corridor length between views")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--stride", type=int, default=4, help="oracle: a match every STRIDE pixels")
+    ap.add_argument("--noise", type=float, default=0.5, help="oracle: match noise in pixels")
+    ap.add_argument("--batch", type=int, default=4)
+    ap.add_argument("--workdir", default="/tmp/calib_scale")
+    ap.add_argument("--jsonl", help="also append the row to this file")
+    args = ap.parse_args(argv)
+    os.makedirs(args.workdir, exist_ok=True)
+    row = render(args) if args.render else run_one(args)
+    line = json.dumps(row, default=float)
+    print(line, flush=True)
+    if args.jsonl:
+        with open(args.jsonl, "a") as f:
+            f.write(line + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,96 @@
+"""Calibration at scale (bench/calibrate_scale.py): what keeps memory flat in the number of views.
+
+Retrieval pairs in row blocks (never the N x N similarity matrix), keypoint merging with a bound on the
+match ends it holds, and the corridor scene: a long capture whose views overlap only their neighbours.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from spider_jax.sfm.features import KeypointIndex
+from spider_jax.sfm.pairs import retrieval_pairs
+
+
+def _full_matrix_retrieval(d, k):
+    """The former implementation: the whole similarity matrix at once."""
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    sim = d @ d.T
+    np.fill_diagonal(sim, -np.inf)
+    top = np.argsort(-sim, axis=1, kind="stable")[:, : min(k, len(d) - 1)]
+    return sorted({(min(i, int(j)), max(i, int(j))) for i in range(len(d)) for j in top[i]})
+
+
+@pytest.mark.parametrize("max_block", [1, 7 * 60, 60 * 60, 1 << 24])  # 1 row, 7 rows, all rows in one block
+def test_retrieval_in_row_blocks_equals_the_full_matrix(max_block):
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(60, 16))
+    d[10] = d[11]  # a tie: the lower index wins in every block size
+    want = _full_matrix_retrieval(d, 3)
+    assert retrieval_pairs(d, 3, max_block=max_block) == want
+    assert len(want) >= 60 * 3 // 2
+
+
+def test_retrieval_memory_is_a_block_not_the_matrix():
+    import tracemalloc
+
+    d = np.random.default_rng(1).normal(size=(1500, 8))
+    tracemalloc.start()
+    retrieval_pairs(d, 2, max_block=1500 * 16)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    # The full matrix is 1500^2 * 8 = 18 MB; a 16-row block is 192 kB (plus the pair set and sort buffers).
+    assert peak < 4e6, peak
+
+
+def _pairs_of_a_long_capture(n=40, per_pair=300, seed=0):
+    rng = np.random.default_rng(seed)
+    pairs = []
+    for i in range(n):
+        for j in range(i + 1, min(n, i + 4)):
+            k0 = rng.uniform(0, 64, (per_pair, 2)).astype(np.float32)
+            k1 = (k0 + rng.normal(0, 0.3, k0.shape) + 3.0 * (j - i)).astype(np.float32) % 64
+            pairs.append((i, j, k0, k1, rng.uniform(0.1, 1.0, per_pair).astype(np.float32)))
+    return n, pairs
+
+
+def _index(n, pairs, **kw):
+    idx = KeypointIndex([64] * n, cell=2.0, **kw)
+    for p in pairs:
+        idx.add(*p)
+    idx.finalize()
+    return idx
+
+
+def test_keypoint_merging_holds_a_bounded_number_of_match_ends():
+    n, pairs = _pairs_of_a_long_capture()
+    unbounded = _index(n, pairs, max_pending=1 << 40)
+    bounded = _index(n, pairs, max_pending=2000)
+    # Without the bound, every pair's ends wait until finalize (each image's own threshold is 2^18 ends).
+    assert unbounded.peak_pending == 2 * 300 * len(pairs)
+    assert bounded.peak_pending <= 2000 + 2 * 300
+    # Same keypoints, same matches: compacting early only changes the order of the float64 sums.
+    for a, b in zip(unbounded.keypoints, bounded.keypoints):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-5)
+    for a, b in zip(unbounded.scores, bounded.scores):
+        np.testing.assert_allclose(a, b, rtol=1e-6)
+    for p in pairs:
+        np.testing.assert_array_equal(unbounded.pair_matches(*p), bounded.pair_matches(*p))
+
+
+def test_corridor_views_overlap_only_their_neighbours():
+    from spider_jax.geometry.gt import get_gt_warp
+    from spider_jax.testing.scenes import corridor_K, corridor_poses, corridor_view
+
+    H, W = 36, 48
+    K, poses = corridor_K(H, W), corridor_poses(41)
+    views = {i: corridor_view(0, poses[i], K, H, W) for i in (0, 1, 5, 40)}
+    assert all((d > 0).all() for _, d in views.values())  # walls, floor and ceiling: no ray escapes
+    overlap = {}
+    for j in (1, 5, 40):
+        _, prob = get_gt_warp(
+            views[0][1][None], views[j][1][None], poses[None, 0], poses[None, j], K[None], K[None], H, W
+        )
+        overlap[j] = float(np.asarray(prob).mean())
+    assert overlap[1] > 0.6 and 0.05 < overlap[5] < overlap[1] and overlap[40] == 0.0, overlap
