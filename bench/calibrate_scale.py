@@ -17,7 +17,9 @@ fraction and ``scores`` (AUC@30 etc., :func:`spider_jax.sfm.scores.score_poses`)
 
 ``--matcher oracle`` is :class:`spider_jax.testing.scenes.OracleMatcher` through the pair-matcher
 (SPIDER) interface: true dense matches every ``--stride`` pixels, ``--noise`` px of noise, keypoint cell
-= stride. ``--matcher sift`` is OpenCV SIFT (:class:`spider_jax.sfm.matching.CachedSiftMatcher`).
+``--cell`` (default: the stride; calibrate's 1 px default made the global mapper's positioning ten
+times slower at 100 views, its many two-view tracks). ``--matcher sift`` is OpenCV SIFT
+(:class:`spider_jax.sfm.matching.CachedSiftMatcher`).
 """
 
 from __future__ import annotations
@@ -100,7 +102,7 @@ def _views(args):
     scene = read_corridor_scene(root, args.views)
     if len(scene.names) < args.views:
         raise SystemExit(f"{root} has {len(scene.names)} views: run --render {args.views} first")
-    sub = os.path.join(args.workdir, f"views_{args.views}_{args.size}_step{args.step}_seed{args.seed}")
+    sub = os.path.join(args.workdir, _views_dir(args))
     img_dir = os.path.join(sub, "images")
     os.makedirs(img_dir, exist_ok=True)
     for name in scene.names:
@@ -110,6 +112,25 @@ def _views(args):
     H, W = scene.images.shape[1:3]
     gt = write_colmap_text_model(os.path.join(sub, "gt"), scene.names, scene.cam2world, scene.K, H, W)
     return scene, img_dir, gt
+
+
+def near_scores(model_dir, gt_dir, max_gap: int = 10) -> dict:
+    """AUC@30 over the pairs at most ``max_gap`` views apart (local accuracy: the all-pairs AUC of a long
+    path is dominated by the drift between its far ends), with :func:`spider_jax.sfm.scores.pair_errors`
+    on each window of ``max_gap + 1`` views, each pair counted once."""
+    import numpy as np
+
+    from spider_jax.sfm.scores import pair_errors, poses_of, read_model
+
+    gt, est = poses_of(read_model(gt_dir)), poses_of(read_model(model_dir))
+    names = sorted(gt)
+    errors = []
+    for a in range(len(names) - 1):
+        window = names[a : a + max_gap + 1]
+        pairs, e_r, e_t = pair_errors({n: gt[n] for n in window}, est)
+        errors += [max(r, t) for (n0, _), r, t in zip(pairs, e_r, e_t) if n0 == names[a]]
+    e = np.array(errors)
+    return {f"auc30_within{max_gap}": 100 * float(np.mean([np.mean(e < t) for t in range(1, 31)]))}
 
 
 def run_one(args) -> dict:
@@ -128,14 +149,11 @@ def run_one(args) -> dict:
     pipeline._Run.timed = timed
     scene, img_dir, gt = _views(args)
     if args.matcher == "oracle":
-        matcher, extra, cell = (
-            OracleMatcher(scene, stride=args.stride, noise_px=args.noise, seed=args.seed),
-            {},
-            float(args.stride),
-        )
+        matcher, extra = OracleMatcher(scene, stride=args.stride, noise_px=args.noise, seed=args.seed), {}
     else:
-        (matcher, extra), cell = make_calibration_matcher("sift"), None
-    tag = f"{args.matcher}_{args.pairs.replace(':', '')}_{args.mapper}"
+        matcher, extra = make_calibration_matcher("sift")
+    cell = args.cell if args.cell is not None else (float(args.stride) if args.matcher == "oracle" else None)
+    tag = f"{args.matcher}_{args.pairs.replace(':', '')}_{args.mapper}" + (f"_cell{cell:g}" if cell is not None else "")
     out = os.path.join(args.workdir, f"out_{args.views}_{tag}")
     row = {"matcher": args.matcher, "views": args.views, "pairs_spec": args.pairs, "mapper": args.mapper,
            "size": args.size, "step": args.step, "cell": cell}  # fmt: skip
@@ -150,6 +168,7 @@ def run_one(args) -> dict:
         row |= {"auc30": sc["auc30"], "rra5": sc["rra5"], "rta5": sc["rta5"], "seconds": s["seconds"]}
         row |= {k: s[k] for k in ("n_keypoints", "raw_matches", "matches", "n_verified_pairs", "points3d", "n_models")}
         row["mean_track_length"] = s["mean_track_length"]
+        row |= near_scores(os.path.join(out, "sparse", "0"), gt)
     except CalibrationError as e:
         row |= {"error": str(e).splitlines()[0][:200], "seconds": getattr(e, "seconds", {})}
     row["wall_s"] = time.perf_counter() - t0
@@ -158,6 +177,67 @@ def run_one(args) -> dict:
     if os.path.exists(os.path.join(out, "database.db")):
         row["database_mb"] = os.path.getsize(os.path.join(out, "database.db")) / 2**20
     return row
+
+
+def merge_only(args) -> dict:
+    """The keypoints stage alone, on the match cache of a finished run (``--merge-only OUT``), with
+    ``--max-pending`` match ends held before compaction: its time and its RSS growth."""
+    from spider_jax.sfm.cache import MatchCache
+    from spider_jax.sfm.features import KeypointIndex
+    from spider_jax.sfm.images import list_images
+    from spider_jax.sfm.pairs import make_pairs
+
+    with open(os.path.join(args.merge_only, "summary.json")) as f:
+        summary = json.load(f)
+    summary_dir = os.path.join(args.workdir, _views_dir(args), "images")
+    images = list_images(summary_dir)
+    with open(os.path.join(args.merge_only, "matches", "config.json")) as f:
+        cache = MatchCache(args.merge_only, json.load(f))
+    pairs = (
+        make_pairs(summary["config"]["pairs"], len(images)) if summary["config"]["pairs"].startswith("seq") else None
+    )
+    if pairs is None:
+        raise SystemExit("--merge-only reads sequential runs (their pairs are known without retrieval)")
+    rss = StageRSS()
+    t0 = time.perf_counter()
+    with rss.stage("keypoints"):
+        index = KeypointIndex([im.width for im in images], summary["config"]["cell"], max_pending=args.max_pending)
+        for i, j in pairs:
+            index.add(i, j, *cache.get(images[i].name, images[j].name))
+        index.finalize()
+    out = {"merge_only": args.merge_only, "images": summary_dir, "max_pending": args.max_pending}
+    out |= {"seconds": time.perf_counter() - t0, "peak_pending": index.peak_pending}
+    out |= {"n_keypoints": int(sum(len(k) for k in index.keypoints)), **rss.stop()}
+    return out
+
+
+def _views_dir(args) -> str:
+    return f"views_{args.views}_{args.size}_step{args.step}_seed{args.seed}"
+
+
+STAGES = ("pairs", "matching", "keypoints", "database", "verification", "mapping", "scores")
+
+
+def table(rows) -> str:
+    """Markdown: per stage ``seconds / peak RSS MB``, then registered, AUC@30 and the database size."""
+    head = ["matcher", "pairs", "mapper", "views", "n pairs", *STAGES, "total s", "peak RSS MB", "DB MB",
+            "registered", "AUC@30", "AUC@30 ≤10 apart"]  # fmt: skip
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        sec, rss = r.get("seconds", {}), r.get("peak_rss_mb", {})
+        cells = [r["matcher"], r["pairs_spec"], r["mapper"], r["views"], r.get("n_pairs", "-")]
+        cells += [f"{sec[k]:.1f} / {rss.get(k, 0):.0f}" if k in sec else "-" for k in STAGES]
+        cells += [
+            f"{sec['total']:.0f}" if "total" in sec else "-",
+            f"{r['vm_hwm_mb']:.0f}" if "vm_hwm_mb" in r else "-",
+        ]
+        cells.append(f"{r['database_mb']:.0f}" if "database_mb" in r else "-")
+        if "registered" in r:
+            cells += [f"{r['registered']}/{r['views']}", f"{r['auc30']:.1f}", f"{r.get('auc30_within10', 0):.1f}"]
+        else:
+            cells += ["fails: " + r.get("error", "?")[:60], "-", "-"]
+        lines.append("| " + " | ".join(str(c) for c in cells) + " |")
+    return "\n".join(lines)
 
 
 def main(argv=None) -> int:
@@ -172,12 +252,24 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--stride", type=int, default=4, help="oracle: a match every STRIDE pixels")
     ap.add_argument("--noise", type=float, default=0.5, help="oracle: match noise in pixels")
+    ap.add_argument(
+        "--cell",
+        type=float,
+        help="keypoint cell in pixels (default: the stride for the oracle, calibrate's for SIFT: exact keypoints)",
+    )
     ap.add_argument("--batch", type=int, default=4)
+    ap.add_argument("--merge-only", help="time the keypoints stage alone on this finished run's match cache")
+    ap.add_argument("--max-pending", type=int, default=1 << 20, help="--merge-only: KeypointIndex's max_pending")
     ap.add_argument("--workdir", default="/tmp/calib_scale")
     ap.add_argument("--jsonl", help="also append the row to this file")
+    ap.add_argument("--table", help="print the Markdown table of the rows of this JSON-lines file and exit")
     args = ap.parse_args(argv)
+    if args.table:
+        with open(args.table) as f:
+            print(table([json.loads(line) for line in f if line.strip()]))
+        return 0
     os.makedirs(args.workdir, exist_ok=True)
-    row = render(args) if args.render else run_one(args)
+    row = render(args) if args.render else merge_only(args) if args.merge_only else run_one(args)
     line = json.dumps(row, default=float)
     print(line, flush=True)
     if args.jsonl:

@@ -77,10 +77,10 @@ class KeypointIndex:
       cell: grid cell in pixels of each image (a scalar or one per image); 0 = exact coordinates.
       min_conf: matches below this confidence are dropped.
       max_pending: match ends held uncompacted over all images (32 bytes each) before every image's
-        pending ends are compacted (the default: 128 MB).
+        pending ends are compacted (the default: 32 MB).
     """
 
-    def __init__(self, widths, cell=4.0, min_conf: float = 0.0, max_pending: int = 1 << 22):
+    def __init__(self, widths, cell=4.0, min_conf: float = 0.0, max_pending: int = 1 << 20):
         n = len(widths)
         self.widths = [int(w) for w in widths]
         self.cell = np.broadcast_to(np.asarray(cell, np.float64), (n,)).copy()
