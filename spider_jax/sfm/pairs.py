@@ -60,7 +60,7 @@ def retrieval_pairs(descriptors: np.ndarray, k: int, max_block: int = 1 << 24) -
         sim = np.stack([d @ d[i] for i in range(start, stop)])
         sim[np.arange(stop - start), np.arange(start, stop)] = -np.inf
         top = np.argsort(-sim, axis=1, kind="stable")[:, :k]
-        pairs.update((min(i, int(j)), max(i, int(j))) for i, row in zip(range(start, stop), top) for j in row)
+        pairs.update((min(i, j), max(i, j)) for i, row in zip(range(start, stop), top.tolist()) for j in row if j != i)
     return sorted(pairs)
 
 
