@@ -94,3 +94,29 @@ def test_corridor_views_overlap_only_their_neighbours():
         )
         overlap[j] = float(np.asarray(prob).mean())
     assert overlap[1] > 0.6 and 0.05 < overlap[5] < overlap[1] and overlap[40] == 0.0, overlap
+
+
+def test_oracle_reads_a_written_corridor_lazily(tmp_path):
+    from spider_jax.sfm.matching import PairJob
+    from spider_jax.testing.scenes import (
+        LazyStack,
+        MultiViewScene,
+        OracleMatcher,
+        corridor_view,
+        read_corridor_scene,
+        write_corridor_scene,
+    )
+
+    lazy = write_corridor_scene(tmp_path, 3, H=36, W=48)
+    assert isinstance(lazy.depths, LazyStack) and lazy.depths.shape == (3, 36, 48)
+    assert read_corridor_scene(tmp_path, 2).names == lazy.names[:2]
+    views = [corridor_view(0, T, lazy.K, 36, 48) for T in lazy.cam2world]
+    eager = MultiViewScene(
+        np.stack([v[0] for v in views]), np.stack([v[1] for v in views]), lazy.K, lazy.cam2world, lazy.names
+    )
+    np.testing.assert_array_equal(lazy.depths[[0, 2]], eager.depths[[0, 2]])
+    np.testing.assert_array_equal(lazy.images[1], eager.images[1])  # PNG: lossless
+    job = [PairJob("a b", str(tmp_path / "images" / lazy.names[0]), str(tmp_path / "images" / lazy.names[1]))]
+    a, b = OracleMatcher(lazy, stride=2).match_pairs(job)[0], OracleMatcher(eager, stride=2).match_pairs(job)[0]
+    assert len(a.conf) > 100
+    np.testing.assert_array_equal(a.kpts1, b.kpts1)

@@ -6,6 +6,10 @@ other one. :func:`write_scene` writes the images and the true model in COLMAP's 
 ``calibrate.py --gt`` reads); :class:`OracleMatcher` gives, for any pair, dense matches computed from the
 depth maps and poses with :func:`spider_jax.geometry.gt.get_gt_warp` -- the interface of the SPIDER
 matcher (:class:`spider_jax.api.Matches`, pixels with centres at ``i + 0.5``), without a network.
+
+:func:`write_corridor_scene` is a long capture instead: a walk down a textured corridor whose views
+overlap only their neighbours, rendered a view at a time and read back lazily (:class:`LazyStack`), so
+that a 1,000-view scene and its oracle take no more memory than a 10-view one (``bench/calibrate_scale.py``).
 """
 
 from __future__ import annotations
@@ -226,19 +230,25 @@ def corridor_view(seed, T, K, H, W, supersample=1, segments: dict | None = None)
 
 
 class LazyStack:
-    """A ``[n, ...]`` stack of per-view ``.npy`` files read on indexing (the oracle's depth maps): a long
-    scene's depths are never all in memory. ``stack[[i, j]]`` -> ``[2, ...]``."""
+    """A ``[n, ...]`` stack of per-view files read on indexing (``load``: ``np.load`` by default; the
+    oracle's depth maps): a long scene's views are never all in memory. ``stack[[i, j]]`` -> ``[2, ...]``."""
 
-    def __init__(self, paths, shape):
-        self.paths, self.shape = list(paths), (len(paths), *shape)
+    def __init__(self, paths, shape, load=np.load):
+        self.paths, self.shape, self.load = list(paths), (len(paths), *shape), load
 
     def __len__(self):
         return len(self.paths)
 
     def __getitem__(self, idx):
         if isinstance(idx, (int, np.integer)):
-            return np.load(self.paths[idx])
-        return np.stack([np.load(self.paths[i]) for i in idx])
+            return self.load(self.paths[idx])
+        return np.stack([self.load(self.paths[i]) for i in idx])
+
+
+def _load_png(path) -> np.ndarray:
+    from PIL import Image
+
+    return np.asarray(Image.open(path).convert("RGB"))
 
 
 def write_corridor_scene(root, n_views: int, H: int = 144, W: int = 192, seed: int = 0, step: float = 0.5,
@@ -259,7 +269,10 @@ def write_corridor_scene(root, n_views: int, H: int = 144, W: int = 192, seed: i
     os.makedirs(depth_dir, exist_ok=True)
     meta = {"H": H, "W": W, "seed": seed, "step": step, "supersample": supersample}
     meta_path = os.path.join(root, "scene.json")
-    fresh = not os.path.exists(meta_path) or json.load(open(meta_path)) != meta
+    fresh = True
+    if os.path.exists(meta_path):
+        with open(meta_path) as fh:
+            fresh = json.load(fh) != meta
     with open(meta_path, "w") as fh:
         json.dump(meta, fh)
     segments: dict = {}
@@ -285,6 +298,5 @@ def read_corridor_scene(root, n_views: int | None = None) -> MultiViewScene:
     n = len(names)
     K = corridor_K(H, W)
     depths = LazyStack([os.path.join(root, "depth", nm[:-4] + ".npy") for nm in names], (H, W))
-    images = LazyStack([], (H, W, 3))
-    images.shape = (n, H, W, 3)
+    images = LazyStack([os.path.join(root, "images", nm) for nm in names], (H, W, 3), _load_png)
     return MultiViewScene(images, depths, K, corridor_poses(n, meta["step"], meta["seed"]), names)
