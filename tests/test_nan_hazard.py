@@ -2,9 +2,10 @@
 
 The VGG trunk's 2x2 max-pool was ``jnp.max`` over 2x2 blocks, whose gradient divides by the number of
 window entries equal to the window's maximum. Compiled at XLA:CPU's backend optimisation level 0 (this
-suite's default, ``tests/conftest.py``) a window could find no entry equal to its own maximum, and every
-``cnn1`` gradient was NaN: the tiny warp-head train step stopped at step 1 (batch 8, 48x64) with
-``grad_norm=nan``. ``lax.reduce_window``'s gradient routes each window's cotangent to one maximum, no count.
+suite's default, ``tests/conftest.py``) that in-graph count was 0 for ~30 % of the windows (each maximum
+bit-equal to one of its entries when read back), and every ``cnn1`` gradient was NaN: the tiny warp-head
+train step stopped at step 1 (batch 8, 48x64) with ``grad_norm=nan``. ``lax.reduce_window``'s gradient
+routes each window's cotangent to one maximum, no count. (At XLA's default level the old pool passes.)
 """
 
 from __future__ import annotations

@@ -62,10 +62,10 @@ def _max_pool2(x):
     """2x2 max-pool, stride 2 (odd last row / column dropped), as ``lax.reduce_window``: the same values as a
     ``jnp.max`` over 2x2 blocks, but its gradient (``select_and_scatter_add``, all of it to one maximum of
     each window, as torch's) needs no tie count. ``jnp.max``'s gradient divides by the number of window
-    entries equal to the maximum, and XLA fuses the BN + ReLU producing the window again into each of the
-    max, tie-count and tie-mask fusions; compiled separately they need not agree bit for bit (XLA:CPU at
-    ``--xla_backend_optimization_level=0`` did not): the count and the mask disagree and every ``cnn1``
-    gradient was NaN in the tiny warp-head train step (``tests/test_nan_hazard.py``)."""
+    entries equal to the maximum, and that count came out 0 inside the compiled trunk's backward (XLA:CPU at
+    ``--xla_backend_optimization_level=0``: ~30 % of the windows of each pool, although each window's
+    maximum equals one of its entries bit for bit), so every ``cnn1`` gradient was inf / NaN in the tiny
+    warp-head train step (``tests/test_nan_hazard.py``; the pool alone on the same values was fine)."""
     _, h, w, _ = x.shape
     x = x[:, : h // 2 * 2, : w // 2 * 2]
     return jax.lax.reduce_window(x, -jnp.inf, jax.lax.max, (1, 2, 2, 1), (1, 2, 2, 1), "VALID")
