@@ -179,13 +179,13 @@ class SPIDER(nnx.Module):
             "enc_blocks": enc["blocks"],
         }
         if "warp" in heads:
-            out["vgg_warp"] = cached.get("vgg_warp") or self.cnn1(img, groups)
-            proj = cached.get("warp_proj") or {
-                s: self.warp_head.project(s, f) for s, f in zip(FINE_SCALES, out["vgg_warp"])
-            }
-            out["warp_proj"] = proj
+            out["vgg_warp"] = cached["vgg_warp"] if "vgg_warp" in cached else self.cnn1(img, groups)
+            if "warp_proj" in cached:
+                out["warp_proj"] = cached["warp_proj"]
+            else:
+                out["warp_proj"] = {s: self.warp_head.project(s, f) for s, f in zip(FINE_SCALES, out["vgg_warp"])}
         if "desc" in heads:
-            out["vgg_desc"] = cached.get("vgg_desc") or self.cnn2(img, groups)
+            out["vgg_desc"] = cached["vgg_desc"] if "vgg_desc" in cached else self.cnn2(img, groups)
         return out
 
     def _encode_pair(self, img0, img1, collect: bool, heads: tuple[str, ...] = HEADS, cached=None):
