@@ -1,11 +1,13 @@
-"""Convert a PyTorch SPIDER_two / MASt3R / torchvision VGG19-BN checkpoint into a spider_jax checkpoint.
+"""Convert a PyTorch SPIDER_two / MASt3R / torchvision VGG19-BN checkpoint, or a train.py run, to spider_jax weights.
 
     python convert_weights.py ckpt.pth [--out DIR] [--kind KIND] [--dtype float32|bfloat16]
         [--allow-unmapped] [--allow-missing] [--vgg-into cnn1,cnn2] [--config CONFIG.json]
         [--backbone-from MAST3R.pth] [--overwrite]
+    python convert_weights.py WORKDIR [--out DIR] [--step N] [--dtype ...] [--overwrite]
 
-Without ``--out`` the checkpoint is written next to the ``.pth``, as ``<name>_spider_jax/``. Load the result
-with ``spider_jax.checkpoint.load(DIR)``.
+Without ``--out`` the checkpoint is written next to the ``.pth`` (or the workdir), as ``<name>_spider_jax/``.
+A ``train.py --workdir`` is read by :mod:`spider_jax.train.weights` (the newest readable step unless
+``--step``). Load the result with ``spider_jax.checkpoint.load(DIR)``.
 """
 
 from __future__ import annotations
@@ -19,11 +21,12 @@ from spider_jax.config import SpiderConfig
 from spider_jax.convert.convert import KINDS, convert, summary
 from spider_jax.convert.load import MappingError
 from spider_jax.convert.pth import PthError
+from spider_jax.train import weights
 
 
 def parse_args(argv=None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("checkpoint", help="the .pth file (torch>=1.6 zip format)")
+    ap.add_argument("checkpoint", help="the .pth file (torch>=1.6 zip format), or a train.py workdir")
     ap.add_argument("--out", help="output checkpoint directory (must not exist; default: next to the .pth)")
     ap.add_argument("--kind", choices=KINDS, help="source kind (default: detected from keys and args.model)")
     ap.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32", help="stored weight dtype")
@@ -33,6 +36,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--config", help="SpiderConfig JSON for what a mast3r / vgg19_bn checkpoint does not define")
     ap.add_argument("--backbone-from", help="vgg19_bn / spider_two: take the backbone from this MASt3R .pth")
     ap.add_argument("--overwrite", action="store_true", help="replace an existing output directory")
+    weights.add_arguments(ap)
     return ap.parse_args(argv)
 
 
@@ -40,7 +44,18 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     if args.out is None:
         src = Path(args.checkpoint)
-        args.out = str(src.with_name(f"{src.stem}_spider_jax"))
+        args.out = str(src.with_name(f"{src.stem if src.is_file() else src.name}_spider_jax"))
+    if weights.is_workdir(args.checkpoint):
+        flags = ("kind", "allow_unmapped", "allow_missing", "config", "backbone_from")
+        given = [f"--{f.replace('_', '-')}" for f in flags if getattr(args, f)]
+        if given:
+            print(f"error: {', '.join(given)}: for .pth files only, not for a train.py workdir", file=sys.stderr)
+            return 2
+        argv = [args.checkpoint, "--out", args.out, "--dtype", args.dtype] + ["--overwrite"] * args.overwrite
+        return weights.main(argv + (["--step", str(args.step)] if args.step is not None else []))
+    if args.step is not None:
+        print("error: --step applies to a train.py workdir, not to a .pth file", file=sys.stderr)
+        return 2
     try:
         config = SpiderConfig.from_json(Path(args.config).read_text()) if args.config else None
         result = convert(

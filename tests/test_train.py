@@ -116,6 +116,49 @@ def test_cli_resumes_a_finished_run(full_run):
     assert cli.main(argv) == 0  # the latest checkpoint is the last step: nothing left to do
 
 
+def test_a_workdir_becomes_a_weights_directory(full_run, tmp_path):
+    """``convert_weights.py WORKDIR`` writes the run's whole model (trained head and fine encoder from the
+    checkpoint, frozen backbone rebuilt as the run built it) as a ``--weights`` directory."""
+    import convert_weights
+    from spider_jax import checkpoint
+    from spider_jax.train import weights
+
+    workdir, result = full_run
+    out, step = weights.export_weights(workdir, tmp_path / "last")
+    assert step == STEPS
+    state = result.state  # the final state in memory, not read back through the exporter's restore
+    graphdef = init_state(trainer.build_model(_cfg()), _cfg(), make_optimizer(_cfg().optim, STEPS))[0]
+    want = nnx.to_pure_dict(nnx.state(nnx.merge(graphdef, state["params"], state["batch_stats"], state["frozen"])))
+    got = nnx.to_pure_dict(nnx.state(checkpoint.load(out, expect_config=_cfg().model)))
+    flat_want, flat_got = dict(_flat(want)), dict(_flat(got))
+    assert flat_want.keys() == flat_got.keys()
+    for path, value in flat_want.items():
+        np.testing.assert_array_equal(flat_got[path], np.asarray(value), err_msg=path)
+    assert checkpoint.read_metadata(out)["source"] == {
+        "kind": "train_workdir", "workdir": os.path.abspath(workdir), "step": STEPS, "head": "warp"
+    }  # fmt: skip
+
+    assert convert_weights.main([workdir, "--step", str(CKPT), "--out", str(tmp_path / "mid")]) == 0
+    mid = dict(_flat(nnx.to_pure_dict(nnx.state(checkpoint.load(tmp_path / "mid")))))
+    moved = [p for p in flat_want if "warp_head" in p and not np.array_equal(mid[p], flat_got[p])]
+    assert moved, "the step-12 weights equal the final ones: --step was not honoured"
+    assert all(np.array_equal(mid[p], flat_got[p]) for p in flat_want if p.startswith("backbone"))
+
+    assert convert_weights.main([workdir, "--step", "5", "--out", str(tmp_path / "x")]) == 2  # no such step
+    assert convert_weights.main([workdir, "--out", str(tmp_path / "mid")]) == 2  # exists: nothing overwritten
+    moved_init = tmp_path / "moved"
+    (moved_init / "checkpoints").mkdir(parents=True)
+    (moved_init / "config.json").write_text(to_json(_cfg([f"init={tmp_path / 'gone'}"])))
+    with pytest.raises(weights.WorkdirError, match="init=.*gone.*pass init=PATH"):
+        weights.export_weights(moved_init, tmp_path / "y")
+
+
+def _flat(tree, prefix=""):
+    for k, v in tree.items():
+        path = f"{prefix}{k}"
+        yield from _flat(v, path + "/") if isinstance(v, dict) else [(path, np.asarray(v))]
+
+
 def test_non_finite_step_stops_before_saving(tmp_path, monkeypatch):
     calls = []
 

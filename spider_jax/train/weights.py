@@ -1,0 +1,127 @@
+"""A training run's model as a ``--weights`` directory (what ``eval.py``, ``calibrate.py``, the API and the
+export read): ``python -m spider_jax.train.weights WORKDIR --out DIR [--step N]`` (also
+``python convert_weights.py WORKDIR --out DIR``).
+
+A workdir's checkpoints hold the train state without the frozen part of the model (``train/step.py``: the
+backbone, and the fine encoder unless it trains). That part is rebuilt as the run built it
+(:func:`~spider_jax.train.trainer.build_model`: ``cfg.seed``, then ``cfg.init`` / ``cfg.init_vgg``, the
+converted checkpoints the run started from, which must still be readable: ``init=PATH`` points at a moved
+one), the checkpoint's trained parameters and BatchNorm statistics replace the rest, and the whole model is
+written with :func:`spider_jax.checkpoint.save`, its provenance (workdir, step, train config) in the metadata.
+The workdir is only read.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+from pathlib import Path
+
+import orbax.checkpoint as ocp
+from flax import nnx
+
+from spider_jax import checkpoint
+from spider_jax.train.config import TrainConfig, apply_overrides, from_json
+from spider_jax.train.optim import make_optimizer
+from spider_jax.train.step import init_state
+from spider_jax.train.trainer import build_model, restore_state
+
+log = logging.getLogger(__name__)
+
+
+class WorkdirError(ValueError):
+    """A directory that is not a readable training run, or a step it does not hold."""
+
+
+def is_workdir(path: str | Path) -> bool:
+    """Whether ``path`` looks like a ``train.py`` workdir (``config.json`` and ``checkpoints/``)."""
+    path = Path(path)
+    return (path / "config.json").is_file() and (path / "checkpoints").is_dir()
+
+
+def read_train_config(workdir: str | Path, overrides: tuple[str, ...] = ()) -> TrainConfig:
+    """The run's ``config.json`` (with ``key=value`` overrides, e.g. ``init=`` for a moved backbone)."""
+    if not is_workdir(workdir):
+        raise WorkdirError(f"{workdir} is not a train.py workdir (it needs config.json and checkpoints/)")
+    cfg = apply_overrides(from_json((Path(workdir) / "config.json").read_text()), list(overrides))
+    for key in ("init", "init_vgg"):
+        source = getattr(cfg, key)
+        if source and not Path(source).is_dir():
+            raise WorkdirError(
+                f"the run's frozen weights came from {key}={source}, which is not a directory any more; "
+                f"pass {key}=PATH with the same converted checkpoint"
+            )
+    return cfg
+
+
+def _restore(mgr: ocp.CheckpointManager, state: dict, step: int | None) -> tuple[dict, int]:
+    """The state of ``step``, or of the newest step that restores (a torn newer one is skipped, not moved)."""
+    steps = sorted(mgr.all_steps(), reverse=True)
+    if not steps:
+        raise WorkdirError(f"{mgr.directory} holds no finished checkpoint")
+    if step is not None:
+        if step not in steps:
+            raise WorkdirError(f"{mgr.directory} has no checkpoint {step} (it has {sorted(steps)})")
+        return restore_state(mgr, state, step), step
+    for s in steps:
+        try:
+            return restore_state(mgr, state, s), s
+        except Exception as e:  # orbax's read errors have many types
+            log.warning("checkpoint %d cannot be restored (%s: %s); trying an older one", s, type(e).__name__, e)
+    raise WorkdirError(f"no checkpoint under {mgr.directory} restores (steps {steps})")
+
+
+def export_weights(
+    workdir: str | Path,
+    out: str | Path,
+    *,
+    step: int | None = None,
+    dtype: str = "float32",
+    overrides: tuple[str, ...] = (),
+    overwrite: bool = False,
+) -> tuple[Path, int]:
+    """Write the model of ``workdir``'s checkpoint ``step`` (default: the newest readable) to ``out``;
+    returns ``(out, step)``."""
+    cfg = read_train_config(workdir, overrides)
+    if Path(out).exists() and not overwrite:  # before the model is built: that takes a while
+        raise FileExistsError(f"{out} already exists; pass overwrite=True (--overwrite) to replace it")
+    graphdef, _, state = init_state(build_model(cfg), cfg, make_optimizer(cfg.optim, cfg.steps))
+    options = ocp.CheckpointManagerOptions(read_only=True, create=False, enable_async_checkpointing=False)
+    directory = os.path.join(os.path.abspath(workdir), "checkpoints")
+    with ocp.CheckpointManager(directory, options=options, item_names=("state", "data")) as mgr:
+        state, step = _restore(mgr, state, step)
+    model = nnx.merge(graphdef, state["params"], state["batch_stats"], state["frozen"])
+    source = {"kind": "train_workdir", "workdir": str(Path(workdir).absolute()), "step": step, "head": cfg.head}
+    meta = {"source": source, "train_config": {"init": cfg.init, "init_vgg": cfg.init_vgg, "seed": cfg.seed}}
+    return checkpoint.save(out, model, cfg.model, dtype=dtype, metadata=meta, overwrite=overwrite), step
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--step", type=int, help="the checkpoint step (default: the newest that restores)")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("workdir", help="a train.py --workdir")
+    parser.add_argument("--out", required=True, help="the weights directory to write (must not exist)")
+    parser.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32", help="stored weight dtype")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing output directory")
+    add_arguments(parser)
+    parser.add_argument("overrides", nargs="*", help="config overrides, key=value (init=PATH for a moved backbone)")
+    args = parser.parse_args(argv)
+    try:
+        out, step = export_weights(
+            args.workdir, args.out, step=args.step, dtype=args.dtype, overrides=tuple(args.overrides),
+            overwrite=args.overwrite,
+        )  # fmt: skip
+    except (WorkdirError, FileExistsError, checkpoint.CheckpointError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"wrote {out} (step {step} of {args.workdir})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
