@@ -42,6 +42,10 @@ def parse_args(argv=None):
     ap.add_argument("--res", default="low", choices=("low", "high"), help="SPIDER: 512, or 512 + 1600 refinement")
     ap.add_argument("--num-matches", type=int, default=5000, help="SPIDER warp samples per pair")
     ap.add_argument("--coarse-size", type=int, default=512)
+    ap.add_argument("--encode-once", action=argparse.BooleanOptionalAction, default=True,
+                    help="SPIDER: each image's per-image work once while the cache holds it (default); "
+                    "--no-encode-once: both images of every pair, the pair-by-pair pass")  # fmt: skip
+    ap.add_argument("--cache-gb", type=float, default=1.0, help="SPIDER: bound of that per-image cache (GiB)")
     ap.add_argument("--cell", type=float, help="keypoint cell in pixels (default: SIFT exact, SPIDER max(W,H)/192)")
     ap.add_argument("--min-conf", type=float, default=0.0, help="drop matches below this confidence")
     ap.add_argument("--max-error", type=float, default=4.0, help="RANSAC threshold of the verification (px)")
@@ -65,10 +69,14 @@ def main(argv=None) -> int:
     from spider_jax.sfm.pipeline import CalibrationOptions, calibrate
 
     n_dev = jax.local_device_count()
+    if not args.cache_gb > 0:
+        print(f"error: --cache-gb must be positive, got {args.cache_gb}", file=sys.stderr)
+        return 2
     try:
         matcher, extra = make_calibration_matcher(
             args.matcher, args.weights, args.random_weights, args.config, res=args.res, num=args.num_matches,
-            coarse_size=args.coarse_size, n_devices=n_dev,
+            coarse_size=args.coarse_size, n_devices=n_dev, encode_once=args.encode_once,
+            cache_bytes=int(args.cache_gb * 2**30),
         )  # fmt: skip
         options = CalibrationOptions(
             pairs=args.pairs, mapper=args.mapper, camera_model=args.camera_model, single_camera=args.single_camera,
