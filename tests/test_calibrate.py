@@ -100,6 +100,37 @@ def test_scores():
     assert s["n_gt_images_registered"] == 3
 
 
+def test_pair_errors_are_the_per_pair_formula():
+    """The vectorised ``pair_errors`` (one row of pairs at a time) against the per-pair formula, on random
+    poses with two unregistered images. Tolerance: arccos near 1 turns float64 rounding (~1e-16) into
+    ~1e-6 degrees."""
+    from spider_jax.sfm.scores import pair_errors, rotation_angle_deg, vector_angle_deg
+
+    rng = np.random.default_rng(1)
+
+    def pose():
+        q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        return q * np.sign(np.linalg.det(q)), rng.normal(size=3)
+
+    gt = {f"{i:02d}.png": pose() for i in range(9)}
+    noisy = {
+        n: (R @ pose()[0] if i % 3 else R, t + 0.1 * rng.normal(size=3)) for i, (n, (R, t)) in enumerate(gt.items())
+    }
+    est = {n: p for n, p in noisy.items() if n not in ("02.png", "07.png")}
+    pairs, e_r, e_t = pair_errors(gt, est)
+    names = sorted(gt)
+    assert pairs == [(a, b) for i, a in enumerate(names) for b in names[i + 1 :]]
+    for (a, b), r, t in zip(pairs, e_r, e_t, strict=True):
+        if a not in est or b not in est:
+            assert r == t == 180.0
+            continue
+        rel = [(P[b][0] @ P[a][0].T, P[b][1] - P[b][0] @ P[a][0].T @ P[a][1]) for P in (gt, est)]
+        assert r == pytest.approx(float(rotation_angle_deg(rel[1][0].T @ rel[0][0])), abs=1e-5)
+        assert t == pytest.approx(float(vector_angle_deg(rel[1][1], rel[0][1])), abs=1e-5)
+    assert (e_r[[i for i, p in enumerate(pairs) if "02.png" not in p and "07.png" not in p]] < 180).all()
+    assert pair_errors({}, {})[0] == [] and pair_errors(dict(list(gt.items())[:1]), est)[1].shape == (0,)
+
+
 # ---------------------------------------------------------------------------------------------- scenes
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):

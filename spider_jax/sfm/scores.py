@@ -28,26 +28,32 @@ def vector_angle_deg(a, b) -> np.ndarray:
 
 def pair_errors(gt: dict, est: dict):
     """``gt`` / ``est``: name -> world-to-camera ``(R [3, 3], t [3])``. Returns the pair names and the
-    rotation and translation-direction errors (degrees) of every pair of ``gt`` images, sorted by name."""
+    rotation and translation-direction errors (degrees) of every pair of ``gt`` images, sorted by name
+    (``(a, b)`` with ``a < b``, row by row). One vectorised row of pairs at a time: O(N) Python steps and
+    O(N^2) floats for ``N`` images."""
     names = sorted(gt)
+    n = len(names)
+    Rg, tg = (np.array([gt[k][i] for k in names], np.float64).reshape(n, *s) for i, s in ((0, (3, 3)), (1, (3,))))
+    have = np.array([k in est for k in names], bool)
+    eye = (np.eye(3), np.zeros(3))
+    Re, te = (
+        np.array([est.get(k, eye)[i] for k in names], np.float64).reshape(n, *s) for i, s in ((0, (3, 3)), (1, (3,)))
+    )
     pairs, e_r, e_t = [], [], []
-    for a in range(len(names)):
-        for b in range(a + 1, len(names)):
-            na, nb = names[a], names[b]
-            pairs.append((na, nb))
-            if na not in est or nb not in est:
-                e_r.append(180.0)
-                e_t.append(180.0)
-                continue
-            rel = []
-            for poses in (gt, est):
-                (Ra, ta), (Rb, tb) = poses[na], poses[nb]
-                R = Rb @ Ra.T
-                rel.append((R, tb - R @ ta))
-            (Rg, tg), (Re, te) = rel
-            e_r.append(float(rotation_angle_deg(Re.T @ Rg)))
-            e_t.append(float(vector_angle_deg(te, tg)))
-    return pairs, np.array(e_r), np.array(e_t)
+    for a in range(n - 1):
+        b = slice(a + 1, n)
+        pairs += [(names[a], nb) for nb in names[b]]
+        rel = []
+        for R, t in ((Rg, tg), (Re, te)):
+            Rab = R[b] @ R[a].T  # b's camera from a's
+            rel.append((Rab, t[b] - Rab @ t[a]))
+        (Rrg, trg), (Rre, tre) = rel
+        ok = have[a] & have[b]
+        e_r.append(np.where(ok, rotation_angle_deg(np.swapaxes(Rre, -1, -2) @ Rrg), 180.0))
+        e_t.append(np.where(ok, vector_angle_deg(tre, trg), 180.0))
+    if not pairs:
+        return pairs, np.zeros(0), np.zeros(0)
+    return pairs, np.concatenate(e_r), np.concatenate(e_t)
 
 
 def score_poses(gt: dict, est: dict) -> dict:
