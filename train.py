@@ -17,6 +17,7 @@ import sys
 
 from spider_jax import configs, distributed
 from spider_jax.train.config import apply_overrides
+from spider_jax.train.sharding import MIN_SHARD_BYTES
 from spider_jax.train.trainer import NonFiniteError, train
 
 
@@ -27,7 +28,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, help="total number of steps (overrides the config's)")
     parser.add_argument("--mesh", help="shard over all devices: data x fsdp, e.g. 4x2, 8, auto (docs/SCALING.md)")
     parser.add_argument("--shard-backbone", action="store_true", help="FSDP-shard the frozen backbone too")
-    parser.add_argument("--min-shard-bytes", type=int, help="FSDP-split leaves of this size or more (default 1 MiB)")
+    parser.add_argument("--min-shard-bytes", type=int, default=MIN_SHARD_BYTES,
+                        help="FSDP-split leaves of this size or more (default 1 MiB)")  # fmt: skip
     distributed.add_arguments(parser)
     parser.add_argument("overrides", nargs="*", help="config overrides, key=value")
     args = parser.parse_args(argv)

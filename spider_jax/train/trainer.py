@@ -135,7 +135,14 @@ class Steps(NamedTuple):
 
 
 def compile_steps(
-    graphdef, eval_graphdef, cfg: TrainConfig, tx, state: dict, grid=None, shard_backbone=False, min_shard_bytes=None
+    graphdef,
+    eval_graphdef,
+    cfg: TrainConfig,
+    tx,
+    state: dict,
+    grid=None,
+    shard_backbone=False,
+    min_shard_bytes: int = sh.MIN_SHARD_BYTES,
 ) -> Steps:
     """The train and eval steps of ``cfg`` under ``jax.jit`` (train step donated), on the first device
     (``grid=None``) or with their shardings fixed at the boundary of ``grid`` (a ``('data', 'fsdp')`` mesh,
@@ -157,9 +164,8 @@ def compile_steps(
                 f"does not split over the {n_local} devices of this process: make it a multiple "
                 f"of {cfg.grad_accum * n_local}"
             )
-        min_bytes = sh.MIN_SHARD_BYTES if min_shard_bytes is None else min_shard_bytes
         shardings = sh.state_shardings(
-            jax.eval_shape(lambda: state), grid, shard_frozen=shard_backbone, min_bytes=min_bytes
+            jax.eval_shape(lambda: state), grid, shard_frozen=shard_backbone, min_bytes=min_shard_bytes
         )
         state = sh.shard_state(state, shardings)  # restore reads these shardings from the live state
         batch_sharding = meshes.batch_sharding(grid)
@@ -305,7 +311,7 @@ def train(
     stop_at: int | None = None,
     mesh: str | None = None,
     shard_backbone: bool = False,
-    min_shard_bytes: int | None = None,
+    min_shard_bytes: int = sh.MIN_SHARD_BYTES,
 ) -> TrainResult:
     """Train (or resume) ``cfg`` in ``workdir`` up to ``cfg.steps``.
 
