@@ -2,7 +2,7 @@
 
     python -m spider_jax.bench [--size 384x512] [--runs 3] [--precision float32|official|bfloat16] [--stages]
                                [--batch 1,max] [--model full|tiny] [--matmul-precision P] [--cache-dir DIR]
-                               [--no-loop-hoisting] [--out FILE]
+                               [--[no-]loop-hoisting] [--out FILE]
 
 BothOrders inference (both orders, both heads) on ``--batch`` pairs per call: compile time, median wall time
 of ``--runs`` runs, pairs/s, peak RSS (and what it was after the model's build, the compile and the first
@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from spider_jax import inference
 from spider_jax.config import SpiderConfig
 from spider_jax.models.params import inference_dtypes, random_model
 from spider_jax.models.policy import PRECISIONS, apply_policy
@@ -51,23 +52,17 @@ PEAK_TFLOPS = {
 }
 
 
-# XLA:CPU computes bfloat16 dots and convolutions in float32 and hoists the float32 copy of each scanned
-# stack's kernels out of its loop: a float32 copy of the encoder's and decoders' weights among the
-# temporaries. Without that pass each block is widened inside the loop (README, "Performance").
-NO_LOOP_HOISTING = {"xla_disable_hlo_passes": "while-loop-invariant-code-motion"}
-
-
 def peak_rss_gb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
 
 
-def timed(fn, *args, runs: int):
+def timed(fn, *args, runs: int, compiler_options: dict | None = None):
     """``(compile_s, first_run_s, [run_s...])`` of a jitted ``fn``; every run blocks on all outputs.
 
     The first run is timed on its own and not counted among ``runs``: on XLA:CPU it is much slower than
     the next ones (the decoders: 19.6 s, then 7.1 s), so a median over few runs that include it is wrong.
     """
-    return timed_compiled(fn, *args, runs=runs)[:3]
+    return timed_compiled(fn, *args, runs=runs, compiler_options=compiler_options)[:3]
 
 
 def timed_compiled(fn, *args, runs: int, rss: dict | None = None, compiler_options: dict | None = None):
@@ -249,9 +244,10 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--model", choices=("full", "tiny"), default="full", help="tiny: the micro fixture's widths")
     ap.add_argument("--matmul-precision", help="set jax_default_matmul_precision (e.g. highest: no TF32 on GPU)")
     ap.add_argument(
-        "--no-loop-hoisting",
-        action="store_true",
-        help="compile the pass without XLA's while-loop invariant code motion (bench.NO_LOOP_HOISTING)",
+        "--loop-hoisting",
+        action=argparse.BooleanOptionalAction,
+        help="compile the pass with (--loop-hoisting) or without (--no-loop-hoisting) XLA's while-loop invariant "
+        "code motion; default: as the matcher compiles it (inference.compiler_options: off for bfloat16 on CPU)",
     )
     ap.add_argument("--cache-dir", help="persistent compilation cache directory")
     ap.add_argument("--out", help="also append every JSON line to this file")
@@ -267,7 +263,7 @@ def _bench_batch(fns, state, spec: str, args, mem1: dict, rng, emit, base: dict)
     while True:
         x0, x1 = (jnp.asarray(rng.uniform(-1, 1, (batch, h, w, 3)), jnp.float32) for _ in range(2))
         try:
-            opts = NO_LOOP_HOISTING if args.no_loop_hoisting else None
+            opts = base["compiler_options"]
             run = functools.partial(timed_compiled, runs=args.runs, rss=rss, compiler_options=opts)
             comp, first, times, compiled = run(fns["total"], state, x0, x1)
             break
@@ -305,16 +301,16 @@ def _bench_batch(fns, state, spec: str, args, mem1: dict, rng, emit, base: dict)
     return report, x0, x1
 
 
-def _bench_stages(fns, state, x0, x1, runs: int, emit) -> None:
-    """``--stages``: the per-image work and the decoders alone, one pair."""
+def _bench_stages(fns, state, x0, x1, runs: int, emit, options: dict | None) -> None:
+    """``--stages``: the per-image work and the decoders alone, one pair (compiled as the pass, ``options``)."""
     x0, x1 = x0[:1], x1[:1]
     both = jnp.concatenate([x0, x1])
     for name in ("encoder (both images)", "vgg x2 (both images)", "encode (all per-image work)"):
-        c, f, t = timed(fns[name], state, both, runs=runs)
+        c, f, t = timed(fns[name], state, both, runs=runs, compiler_options=options)
         row = {"stage": name, "compile_s": round(c, 2), "first_run_s": round(f, 2)}
         emit({**row, "median_s": round(statistics.median(t), 3)})
     enc = jax.jit(fns["encode (all per-image work)"])(state, both)
-    c, f, t = timed(fns["decoders (both orders)"], state, enc, runs=runs)
+    c, f, t = timed(fns["decoders (both orders)"], state, enc, runs=runs, compiler_options=options)
     row = {"stage": "decoders (both orders)", "compile_s": round(c, 2), "first_run_s": round(f, 2)}
     emit({**row, "median_s": round(statistics.median(t), 3)})
 
@@ -341,6 +337,10 @@ def main(argv=None) -> int:
     init_s, build_rss = time.perf_counter() - t0, peak_rss_gb()
     rng = np.random.default_rng(0)
     fns = stage_fns(graphdef)
+    if args.loop_hoisting is None:
+        options = inference.compiler_options(nnx.merge(graphdef, state))
+    else:
+        options = None if args.loop_hoisting else inference.NO_LOOP_HOISTING
     kind = str(jax.devices()[0].device_kind)
     matmul = float32_matmul_mode()
     peak, basis = peak_tflops(kind, args.precision, matmul["float32_matmul"])
@@ -358,6 +358,7 @@ def main(argv=None) -> int:
         "weights_gb": round(sum(x.nbytes for x in jax.tree.leaves(state)) / 1e9, 2),
         "peak_tflops": peak,
         "peak_basis": basis,
+        "compiler_options": options,
     }
     mem1: dict = {}
     x0 = x1 = None
@@ -367,7 +368,7 @@ def main(argv=None) -> int:
             x0, x1 = bx0, bx1
             emit(report)
     if args.stages and x0 is not None:
-        _bench_stages(fns, state, x0, x1, args.runs, emit)
+        _bench_stages(fns, state, x0, x1, args.runs, emit, options)
     return 0
 
 

@@ -90,10 +90,51 @@ def image_pass(model: SPIDER, img, keys: tuple[str, ...]) -> dict:
     return {k: e[k] for k in keys}
 
 
-low_pass_jit = nnx.jit(low_pass)
-image_pass_jit = nnx.jit(image_pass, static_argnames="keys")
-high_pass_jit = nnx.jit(high_pass)
-crop_pass_jit = nnx.jit(crop_pass)
+# XLA:CPU computes bfloat16 dots and convolutions in float32, and its while-loop invariant code motion hoists
+# the widening of each scanned stack's kernels out of the scan: a float32 copy of the encoder's and decoders'
+# weights among the temporaries (the released model at 384x512: 3.03 GB of temporaries, 1.19 GB without the
+# pass, at the same speed; README "Performance"). Without it each block's kernels are widened inside the loop.
+NO_LOOP_HOISTING = {"xla_disable_hlo_passes": "while-loop-invariant-code-motion"}
+
+
+def compiler_options(model: SPIDER, backend: str | None = None) -> dict | None:
+    """The XLA options the passes of ``model`` compile with on ``backend`` (default: jax's):
+    :data:`NO_LOOP_HOISTING` where its backbone (the scanned stacks) computes in bfloat16 on XLA:CPU, else
+    ``None`` (XLA's defaults)."""
+    if (backend or jax.default_backend()) != "cpu":
+        return None
+    bf16 = any(isinstance(m, nnx.Linear) and m.dtype == jnp.bfloat16 for _, m in nnx.iter_graph(model.backbone))
+    return NO_LOOP_HOISTING if bf16 else None
+
+
+class _Pass:
+    """A pass jitted once per process, twice over: ``nnx.jit`` with XLA's defaults, and ``jax.jit`` over the
+    model's ``(graphdef, state)`` with :data:`NO_LOOP_HOISTING`; a call takes the one
+    :func:`compiler_options` picks for its model. ``static``: positions of static arguments (model = 0)."""
+
+    def __init__(self, fn, static: tuple[int, ...] = ()):
+        self.fn = fn
+        self.default = nnx.jit(fn, static_argnums=static or None)
+        merged = lambda graphdef, state, *args: fn(nnx.merge(graphdef, state), *args)  # noqa: E731
+        statics = (0, *(i + 1 for i in static))
+        self.unhoisted = jax.jit(merged, static_argnums=statics, compiler_options=NO_LOOP_HOISTING)
+
+    def __call__(self, model: SPIDER, *args):
+        if compiler_options(model) is None:
+            return self.default(model, *args)
+        return self.unhoisted(*nnx.split(model), *args)
+
+    def lower(self, model: SPIDER, *args):
+        """The lowered program a call with these arguments runs (``.compile()`` applies its options)."""
+        if compiler_options(model) is None:
+            return self.default.lower(model, *args)
+        return self.unhoisted.lower(*nnx.split(model), *args)
+
+
+low_pass_jit = _Pass(low_pass)
+image_pass_jit = _Pass(image_pass, static=(2,))
+high_pass_jit = _Pass(high_pass)
+crop_pass_jit = _Pass(crop_pass)
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -1,0 +1,60 @@
+"""XLA:CPU and bfloat16 scans: the inference passes compile without while-loop invariant code motion when
+the backbone computes in bfloat16 on the CPU (``inference.compiler_options``), which keeps XLA from hoisting
+a float32 copy of every scanned kernel stack out of the loop (XLA:CPU computes bfloat16 dots in float32).
+
+The released model's figure (384x512: temporaries 3.03 -> 1.19 GB, peak RSS 5.59 -> 3.84 GiB, same time) is a
+benchmark (README "Performance"); here a scanned stack of bfloat16 ``nnx.Linear`` blocks, run through the
+same jitted-pass machinery as the matcher, shows the copy and its absence in XLA's memory plan."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from spider_jax import inference
+from spider_jax.models.layers import make_stack, scan_stack
+
+DEPTH, DIM = 8, 256
+
+
+class _Stacked(nnx.Module):
+    def __init__(self, dtype, rngs: nnx.Rngs):
+        def block(r):
+            return nnx.Linear(DIM, DIM, dtype=dtype, param_dtype=dtype or jnp.float32, rngs=r)
+
+        self.backbone = make_stack(block, DEPTH, rngs)
+
+
+def _stack_pass(model, x):
+    return scan_stack(model.backbone, lambda blk, t: jnp.tanh(blk(t)).astype(t.dtype), x)[0]
+
+
+def test_bfloat16_backbone_on_cpu_compiles_without_loop_hoisting():
+    bf16, f32 = _Stacked(jnp.bfloat16, nnx.Rngs(0)), _Stacked(None, nnx.Rngs(0))
+    assert inference.compiler_options(bf16) == inference.NO_LOOP_HOISTING
+    assert inference.compiler_options(bf16, backend="gpu") is None  # GPUs compute bfloat16 natively
+    assert inference.compiler_options(f32) is None
+
+    p = inference._Pass(_stack_pass)
+    x = jnp.asarray(np.random.default_rng(0).standard_normal((4, 64, DIM)), jnp.float32)
+    unhoisted, default = p.lower(bf16, x).compile(), p.default.lower(bf16, x).compile()
+    copy = DEPTH * DIM * DIM * 4  # the float32 copy of the stacked kernels
+    temps = [c.memory_analysis().temp_size_in_bytes for c in (unhoisted, default)]
+    assert temps[1] - temps[0] >= 0.9 * copy, temps  # measured: the whole copy (2.1 MB) and nothing else
+    got, want = p(bf16, x), p.default(bf16, x)
+    assert np.isfinite(np.asarray(got)).all()
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(want))  # the same maths, bit for bit
+
+
+@pytest.mark.parametrize("precision, unhoisted", [("bfloat16", True), ("official", False), ("float32", False)])
+def test_the_matcher_picks_its_compile(precision, unhoisted):
+    """``SpiderMatcher``'s passes (``inference.*_jit``) take the unhoisted compile exactly for ``bfloat16``
+    (``official`` keeps the encoder and decoders, the scanned stacks, in float32)."""
+    from spider_jax.api import SpiderMatcher
+    from spider_jax.config import TINY_MODEL
+
+    model = SpiderMatcher.from_config(TINY_MODEL, seed=0, precision=precision).model
+    assert (inference.compiler_options(model) == inference.NO_LOOP_HOISTING) is unhoisted
+    assert all(isinstance(f, inference._Pass) for f in (inference.low_pass_jit, inference.image_pass_jit))
