@@ -203,7 +203,8 @@ def lower_infer(cfg, devices, mesh_spec: str, batch: int, size, *, precision: st
 
         args = (state, images(size), images(size))
     in_shardings = (weights,) + (pairs,) * (len(args) - 1)
-    jitted = jax.jit(fn, in_shardings=in_shardings, out_shardings=pairs)
+    options = inference.compiler_options(model, devices[0].platform)  # as the matcher compiles it there
+    jitted = jax.jit(fn, in_shardings=in_shardings, out_shardings=pairs, compiler_options=options)
     return jitted.lower(*args), mesh, args
 
 
