@@ -107,34 +107,37 @@ def compiler_options(model: SPIDER, backend: str | None = None) -> dict | None:
     return NO_LOOP_HOISTING if bf16 else None
 
 
-class _Pass:
-    """A pass jitted once per process, twice over: ``nnx.jit`` with XLA's defaults, and ``jax.jit`` over the
-    model's ``(graphdef, state)`` with :data:`NO_LOOP_HOISTING`; a call takes the one
-    :func:`compiler_options` picks for its model. ``static``: positions of static arguments (model = 0)."""
+class Pass:
+    """A pass jitted once per process as ``jax.jit`` over the model's ``(graphdef, state)``: the compiled
+    program's outputs are the pass's only. (``nnx.jit`` would also return the model's whole state, to carry
+    updates back: 2.65 GB of weights copied to new buffers on every call of the released model, seconds on
+    a CPU; inference updates nothing, BatchNorm ``'train'`` statistics included, which are not written back.)
+    Two programs, one per :func:`compiler_options` choice; a call takes the one its model needs.
+    ``static``: positions of static arguments (model = 0)."""
 
     def __init__(self, fn, static: tuple[int, ...] = ()):
         self.fn = fn
-        self.default = nnx.jit(fn, static_argnums=static or None)
         merged = lambda graphdef, state, *args: fn(nnx.merge(graphdef, state), *args)  # noqa: E731
         statics = (0, *(i + 1 for i in static))
+        self.hoisted = jax.jit(merged, static_argnums=statics)
         self.unhoisted = jax.jit(merged, static_argnums=statics, compiler_options=NO_LOOP_HOISTING)
 
+    def jitted(self, model: SPIDER):
+        """The jitted function (over ``(graphdef, state, *args)``) that ``model``'s calls run."""
+        return self.hoisted if compiler_options(model) is None else self.unhoisted
+
     def __call__(self, model: SPIDER, *args):
-        if compiler_options(model) is None:
-            return self.default(model, *args)
-        return self.unhoisted(*nnx.split(model), *args)
+        return self.jitted(model)(*nnx.split(model), *args)
 
     def lower(self, model: SPIDER, *args):
         """The lowered program a call with these arguments runs (``.compile()`` applies its options)."""
-        if compiler_options(model) is None:
-            return self.default.lower(model, *args)
-        return self.unhoisted.lower(*nnx.split(model), *args)
+        return self.jitted(model).lower(*nnx.split(model), *args)
 
 
-low_pass_jit = _Pass(low_pass)
-image_pass_jit = _Pass(image_pass, static=(2,))
-high_pass_jit = _Pass(high_pass)
-crop_pass_jit = _Pass(crop_pass)
+low_pass_jit = Pass(low_pass)
+image_pass_jit = Pass(image_pass, static=(2,))
+high_pass_jit = Pass(high_pass)
+crop_pass_jit = Pass(crop_pass)
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -1,4 +1,9 @@
-"""XLA:CPU and bfloat16 scans: the inference passes compile without while-loop invariant code motion when
+"""How the inference passes (``inference.Pass``) compile.
+
+The compiled program returns the pass's outputs only, not the model's state (what ``nnx.jit`` returns, to
+carry updates back: every weight copied on every call).
+
+XLA:CPU and bfloat16 scans: the inference passes compile without while-loop invariant code motion when
 the backbone computes in bfloat16 on the CPU (``inference.compiler_options``), which keeps XLA from hoisting
 a float32 copy of every scanned kernel stack out of the loop (XLA:CPU computes bfloat16 dots in float32).
 
@@ -8,6 +13,7 @@ same jitted-pass machinery as the matcher, shows the copy and its absence in XLA
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -37,13 +43,13 @@ def test_bfloat16_backbone_on_cpu_compiles_without_loop_hoisting():
     assert inference.compiler_options(bf16, backend="gpu") is None  # GPUs compute bfloat16 natively
     assert inference.compiler_options(f32) is None
 
-    p = inference._Pass(_stack_pass)
+    p = inference.Pass(_stack_pass)
     x = jnp.asarray(np.random.default_rng(0).standard_normal((4, 64, DIM)), jnp.float32)
-    unhoisted, default = p.lower(bf16, x).compile(), p.default.lower(bf16, x).compile()
+    unhoisted, default = p.lower(bf16, x).compile(), p.hoisted.lower(*nnx.split(bf16), x).compile()
     copy = DEPTH * DIM * DIM * 4  # the float32 copy of the stacked kernels
     temps = [c.memory_analysis().temp_size_in_bytes for c in (unhoisted, default)]
     assert temps[1] - temps[0] >= 0.9 * copy, temps  # measured: the whole copy (2.1 MB) and nothing else
-    got, want = p(bf16, x), p.default(bf16, x)
+    got, want = p(bf16, x), p.hoisted(*nnx.split(bf16), x)
     assert np.isfinite(np.asarray(got)).all()
     np.testing.assert_array_equal(np.asarray(got), np.asarray(want))  # the same maths, bit for bit
 
@@ -57,4 +63,16 @@ def test_the_matcher_picks_its_compile(precision, unhoisted):
 
     model = SpiderMatcher.from_config(TINY_MODEL, seed=0, precision=precision).model
     assert (inference.compiler_options(model) == inference.NO_LOOP_HOISTING) is unhoisted
-    assert all(isinstance(f, inference._Pass) for f in (inference.low_pass_jit, inference.image_pass_jit))
+    assert all(isinstance(f, inference.Pass) for f in (inference.low_pass_jit, inference.image_pass_jit))
+
+
+def test_a_pass_returns_its_outputs_not_the_model_state():
+    """The compiled pass's outputs are the output array alone; ``nnx.jit`` of the same function outputs every
+    weight too (measured on the released model: 2.65 GB more outputs per call, no aliasing)."""
+    model = _Stacked(None, nnx.Rngs(0))
+    x = jnp.ones((4, 64, DIM), jnp.float32)
+    weights = sum(v.nbytes for v in jax.tree.leaves(nnx.state(model)))
+    out = inference.Pass(_stack_pass).lower(model, x).compile().memory_analysis()
+    assert out.output_size_in_bytes == x.nbytes
+    via_nnx = nnx.jit(_stack_pass).lower(model, x).compile().memory_analysis()
+    assert via_nnx.output_size_in_bytes >= x.nbytes + weights  # what the matcher paid before
