@@ -211,6 +211,36 @@ def merge_only(args) -> dict:
     return out
 
 
+def retrieval_only(args, max_gap: int = 8) -> dict:
+    """The pairs stage alone: the fraction of ``--pairs retrieval:K`` pairs at most ``max_gap`` views apart
+    (views overlap up to ~8 neighbours each side) with the colour thumbnail and with VLAD on SIFT
+    (the descriptor calibrate uses without SPIDER), each with its time and peak RSS."""
+    import numpy as np
+
+    from spider_jax.preprocess import load_image
+    from spider_jax.sfm.images import list_images
+    from spider_jax.sfm.pairs import SiftVladDescriptor, make_pairs, parse_pairs_spec, thumbnail_descriptor
+
+    if parse_pairs_spec(args.pairs)[0] != "retrieval":
+        raise SystemExit("--retrieval-only measures --pairs retrieval:K")
+    _, img_dir, _ = _views(args)
+    images = list_images(img_dir)
+    out = {"retrieval_only": args.pairs, "views": len(images), "max_gap": max_gap}
+    rss = StageRSS()
+    for name in ("thumbnail", "sift_vlad"):
+        t0 = time.perf_counter()
+        with rss.stage(name):
+            describe = thumbnail_descriptor
+            if name == "sift_vlad":
+                describe = SiftVladDescriptor(seed=args.seed).fit(load_image(im.path) for im in images)
+            d = np.stack([describe(load_image(im.path)) for im in images])
+            pairs = make_pairs(args.pairs, len(images), d)
+        near = float(np.mean([j - i <= max_gap for i, j in pairs]))
+        out[name] = {"n_pairs": len(pairs), "within": round(near, 4), "seconds": round(time.perf_counter() - t0, 2)}
+    out["peak_rss_mb"] = rss.stop()["peak_rss_mb"]
+    return out
+
+
 def _views_dir(args) -> str:
     return f"views_{args.views}_{args.size}_step{args.step}_seed{args.seed}"
 
@@ -260,6 +290,9 @@ def main(argv=None) -> int:
     ap.add_argument("--batch", type=int, default=4)
     ap.add_argument("--merge-only", help="time the keypoints stage alone on this finished run's match cache")
     ap.add_argument("--max-pending", type=int, default=1 << 20, help="--merge-only: KeypointIndex's max_pending")
+    ap.add_argument(
+        "--retrieval-only", action="store_true", help="the pairs stage alone: retrieval pairs within 8 views"
+    )
     ap.add_argument("--workdir", default="/tmp/calib_scale")
     ap.add_argument("--jsonl", help="also append the row to this file")
     ap.add_argument("--table", help="print the Markdown table of the rows of this JSON-lines file and exit")
@@ -269,7 +302,10 @@ def main(argv=None) -> int:
             print(table([json.loads(line) for line in f if line.strip()]))
         return 0
     os.makedirs(args.workdir, exist_ok=True)
-    row = render(args) if args.render else merge_only(args) if args.merge_only else run_one(args)
+    if args.render:
+        row = render(args)
+    else:
+        row = merge_only(args) if args.merge_only else retrieval_only(args) if args.retrieval_only else run_one(args)
     line = json.dumps(row, default=float)
     print(line, flush=True)
     if args.jsonl:

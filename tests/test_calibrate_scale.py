@@ -120,3 +120,64 @@ def test_oracle_reads_a_written_corridor_lazily(tmp_path):
     a, b = OracleMatcher(lazy, stride=2).match_pairs(job)[0], OracleMatcher(eager, stride=2).match_pairs(job)[0]
     assert len(a.conf) > 100
     np.testing.assert_array_equal(a.kpts1, b.kpts1)
+
+
+@pytest.fixture(scope="module")
+def small_corridor():
+    """40 views of the corridor scene at 72x96 (each overlaps only its ~8 neighbours on either side)."""
+    from spider_jax.testing.scenes import corridor_K, corridor_poses, corridor_view
+
+    H, W = 72, 96
+    K, segments = corridor_K(H, W), {}
+    return [corridor_view(0, T, K, H, W, 1, segments)[0] for T in corridor_poses(40, 0.5, 0)]
+
+
+def _near_fraction(descriptors, k=5, max_gap=8) -> float:
+    pairs = retrieval_pairs(np.stack(descriptors), k)
+    return float(np.mean([j - i <= max_gap for i, j in pairs]))
+
+
+def test_sift_vlad_retrieves_the_neighbours_the_thumbnail_misses(small_corridor):
+    from spider_jax.sfm.pairs import SiftVladDescriptor, thumbnail_descriptor
+
+    vlad = SiftVladDescriptor(seed=0).fit(small_corridor)
+    near = _near_fraction([vlad(im) for im in small_corridor])
+    thumb = _near_fraction([thumbnail_descriptor(im) for im in small_corridor])
+    # Measured on this scene's seeds 0, 1, 2 (retrieval:5, pairs within 8 views): VLAD 0.912, 0.991, 0.904;
+    # the colour thumbnail 0.515, 0.758, 0.664 (not shift invariant). Chance is ~0.4 at 40 views.
+    assert near >= 0.85, near
+    assert thumb < 0.85, thumb  # the threshold separates them: the thumbnail fails this test
+
+
+def test_sift_vlad_is_deterministic_and_its_sample_is_bounded(small_corridor):
+    import tracemalloc
+
+    from spider_jax.sfm.pairs import SiftVladDescriptor
+
+    few = small_corridor[:12]
+    a, b = SiftVladDescriptor(seed=3).fit(few), SiftVladDescriptor(seed=3).fit(iter(few))
+    np.testing.assert_array_equal(a.words, b.words)
+    np.testing.assert_array_equal(a(few[0]), b(few[0]))
+    assert a(few[0]).dtype == np.float32 and a(few[0]).shape == (64 * 128,)
+    assert not np.array_equal(SiftVladDescriptor(seed=4).fit(few).words, a.words)  # the seed is used
+    # Memory does not grow with the number of images: the reservoir holds at most max_sample features.
+    peaks = []
+    for repeat in (1, 4):
+        vlad = SiftVladDescriptor(n_words=16, per_image=64, max_sample=500, seed=0)
+        tracemalloc.start()
+        vlad.fit(im for _ in range(repeat) for im in few)
+        peaks.append(tracemalloc.get_traced_memory()[1])
+        tracemalloc.stop()
+        assert vlad.sample_rows == 500  # 12 images x 64 features fill it once
+    assert peaks[1] < 1.2 * peaks[0], peaks
+
+
+def test_sift_vlad_refuses_images_without_features():
+    from spider_jax.sfm.pairs import SiftVladDescriptor
+
+    with pytest.raises(ValueError, match="textureless"):
+        SiftVladDescriptor(n_words=8).fit([np.full((64, 64, 3), 127, np.uint8)] * 3)
+    with pytest.raises(RuntimeError, match="fit"):
+        SiftVladDescriptor()(np.zeros((8, 8, 3), np.uint8))
+    with pytest.raises(ValueError, match="n_words"):
+        SiftVladDescriptor(n_words=0)

@@ -5,8 +5,11 @@ same pair) and de-duplicated by construction.
 
 Retrieval ranks images by the cosine similarity of a global descriptor. With SPIDER it is the frozen
 MASt3R encoder's output tokens, mean-pooled and L2-normalised (MASt3R-SfM retrieves from its encoder
-features too; it adds a learned codebook we do not have). Without a SPIDER model (``--matcher sift``) a
-colour-thumbnail descriptor is the fallback: good enough for video-like sets, weak for wide baselines.
+features too; it adds a learned codebook we do not have). Without a SPIDER model (SIFT, the oracle) it is
+:class:`SiftVladDescriptor`, the classic image-retrieval recipe (COLMAP retrieves with a vocabulary tree
+on SIFT): RootSIFT features, a small k-means vocabulary learned from a bounded sample of the images'
+own features (no downloaded vocabulary), VLAD. :func:`thumbnail_descriptor` (a colour thumbnail) is
+kept for comparison: it is not shift invariant, so it misses neighbours that are a few dozen pixels apart.
 """
 
 from __future__ import annotations
@@ -46,9 +49,11 @@ def retrieval_pairs(descriptors: np.ndarray, k: int, max_block: int = 1 << 24) -
     """Each image with its ``k`` most similar others (cosine); the union of both directions.
 
     The similarities are computed a block of rows at a time (at most ``max_block`` of them, 128 MB of
-    float64): memory is O(N) per row, never the O(N^2) matrix. Ties go to the lower index.
+    float64; float32 descriptors are ranked in float32): memory is O(N) per row, never the O(N^2)
+    matrix. Ties go to the lower index.
     """
-    d = np.asarray(descriptors, np.float64)
+    d = np.asarray(descriptors)
+    d = d.astype(np.float32 if d.dtype == np.float32 else np.float64)  # float32 VLADs stay float32: half the memory
     d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
     n = len(d)
     k = min(k, n - 1)
@@ -101,3 +106,105 @@ class SpiderGlobalDescriptor:
         img = resize_image_with_intrinsics(image, self.matcher.coarse_size).img
         d = np.asarray(self._encode(self.matcher.model, jnp.asarray(img[None])))[0].astype(np.float64)
         return d / max(np.linalg.norm(d), 1e-12)
+
+
+def _rootsift(image: np.ndarray, sift) -> np.ndarray:
+    """RootSIFT (L1-normalised, square-rooted SIFT: Hellinger distance by a dot product), ``(n, 128)`` float32."""
+    import cv2
+
+    gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
+    _, desc = sift.detectAndCompute(np.ascontiguousarray(gray, np.uint8), None)
+    if desc is None:
+        return np.zeros((0, 128), np.float32)
+    return np.sqrt(desc / np.maximum(desc.sum(axis=1, keepdims=True), 1e-12)).astype(np.float32)
+
+
+def _kmeans(x: np.ndarray, k: int, rng: np.random.Generator, iters: int = 20) -> np.ndarray:
+    """Lloyd's k-means with k-means++ seeding; an empty cluster is re-seeded at the worst-fitted point."""
+    x = np.asarray(x, np.float64)
+    sq = (x * x).sum(1)
+    centres = [x[rng.integers(len(x))]]
+    d2 = ((x - centres[0]) ** 2).sum(1)
+    for _ in range(1, k):
+        p = d2 / d2.sum() if d2.sum() > 0 else None
+        centres.append(x[rng.choice(len(x), p=p)])
+        d2 = np.minimum(d2, ((x - centres[-1]) ** 2).sum(1))
+    c = np.stack(centres)
+    for _ in range(iters):
+        dist = sq[:, None] - 2 * x @ c.T + (c * c).sum(1)[None]
+        label = dist.argmin(1)
+        counts = np.bincount(label, minlength=k)
+        new = np.zeros_like(c)
+        np.add.at(new, label, x)
+        for w in np.flatnonzero(counts == 0):
+            far = int(dist[np.arange(len(x)), label].argmax())
+            new[w], counts[w] = x[far], 1
+        c = new / counts[:, None]
+    return c.astype(np.float32)
+
+
+class SiftVladDescriptor:
+    """Retrieval without a learned model: VLAD over RootSIFT with a vocabulary from the images themselves.
+
+    Two streaming passes over the images: :meth:`fit` keeps at most ``per_image`` random features of each
+    image in a reservoir of at most ``max_sample`` rows (memory bounded whatever the number of images) and
+    clusters it into ``n_words`` visual words; :meth:`__call__` then describes one image: the sum of its
+    features' residuals to their nearest word, each word's block L2-normalised (intra-normalisation),
+    signed square root (power normalisation), L2-normalised: ``n_words * 128`` float32 (32 kB by
+    default). Orderless, so it does not care where in the image the shared content sits. Deterministic
+    given ``seed``.
+    """
+
+    name = "sift_vlad"
+
+    def __init__(self, n_words: int = 64, per_image: int = 64, max_sample: int = 20000, max_features: int = 1000,
+                 seed: int = 0):  # fmt: skip
+        import cv2
+
+        if n_words < 1 or per_image < 1 or max_sample < n_words:
+            raise ValueError(f"SiftVladDescriptor: need n_words >= 1, per_image >= 1, max_sample >= n_words; got "
+                             f"{n_words}, {per_image}, {max_sample}")  # fmt: skip
+        self.n_words, self.per_image, self.max_sample, self.seed = n_words, per_image, max_sample, seed
+        self.max_features = max_features
+        self._sift = cv2.SIFT_create(nfeatures=max_features)
+        self.words: np.ndarray | None = None
+        self.sample_rows = 0  # the reservoir's size after fit (tests: bounded by max_sample)
+
+    def describe(self) -> dict:
+        return {"descriptor": self.name, "n_words": self.n_words, "per_image": self.per_image,
+                "max_sample": self.max_sample, "max_features": self.max_features, "seed": self.seed}  # fmt: skip
+
+    def fit(self, images) -> SiftVladDescriptor:
+        """Pass 1: the vocabulary from a bounded random sample of the features of ``images`` (an iterable)."""
+        rng = np.random.default_rng(self.seed)
+        sample = np.zeros((self.max_sample, 128), np.float32)
+        seen = 0
+        for image in images:
+            f = _rootsift(image, self._sift)
+            if len(f) > self.per_image:
+                f = f[np.sort(rng.choice(len(f), self.per_image, replace=False))]
+            for row in f:  # reservoir sampling (algorithm R): each feature kept with equal probability
+                slot = seen if seen < self.max_sample else int(rng.integers(seen + 1))
+                if slot < self.max_sample:
+                    sample[slot] = row
+                seen += 1
+        self.sample_rows = min(seen, self.max_sample)
+        if self.sample_rows < self.n_words:
+            raise ValueError(f"retrieval: {self.sample_rows} SIFT features in all the images, fewer than the "
+                             f"{self.n_words} visual words; textureless images?")  # fmt: skip
+        self.words = _kmeans(sample[: self.sample_rows], self.n_words, rng)
+        return self
+
+    def __call__(self, image: np.ndarray) -> np.ndarray:
+        """Pass 2: one image's VLAD vector (float32, unit norm; zero for an image without features)."""
+        if self.words is None:
+            raise RuntimeError("SiftVladDescriptor: call fit(images) first")
+        f = _rootsift(image, self._sift)
+        w = self.words
+        v = np.zeros_like(w)
+        if len(f):
+            label = ((f * f).sum(1)[:, None] - 2 * f @ w.T + (w * w).sum(1)[None]).argmin(1)
+            np.add.at(v, label, f - w[label])
+        v /= np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12)
+        v = (np.sign(v) * np.sqrt(np.abs(v))).reshape(-1)
+        return v / max(float(np.linalg.norm(v)), 1e-12)

@@ -33,7 +33,7 @@ from spider_jax.sfm.cameras import camera_groups
 from spider_jax.sfm.features import KeypointIndex
 from spider_jax.sfm.images import ImageInfo, list_images
 from spider_jax.sfm.matching import match_pairs_to_cache
-from spider_jax.sfm.pairs import SpiderGlobalDescriptor, make_pairs, parse_pairs_spec, thumbnail_descriptor
+from spider_jax.sfm.pairs import SiftVladDescriptor, SpiderGlobalDescriptor, make_pairs, parse_pairs_spec
 
 STALE_OUTPUTS = ("summary.json", "database.db", "pairs.txt")
 
@@ -228,13 +228,20 @@ def _pairs(run: _Run) -> list[tuple[int, int]]:
             from spider_jax.preprocess import load_image
 
             matcher = run.matcher
-            describe = SpiderGlobalDescriptor(matcher.matcher) if hasattr(matcher, "matcher") else thumbnail_descriptor
-            bar = run.bar(len(run.images), "retrieval")
-            descriptors = []
-            for im in run.images:
-                descriptors.append(describe(load_image(im.path)))
-                if bar:
-                    bar.update()
+            spider = hasattr(matcher, "matcher")  # SPIDER: its pooled encoder; SIFT, the oracle: VLAD on SIFT
+            bar = run.bar(len(run.images) * (1 if spider else 2), "retrieval")
+
+            def streamed():  # one image in memory at a time
+                for im in run.images:
+                    yield load_image(im.path)
+                    if bar:
+                        bar.update()
+
+            if spider:
+                describe = SpiderGlobalDescriptor(matcher.matcher)
+            else:  # pass 1 of 2: the visual words, from a bounded sample of the images' features
+                describe = SiftVladDescriptor(seed=run.opts.seed).fit(streamed())
+            descriptors = [describe(image) for image in streamed()]
             descriptors = np.stack(descriptors)
         return make_pairs(run.opts.pairs, len(run.images), descriptors)
 
