@@ -232,7 +232,7 @@ def retrieval_only(args, max_gap: int = 8) -> dict:
         with rss.stage(name):
             describe = thumbnail_descriptor
             if name == "sift_vlad":
-                describe = SiftVladDescriptor(seed=args.seed).fit(load_image(im.path) for im in images)
+                describe = SiftVladDescriptor(seed=args.seed).fit((load_image(im.path) for im in images), len(images))
             d = np.stack([describe(load_image(im.path)) for im in images])
             pairs = make_pairs(args.pairs, len(images), d)
         near = float(np.mean([j - i <= max_gap for i, j in pairs]))

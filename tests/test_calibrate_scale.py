@@ -181,3 +181,20 @@ def test_sift_vlad_refuses_images_without_features():
         SiftVladDescriptor()(np.zeros((8, 8, 3), np.uint8))
     with pytest.raises(ValueError, match="n_words"):
         SiftVladDescriptor(n_words=0)
+
+
+def test_sift_vlad_fit_describes_a_bounded_subset_when_the_count_is_known(small_corridor, monkeypatch):
+    from spider_jax.sfm import pairs
+
+    described = []
+    rootsift = pairs._rootsift
+    monkeypatch.setattr(pairs, "_rootsift", lambda im, sift: described.append(1) or rootsift(im, sift))
+    few = small_corridor[:12]
+    pairs.SiftVladDescriptor(n_words=8, per_image=64, max_sample=256, seed=0).fit(iter(few), n=len(few))
+    assert len(described) == 4  # ceil(256 / 64) of the 12 images: pass 1 costs O(1) SIFT extractions
+    described.clear()
+    whole = pairs.SiftVladDescriptor(n_words=8, per_image=64, max_sample=1000, seed=0)
+    assert np.array_equal(
+        whole.fit(few, n=len(few)).words, pairs.SiftVladDescriptor(n_words=8, max_sample=1000).fit(few).words
+    )
+    assert len(described) == 24  # 12 * 64 <= 1000: every image, the same words as without n

@@ -147,8 +147,9 @@ class SiftVladDescriptor:
     """Retrieval without a learned model: VLAD over RootSIFT with a vocabulary from the images themselves.
 
     Two streaming passes over the images: :meth:`fit` keeps at most ``per_image`` random features of each
-    image in a reservoir of at most ``max_sample`` rows (memory bounded whatever the number of images) and
-    clusters it into ``n_words`` visual words; :meth:`__call__` then describes one image: the sum of its
+    image (of a random ``max_sample / per_image`` images when their number is known) in a reservoir of at
+    most ``max_sample`` rows (memory bounded whatever the number of images) and clusters it into
+    ``n_words`` visual words; :meth:`__call__` then describes one image: the sum of its
     features' residuals to their nearest word, each word's block L2-normalised (intra-normalisation),
     signed square root (power normalisation), L2-normalised: ``n_words * 128`` float32 (32 kB by
     default). Orderless, so it does not care where in the image the shared content sits. Deterministic
@@ -174,12 +175,21 @@ class SiftVladDescriptor:
         return {"descriptor": self.name, "n_words": self.n_words, "per_image": self.per_image,
                 "max_sample": self.max_sample, "max_features": self.max_features, "seed": self.seed}  # fmt: skip
 
-    def fit(self, images) -> SiftVladDescriptor:
-        """Pass 1: the vocabulary from a bounded random sample of the features of ``images`` (an iterable)."""
+    def fit(self, images, n: int | None = None) -> SiftVladDescriptor:
+        """Pass 1: the vocabulary from a bounded random sample of the features of ``images`` (an iterable).
+
+        With ``n``, the number of images, only a random ``ceil(max_sample / per_image)`` of them (all, if
+        fewer) are described: pass 1 then costs at most that many SIFT extractions, whatever ``n``.
+        """
         rng = np.random.default_rng(self.seed)
+        chosen = None
+        if n is not None and n * self.per_image > self.max_sample:
+            chosen = set(rng.choice(n, -(-self.max_sample // self.per_image), replace=False).tolist())
         sample = np.zeros((self.max_sample, 128), np.float32)
         seen = 0
-        for image in images:
+        for i, image in enumerate(images):
+            if chosen is not None and i not in chosen:
+                continue
             f = _rootsift(image, self._sift)
             if len(f) > self.per_image:
                 f = f[np.sort(rng.choice(len(f), self.per_image, replace=False))]

@@ -240,7 +240,7 @@ def _pairs(run: _Run) -> list[tuple[int, int]]:
             if spider:
                 describe = SpiderGlobalDescriptor(matcher.matcher)
             else:  # pass 1 of 2: the visual words, from a bounded sample of the images' features
-                describe = SiftVladDescriptor(seed=run.opts.seed).fit(streamed())
+                describe = SiftVladDescriptor(seed=run.opts.seed).fit(streamed(), n=len(run.images))
             descriptors = [describe(image) for image in streamed()]
             descriptors = np.stack(descriptors)
         return make_pairs(run.opts.pairs, len(run.images), descriptors)
