@@ -136,9 +136,10 @@ def _kmeans(x: np.ndarray, k: int, rng: np.random.Generator, iters: int = 20) ->
         counts = np.bincount(label, minlength=k)
         new = np.zeros_like(c)
         np.add.at(new, label, x)
-        for w in np.flatnonzero(counts == 0):
-            far = int(dist[np.arange(len(x)), label].argmax())
-            new[w], counts[w] = x[far], 1
+        misfit = dist[np.arange(len(x)), label]
+        for w in np.flatnonzero(counts == 0):  # each empty word takes a different worst-fitted point
+            far = int(misfit.argmax())
+            new[w], counts[w], misfit[far] = x[far], 1, -np.inf
         c = new / counts[:, None]
     return c.astype(np.float32)
 
