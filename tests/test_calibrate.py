@@ -14,7 +14,14 @@ import pytest
 
 from spider_jax.sfm import CalibrationError
 from spider_jax.sfm.features import KeypointIndex
-from spider_jax.sfm.pairs import exhaustive_pairs, make_pairs, parse_pairs_spec, retrieval_pairs, sequential_pairs
+from spider_jax.sfm.pairs import (
+    SiftVladDescriptor,
+    exhaustive_pairs,
+    make_pairs,
+    parse_pairs_spec,
+    retrieval_pairs,
+    sequential_pairs,
+)
 from spider_jax.sfm.scores import score_poses
 
 try:
@@ -265,7 +272,8 @@ def test_oracle_retrieval_pairs(scene, tmp_path):
     s, root = scene
     summary = calibrate(root / "images", tmp_path / "out", OracleMatcher(s, stride=2), pairs="retrieval:2", cell=2.0,
                         camera_model="PINHOLE", single_camera=True, gt_dir=root / "gt", progress=False)  # fmt: skip
-    assert 8 <= summary["n_pairs"] < 28  # each image with its 2 nearest (thumbnail descriptor), symmetrised
+    assert 8 <= summary["n_pairs"] < 28  # each image with its 2 nearest (VLAD on SIFT), symmetrised
+    assert summary["config"]["retrieval"]["descriptor"] == SiftVladDescriptor.name
     pairs = [line.split() for line in (tmp_path / "out" / "pairs.txt").read_text().splitlines()]
     assert {n for p in pairs for n in p} == set(s.names) and len({tuple(sorted(p)) for p in pairs}) == len(pairs)
     assert summary["registered"] == 8 and summary["scores"]["rra5"] == 100.0

@@ -89,14 +89,24 @@ def thumbnail_descriptor(image: np.ndarray, size: int = 16) -> np.ndarray:
     return (t / max(np.linalg.norm(t), 1e-12)).reshape(-1)
 
 
+def _pooled_tokens(model, img):
+    return model.backbone.encode(img)["out"].mean(axis=1)
+
+
 class SpiderGlobalDescriptor:
-    """Mean-pooled, L2-normalised encoder tokens of SPIDER's backbone (the 512 resize of the matcher)."""
+    """Mean-pooled, L2-normalised encoder tokens of SPIDER's backbone (the 512 resize of the matcher),
+    jitted as the matcher's passes are (:class:`spider_jax.inference.Pass`: no copy of the weights per call)."""
+
+    name = "spider_pooled_encoder"
 
     def __init__(self, matcher):
-        from flax import nnx
+        from spider_jax.inference import Pass
 
         self.matcher = matcher
-        self._encode = nnx.jit(lambda model, img: model.backbone.encode(img)["out"].mean(axis=1))
+        self._encode = Pass(_pooled_tokens)
+
+    def describe(self) -> dict:
+        return {"descriptor": self.name, "coarse_size": self.matcher.coarse_size}
 
     def __call__(self, image: np.ndarray) -> np.ndarray:
         import jax.numpy as jnp

@@ -112,6 +112,7 @@ class _Run:
     images: list[ImageInfo] = dataclasses.field(default_factory=list)
     camera_groups: list = dataclasses.field(default_factory=list)  # [(key, [names])], one per camera
     cameras: dict = dataclasses.field(default_factory=dict)  # the summary's "cameras"
+    retrieval: dict | None = None  # the global descriptor of --pairs retrieval:K (the summary's config)
 
     @property
     def names(self) -> list[str]:
@@ -243,6 +244,7 @@ def _pairs(run: _Run) -> list[tuple[int, int]]:
                 describe = SiftVladDescriptor(seed=run.opts.seed).fit(streamed(), n=len(run.images))
             descriptors = [describe(image) for image in streamed()]
             descriptors = np.stack(descriptors)
+            run.retrieval = describe.describe()
         return make_pairs(run.opts.pairs, len(run.images), descriptors)
 
 
@@ -409,6 +411,7 @@ def _summary(run: _Run, rec, registered: set[str], counts: dict, cells: list[flo
             "batch": opts.batch,
             "seed": opts.seed,
             "processes": jax.process_count(),
+            **({"retrieval": run.retrieval} if run.retrieval else {}),  # not in the match cache's key
             **run.cache_config,
         },
     }
