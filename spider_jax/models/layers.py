@@ -13,6 +13,7 @@ from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 
 BN_MODES = ("eval", "official", "train")
@@ -166,19 +167,24 @@ def _einsum_attention(q, k, v):
     return jnp.einsum("bhnm,bmhd->bnhd", weights, v)
 
 
-def rope_tables(h: int, w: int, head_dim: int, base: float):
-    """cos/sin tables ``[N, head_dim]`` of CroCo's RoPE2D for an ``h x w`` token grid.
+def rope_tables(h: int, w: int, head_dim: int, base: float) -> tuple[np.ndarray, np.ndarray]:
+    """cos/sin tables ``[N, head_dim]`` of CroCo's RoPE2D for an ``h x w`` token grid, as numpy constants.
 
     The first half of each head encodes the row ``y``, the second half the column ``x``; inside each
-    half the rotate-half convention with ``inv_freq_j = base^(-j / (D/4))``, ``j < D/4``.
+    half the rotate-half convention with ``inv_freq_j = base^(-j / (D/4))``, ``j < D/4``. The grid is
+    static, so the tables are computed in numpy (float64, cast to float32) at trace time: a jitted or
+    exported pass holds them as constants (no Range/Pow/Cos/Sin in an ONNX graph, #22).
     """
+    h, w, head_dim = int(h), int(w), int(head_dim)
+    if head_dim % 4:
+        raise ValueError(f"rope_tables: head_dim must be a multiple of 4 (two axes, rotate-half), got {head_dim}")
     quarter = head_dim // 4
-    inv_freq = 1.0 / (base ** (jnp.arange(quarter, dtype=jnp.float32) / quarter))
-    ys, xs = jnp.meshgrid(jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32), indexing="ij")
+    inv_freq = 1.0 / (float(base) ** (np.arange(quarter, dtype=np.float64) / quarter))
+    ys, xs = np.meshgrid(np.arange(h, dtype=np.float64), np.arange(w, dtype=np.float64), indexing="ij")
     ty = ys.reshape(-1, 1) * inv_freq
     tx = xs.reshape(-1, 1) * inv_freq
-    theta = jnp.concatenate([ty, ty, tx, tx], axis=-1)
-    return jnp.cos(theta), jnp.sin(theta)
+    theta = np.concatenate([ty, ty, tx, tx], axis=-1)
+    return np.cos(theta).astype(np.float32), np.sin(theta).astype(np.float32)
 
 
 def apply_rope(t, tables):
