@@ -17,9 +17,12 @@ with each iteration count from Cholesky (how many steps the GP needs at that siz
 from __future__ import annotations
 
 import argparse
+import gc
 import json
+import resource
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 import jax
@@ -32,13 +35,38 @@ from spider_jax.export.write import make_matcher, pass_function, split_weights
 from spider_jax.models.warp_head import set_gp_solver
 
 
-def jax_pass(model, solver: str = "cholesky", iterations: int = 0):
-    """``f(img0, img1) -> tuple of OUTPUTS`` with the model's weights closed over, GP solve as given."""
+def jax_pass(model, solver: str = "cholesky", iterations: int = 0, *, jit: bool = False):
+    """``f(img0, img1) -> tuple of OUTPUTS`` with the model's weights closed over, GP solve as given.
+
+    ``jit``: compiled with the weights as *arguments* (a jit of the closure would make them constants of
+    the XLA module, another copy of the 2.65 GB of the released model per compiled solver); for
+    jax2onnx, leave it off: the closed-over weights become the graph's initializers."""
     set_gp_solver(model, solver, iterations)
     graphdef, treedef, weights = split_weights(model)
     set_gp_solver(model)
     fn = pass_function(graphdef, treedef, list(weights))
+    if jit:
+        fn = jax.jit(fn)
     return lambda img0, img1: tuple(fn(weights, img0, img1)[k] for k in OUTPUTS)
+
+
+def peak_rss_gib() -> float:
+    """This process's peak resident set so far (``ru_maxrss``, KiB on Linux), GiB."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+
+
+def op_counts(graph) -> dict[str, int]:
+    """Node count per ONNX op type in ``graph`` and every subgraph (``Loop`` bodies, ``If`` branches)."""
+    import onnx
+
+    counts: Counter = Counter()
+    for node in graph.node:
+        counts[node.op_type] += 1
+        for attr in node.attribute:
+            subs = [attr.g] if attr.type == onnx.AttributeProto.GRAPH else list(attr.graphs)
+            for sub in subs:
+                counts.update(op_counts(sub))
+    return dict(sorted(counts.items()))
 
 
 def patch_jax2onnx() -> None:
@@ -61,11 +89,28 @@ def patch_jax2onnx() -> None:
     conversion_api.optimize_graph = lambda model: model
 
 
+def patch_max_pool() -> None:
+    """The VGG trunk's 2x2 max-pool is ``lax.reduce_window`` (``models/vgg.py: _max_pool2``, for its gradient);
+    jax2onnx 0.17.1 lowers ``reduce_window_max`` on NHWC ``[B, H, W, C]`` to a MaxPool of the input unsqueezed
+    to 6-D with kernel ``(1, 2, 2, 1)``: four pooled axes, which ONNX Runtime's CPU MaxPool refuses when it
+    runs ("Unsupported pooling size"; it pools 1 to 3 axes). For the export, trace the same pool as the max
+    over 2x2 blocks (Reshape + ReduceMax in ONNX): the same values, bit for bit (max is exact); only the
+    gradient differs, and the export has none."""
+    from spider_jax.models import vgg
+
+    def block_max(x):
+        b, h, w, c = x.shape
+        x = x[:, : h // 2 * 2, : w // 2 * 2]
+        return jnp.max(x.reshape(b, h // 2, 2, w // 2, 2, c), axis=(2, 4))
+
+    vgg._max_pool2 = block_max
+
+
 def log(*args):
     print(f"[{time.strftime('%H:%M:%S')}]", *args, file=sys.stderr, flush=True)
 
 
-def _timed(fn, *args, repeats: int = 2):
+def _timed(fn, *args, repeats: int):
     t = time.perf_counter()
     out = [np.asarray(v) for v in fn(*args)]
     first = time.perf_counter() - t
@@ -124,6 +169,23 @@ def images(args, size):
     return tuple(rng.integers(0, 256, (1, *size, 3), dtype=np.uint8) for _ in range(2))
 
 
+def against(args, model, report: dict) -> int:
+    """The JAX pass (Cholesky) on the inputs a ``run_ort.py --save`` file holds, against its outputs (in the
+    graph's output order, which is ``OUTPUTS``'s)."""
+    saved = np.load(args.against)
+    inputs = [saved[k] for k in saved.files if k.startswith("input/")]
+    outs = [saved[k] for k in saved.files if not k.startswith("input/")]
+    if len(inputs) != 2 or len(outs) != len(OUTPUTS):
+        raise SystemExit(f"{args.against}: want 2 inputs and {len(OUTPUTS)} outputs, got {len(inputs)}, {len(outs)}")
+    size = tuple(inputs[0].shape[1:3])
+    log("jax, cholesky")
+    ref, report["jax_cholesky"] = _timed(jax_pass(model, jit=True), *inputs, repeats=args.repeats)
+    report["peak_rss_gib"] = {"jax": peak_rss_gib()}
+    report["ort_vs_jax_cholesky"] = deviation(dict(zip(OUTPUTS, outs)), ref, size)
+    print(json.dumps(report, indent=1, default=float))
+    return 0
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--config", choices=("tiny", "released"))
@@ -134,6 +196,8 @@ def main() -> int:
     p.add_argument("--sweep", help="comma-separated CG step counts: JAX only, deviation from Cholesky")
     p.add_argument("--gp-sweep", help="comma-separated CG step counts: the GP posterior alone against Cholesky")
     p.add_argument("--opset", type=int, default=23)
+    p.add_argument("--repeats", type=int, default=2, help="timed runs after the first call, each of JAX and ORT")
+    p.add_argument("--against", help="an .npz of bench/onnx/run_ort.py --save: compare it with the JAX pass, no export")
     p.add_argument("--out", default="/tmp/spider_onnx")
     args = p.parse_args()
     size = tuple(int(v) for v in args.size.split("x"))
@@ -147,27 +211,34 @@ def main() -> int:
         return 0
     if args.sweep:
         log("jax, cholesky")
-        ref, report["jax_cholesky"] = _timed(jax.jit(jax_pass(model)), a, b)
+        ref, report["jax_cholesky"] = _timed(jax_pass(model, jit=True), a, b, repeats=args.repeats)
         report["sweep"] = {}
         for n in (int(v) for v in args.sweep.split(",")):
-            got, _ = _timed(jax.jit(jax_pass(model, "cg", n)), a, b, repeats=0)
+            got, _ = _timed(jax_pass(model, "cg", n, jit=True), a, b, repeats=0)
             report["sweep"][n] = deviation(got, ref, size)
             print(json.dumps({n: report["sweep"][n]}), file=sys.stderr)
         print(json.dumps(report, indent=1))
         return 0
+    if args.against:
+        return against(args, model, report)
     if args.cg < 1:
         raise SystemExit("--cg N (N >= 1): the ONNX graph needs the CG solve")
 
     # JAX first: importing jax2onnx patches jax.numpy (jnp.clip becomes a primitive XLA cannot lower).
+    report["peak_rss_gib"] = {"model": peak_rss_gib()}
     log("jax, cholesky")
-    ref, report["jax_cholesky"] = _timed(jax.jit(jax_pass(model)), a, b)
+    ref, report["jax_cholesky"] = _timed(jax_pass(model, jit=True), a, b, repeats=args.repeats)
     log("jax, cg")
-    cg, report["jax_cg"] = _timed(jax.jit(jax_pass(model, "cg", args.cg)), a, b)
+    cg, report["jax_cg"] = _timed(jax_pass(model, "cg", args.cg, jit=True), a, b, repeats=args.repeats)
     report["jax_cg_vs_cholesky"] = deviation(cg, ref, size)
+    jax.clear_caches()  # the compiled passes and their buffers
+    gc.collect()
+    report["peak_rss_gib"]["jax"] = peak_rss_gib()
 
     from jax2onnx import to_onnx
 
     patch_jax2onnx()
+    patch_max_pool()
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -177,19 +248,26 @@ def main() -> int:
     t = time.perf_counter()
     to_onnx(jax_pass(model, "cg", args.cg), [spec, spec], return_mode="file", output_path=str(path), opset=args.opset)
     report["onnx_export_s"] = time.perf_counter() - t
-    report["onnx_bytes"] = sum(f.stat().st_size for f in out.iterdir())
+    report["peak_rss_gib"]["to_onnx"] = peak_rss_gib()
+    report["onnx_bytes"] = {f.name: f.stat().st_size for f in out.iterdir() if f.name.startswith(path.name)}
+    del matcher, model  # ONNX Runtime gets the memory the JAX weights held
+    jax.clear_caches()
+    gc.collect()
 
     import onnx
     import onnxruntime as ort
 
-    report["onnx_ops"] = sorted({n.op_type for n in onnx.load(str(path), load_external_data=False).graph.node})
+    report["onnx_op_counts"] = op_counts(onnx.load(str(path), load_external_data=False).graph)
+    report["onnx_ops"] = sorted(report["onnx_op_counts"])
     log("onnxruntime")
     t = time.perf_counter()
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     report["ort_session_s"] = time.perf_counter() - t
+    report["peak_rss_gib"]["ort_session"] = peak_rss_gib()
     names = [i.name for i in sess.get_inputs()]
     ort_fn = lambda x0, x1: sess.run(None, {names[0]: x0, names[1]: x1})  # noqa: E731
-    got, report["ort"] = _timed(ort_fn, a, b)
+    got, report["ort"] = _timed(ort_fn, a, b, repeats=args.repeats)
+    report["peak_rss_gib"]["ort_run"] = peak_rss_gib()
     report["ort_vs_jax_cholesky"] = deviation(got, ref, size)
     report["ort_vs_jax_cg"] = deviation(got, cg, size)
     print(json.dumps(report, indent=1, default=float))
