@@ -106,6 +106,27 @@ def patch_max_pool() -> None:
     vgg._max_pool2 = block_max
 
 
+def patch_unroll_scans() -> None:
+    """``--unroll``: trace every ``scan_stack`` (ViT, decoders, warp-head blocks) as a Python loop over the
+    blocks. jax2onnx 0.17.1 lowers ``lax.scan`` to an ONNX ``Loop`` whose stacked weights are loop-carried
+    values (the Loop's ``v_initial`` inputs, passed through its body), not outer-scope reads; unrolled, each
+    block reads its own slice of the initializers."""
+    from flax import nnx
+
+    from spider_jax.models import backbone, layers, warp_head
+
+    def unrolled(stack, step, carry, *, collect: bool = False, remat: bool = False):
+        graphdef, state = nnx.split(stack)
+        per_block = []
+        for i in range(jax.tree.leaves(state)[0].shape[0]):
+            carry = step(nnx.merge(graphdef, jax.tree.map(lambda a, i=i: a[i], state)), carry)
+            per_block.append(carry)
+        return carry, (jax.tree.map(lambda *xs: jnp.stack(xs), *per_block) if collect else None)
+
+    for module in (layers, backbone, warp_head):
+        module.scan_stack = unrolled
+
+
 def log(*args):
     print(f"[{time.strftime('%H:%M:%S')}]", *args, file=sys.stderr, flush=True)
 
@@ -186,6 +207,7 @@ def against(args, model, report: dict) -> int:
     return 0
 
 
+# size: the CLI, its stages in order (arguments, JAX references, export, ONNX Runtime, report)
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--config", choices=("tiny", "released"))
@@ -197,6 +219,8 @@ def main() -> int:
     p.add_argument("--gp-sweep", help="comma-separated CG step counts: the GP posterior alone against Cholesky")
     p.add_argument("--opset", type=int, default=23)
     p.add_argument("--repeats", type=int, default=2, help="timed runs after the first call, each of JAX and ORT")
+    p.add_argument("--export-only", action="store_true", help="no JAX references, no ORT (then run_ort.py)")
+    p.add_argument("--unroll", action="store_true", help="export the scanned block stacks unrolled, not as Loops")
     p.add_argument("--against", help="an .npz of bench/onnx/run_ort.py --save: compare it with the JAX pass, no export")
     p.add_argument("--out", default="/tmp/spider_onnx")
     args = p.parse_args()
@@ -226,11 +250,12 @@ def main() -> int:
 
     # JAX first: importing jax2onnx patches jax.numpy (jnp.clip becomes a primitive XLA cannot lower).
     report["peak_rss_gib"] = {"model": peak_rss_gib()}
-    log("jax, cholesky")
-    ref, report["jax_cholesky"] = _timed(jax_pass(model, jit=True), a, b, repeats=args.repeats)
-    log("jax, cg")
-    cg, report["jax_cg"] = _timed(jax_pass(model, "cg", args.cg, jit=True), a, b, repeats=args.repeats)
-    report["jax_cg_vs_cholesky"] = deviation(cg, ref, size)
+    if not args.export_only:
+        log("jax, cholesky")
+        ref, report["jax_cholesky"] = _timed(jax_pass(model, jit=True), a, b, repeats=args.repeats)
+        log("jax, cg")
+        cg, report["jax_cg"] = _timed(jax_pass(model, "cg", args.cg, jit=True), a, b, repeats=args.repeats)
+        report["jax_cg_vs_cholesky"] = deviation(cg, ref, size)
     jax.clear_caches()  # the compiled passes and their buffers
     gc.collect()
     report["peak_rss_gib"]["jax"] = peak_rss_gib()
@@ -239,6 +264,9 @@ def main() -> int:
 
     patch_jax2onnx()
     patch_max_pool()
+    if args.unroll:
+        patch_unroll_scans()
+    report["unrolled"] = args.unroll
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -259,6 +287,9 @@ def main() -> int:
 
     report["onnx_op_counts"] = op_counts(onnx.load(str(path), load_external_data=False).graph)
     report["onnx_ops"] = sorted(report["onnx_op_counts"])
+    if args.export_only:
+        print(json.dumps(report, indent=1, default=float))
+        return 0
     log("onnxruntime")
     t = time.perf_counter()
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])

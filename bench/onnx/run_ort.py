@@ -48,6 +48,8 @@ def main() -> int:
     t = time.perf_counter()
     sess = ort.InferenceSession(args.model, opts, providers=["CPUExecutionProvider"])
     init_s = time.perf_counter() - t
+    session_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    print(f"session {init_s:.1f} s, peak RSS {session_rss:.2f} GiB", file=sys.stderr, flush=True)
     inputs = sess.get_inputs()
     rng = np.random.default_rng(0)
     feed = {i.name: rng.integers(0, 256, i.shape, dtype=np.uint8) for i in inputs}
@@ -70,6 +72,7 @@ def main() -> int:
         "low_memory": args.low_memory,
         "onnxruntime": ort.__version__,
         "session_s": round(init_s, 2),
+        "peak_rss_after_session_gb": round(session_rss, 2),
         "first_run_s": round(first, 3),
         "run_s": [round(v, 3) for v in runs],
         "median_s": round(statistics.median(runs), 3),
