@@ -51,8 +51,7 @@ def main(argv=None) -> int:
         if given:
             print(f"error: {', '.join(given)}: for .pth files only, not for a train.py workdir", file=sys.stderr)
             return 2
-        argv = [args.checkpoint, "--out", args.out, "--dtype", args.dtype] + ["--overwrite"] * args.overwrite
-        return weights.main(argv + (["--step", str(args.step)] if args.step is not None else []))
+        return weights.run(args.checkpoint, args.out, step=args.step, dtype=args.dtype, overwrite=args.overwrite)
     if args.step is not None:
         print("error: --step applies to a train.py workdir, not to a .pth file", file=sys.stderr)
         return 2

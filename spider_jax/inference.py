@@ -116,7 +116,6 @@ class Pass:
     ``static``: positions of static arguments (model = 0)."""
 
     def __init__(self, fn, static: tuple[int, ...] = ()):
-        self.fn = fn
         merged = lambda graphdef, state, *args: fn(nnx.merge(graphdef, state), *args)  # noqa: E731
         statics = (0, *(i + 1 for i in static))
         self.hoisted = jax.jit(merged, static_argnums=statics)

@@ -111,15 +111,18 @@ def main(argv: list[str] | None = None) -> int:
     add_arguments(parser)
     parser.add_argument("overrides", nargs="*", help="config overrides, key=value (init=PATH for a moved backbone)")
     args = parser.parse_args(argv)
+    return run(args.workdir, args.out, step=args.step, dtype=args.dtype, overrides=tuple(args.overrides),
+               overwrite=args.overwrite)  # fmt: skip
+
+
+def run(workdir, out, **kw) -> int:
+    """:func:`export_weights` for a command line: its errors printed, the exit status returned."""
     try:
-        out, step = export_weights(
-            args.workdir, args.out, step=args.step, dtype=args.dtype, overrides=tuple(args.overrides),
-            overwrite=args.overwrite,
-        )  # fmt: skip
+        out, step = export_weights(workdir, out, **kw)
     except (WorkdirError, FileExistsError, checkpoint.CheckpointError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(f"wrote {out} (step {step} of {args.workdir})")
+    print(f"wrote {out} (step {step} of {workdir})")
     return 0
 
 
