@@ -107,6 +107,41 @@ def compiler_options(model: SPIDER, backend: str | None = None) -> dict | None:
     return NO_LOOP_HOISTING if bf16 else None
 
 
+# A compile of the released model leaves ~0.5 GiB of freed compiler memory in glibc's heap, which the run
+# then stacks its own memory on: bfloat16 at 384x512 peaked at 3.80 GiB, 3.28 with the heap trimmed between
+# compile and run (README "Performance"). Compiles longer than this many seconds are followed by a trim.
+TRIM_AFTER_COMPILE_S = 1.0
+_trims = {"count": 0}
+
+
+def _trim_heap() -> bool:
+    """Give glibc's free heap pages back to the system (``malloc_trim(0)``); ``False`` where there is no glibc."""
+    try:
+        import ctypes
+
+        trim = ctypes.CDLL(None).malloc_trim
+    except (OSError, AttributeError):  # musl, macOS, Windows: nothing to trim
+        return False
+    trim(0)
+    _trims["count"] += 1
+    return True
+
+
+def _after_compile(event: str, duration_secs: float, **_) -> None:
+    if event == "/jax/core/compile/backend_compile_duration" and duration_secs >= TRIM_AFTER_COMPILE_S:
+        _trim_heap()
+
+
+def install_compile_trim() -> None:
+    """Trim the heap after every backend compile that took :data:`TRIM_AFTER_COMPILE_S` or more, before its
+    program first runs (a ``jax.monitoring`` listener, once per process; the passes below install it)."""
+    from jax import monitoring
+
+    if not _trims.get("installed"):
+        monitoring.register_event_duration_secs_listener(_after_compile)
+        _trims["installed"] = True
+
+
 class Pass:
     """A pass jitted once per process as ``jax.jit`` over the model's ``(graphdef, state)``: the compiled
     program's outputs are the pass's only. (``nnx.jit`` would also return the model's whole state, to carry
@@ -120,6 +155,7 @@ class Pass:
         statics = (0, *(i + 1 for i in static))
         self.hoisted = jax.jit(merged, static_argnums=statics)
         self.unhoisted = jax.jit(merged, static_argnums=statics, compiler_options=NO_LOOP_HOISTING)
+        install_compile_trim()
 
     def jitted(self, model: SPIDER):
         """The jitted function (over ``(graphdef, state, *args)``) that ``model``'s calls run."""

@@ -76,3 +76,20 @@ def test_a_pass_returns_its_outputs_not_the_model_state():
     assert out.output_size_in_bytes == x.nbytes
     via_nnx = nnx.jit(_stack_pass).lower(model, x).compile().memory_analysis()
     assert via_nnx.output_size_in_bytes >= x.nbytes + weights  # what the matcher paid before
+
+
+def test_a_long_compile_is_followed_by_a_heap_trim(monkeypatch):
+    """The passes install a listener that trims glibc's heap after a backend compile of at least
+    ``TRIM_AFTER_COMPILE_S``, before the program runs (the released model: peak RSS 3.80 -> 3.28 GiB under
+    bfloat16 at 384x512, a benchmark); shorter compiles are left alone."""
+    if not inference._trim_heap():
+        pytest.skip("no glibc malloc_trim on this platform")
+    inference.install_compile_trim()
+    counts = []
+    for threshold in (1e9, 0.0):  # a fresh program each time, so each really compiles
+        monkeypatch.setattr(inference, "TRIM_AFTER_COMPILE_S", threshold)
+        before = inference._trims["count"]
+        f = jax.jit(lambda x, t=threshold: jnp.sin(x) * (t + 2.0))
+        np.testing.assert_allclose(f(jnp.ones(3)), np.sin(1.0) * (threshold + 2.0), rtol=1e-6)
+        counts.append(inference._trims["count"] - before)
+    assert counts[0] == 0 and counts[1] >= 1, counts
