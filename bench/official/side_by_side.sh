@@ -75,8 +75,9 @@ if not rows:
     rows = [{"error": f"exit {rc}, no JSON line"}]
 with open(results, "a") as f:
     for d in rows:
-        d = {"round": int(rnd), "impl": impl, "batch": batch, "rc": int(rc), "loadavg_before": load,
-             **{k: v for k, v in d.items() if k != "impl"}}
+        # the bench's own "batch" (pairs per call) must not replace this invocation's id
+        row = {("pairs_per_call" if k == "batch" else k): v for k, v in d.items() if k != "impl"}
+        d = {**row, "round": int(rnd), "impl": impl, "batch": batch, "rc": int(rc), "loadavg_before": load}
         f.write(json.dumps(d) + "\n")
         print(f"  {impl}: median_s={d.get('median_s')} peak_rss_gb={d.get('peak_rss_gb')} rc={rc}")
 PY

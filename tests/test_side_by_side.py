@@ -1,0 +1,44 @@
+"""``bench/official/side_by_side.sh`` on stand-in interpreters: one JSON line each, as ``run_official.py``
+and ``python -m spider_jax.bench`` print them, so the script's bookkeeping (the rows it records, the
+ratio summary) is checked without torch or a model."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[1] / "bench" / "official" / "side_by_side.sh"
+
+
+def _fake_python(path: Path, row: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(f"#!/bin/sh\necho 'log line'\necho '{json.dumps(row)}'\n")
+    path.chmod(0o755)
+
+
+@pytest.mark.skipif(shutil.which("taskset") is None, reason="side_by_side.sh pins with taskset")
+def test_the_summary_pairs_both_rows_of_a_round(tmp_path):
+    dest = tmp_path / "official"
+    _fake_python(dest / "venv" / "bin" / "python", {"median_s": 30.0, "peak_rss_gb": 4.0})
+    # the benchmark's row has its own "batch" (pairs per call): it must not hide the round's row
+    _fake_python(tmp_path / "ours" / "python", {"batch": 1, "median_s": 24.0, "peak_rss_gb": 4.6})
+    env = {**os.environ, "DEST": str(dest), "OURS_PY": str(tmp_path / "ours" / "python"), "THREADS": "1"}
+    env["RESULTS"] = str(tmp_path / "results.jsonl")
+    out = subprocess.run(["bash", str(SCRIPT), "1"], env=env, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    summary = json.loads(out.stdout.strip().splitlines()[-1])["median_over_rounds"]
+    assert summary["time_ratio_ours_over_official"] == pytest.approx(0.8)
+    assert summary["rss_ratio_ours_over_official"] == pytest.approx(1.15)
+    rows = [json.loads(line) for line in open(env["RESULTS"])]
+    assert [r["impl"] for r in rows] == ["official", "spider_jax"]
+    assert rows[1]["pairs_per_call"] == 1 and rows[0]["batch"] == rows[1]["batch"]
+
+
+def test_help_prints_the_usage():
+    out = subprocess.run(["bash", str(SCRIPT), "--help"], capture_output=True, text=True, timeout=30)
+    assert out.returncode == 0 and "ROUNDS" in out.stdout
