@@ -46,6 +46,9 @@ def parse_args(argv=None):
                     help="SPIDER: each image's per-image work once while the cache holds it (default); "
                     "--no-encode-once: both images of every pair, the pair-by-pair pass")  # fmt: skip
     ap.add_argument("--cache-gb", type=float, default=1.0, help="SPIDER: bound of that per-image cache (GiB)")
+    ap.add_argument("--bn-mode", default="official", choices=("official", "eval"),
+                    help="SPIDER BatchNorm: official (per-pair statistics, as the released evaluation) or eval "
+                    "(running statistics: the VGG trunks are then per-image work that encode once reuses)")  # fmt: skip
     ap.add_argument("--cell", type=float, help="keypoint cell in pixels (default: SIFT exact, SPIDER max(W,H)/192)")
     ap.add_argument("--min-conf", type=float, default=0.0, help="drop matches below this confidence")
     ap.add_argument("--max-error", type=float, default=4.0, help="RANSAC threshold of the verification (px)")
@@ -76,7 +79,7 @@ def main(argv=None) -> int:
         matcher, extra = make_calibration_matcher(
             args.matcher, args.weights, args.random_weights, args.config, res=args.res, num=args.num_matches,
             coarse_size=args.coarse_size, n_devices=n_dev, encode_once=args.encode_once,
-            cache_bytes=int(args.cache_gb * 2**30),
+            cache_bytes=int(args.cache_gb * 2**30), bn_mode=args.bn_mode,
         )  # fmt: skip
         options = CalibrationOptions(
             pairs=args.pairs, mapper=args.mapper, camera_model=args.camera_model, single_camera=args.single_camera,

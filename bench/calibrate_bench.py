@@ -63,10 +63,11 @@ def run_matching(args) -> dict:
     t0 = time.perf_counter()
     matcher, _ = make_calibration_matcher(
         "spider", random_weights=True, config=None, coarse_size=args.coarse_size, num=args.num,
-        encode_once=args.encode == "once",
+        encode_once=args.encode == "once", bn_mode=args.bn,
     )  # fmt: skip
     build_s = time.perf_counter() - t0
-    out = os.path.join(args.workdir, f"out_spider_{args.encode}_{args.n}_{H}x{W}_{args.pairs.replace(':', '')}")
+    spec = args.pairs.replace(":", "")
+    out = os.path.join(args.workdir, f"out_spider_{args.encode}_{args.bn}_{args.n}_{H}x{W}_{spec}")
     # warm-up: compile (and XLA:CPU's slow first run) on one pair outside the timing, then an empty cache
     shutil.rmtree(out, ignore_errors=True)
     t0 = time.perf_counter()
@@ -76,6 +77,7 @@ def run_matching(args) -> dict:
         matcher.cache = type(matcher.cache)(matcher.cache.max_bytes)
     stats = match_pairs_to_cache(images, pairs, matcher, MatchCache(out, {}), batch=args.batch)
     row = {"matcher": f"spider/{args.encode}", "views": args.n, "size": args.size, "pairs_spec": args.pairs}
+    row["bn_mode"] = args.bn
     row |= {"pairs": len(pairs), "build_s": build_s, "warmup_s": warmup_s, "seconds": {"matching": stats["seconds"]}}
     row["pairs_per_s"] = {"matching": len(pairs) / stats["seconds"]}
     row["images_per_s"] = {"matching": args.n / stats["seconds"]}
@@ -138,6 +140,7 @@ def main(argv=None) -> int:
     ap.add_argument("--coarse-size", type=int, default=256, help="spider-tiny: matcher resolution")
     ap.add_argument("--num", type=int, default=2000, help="spider-tiny: warp samples per pair")
     ap.add_argument("--batch", type=int, default=4)
+    ap.add_argument("--bn", default="official", choices=("official", "eval"), help="spider: BatchNorm mode")
     ap.add_argument("--workdir", default="/tmp/calib_bench")
     ap.add_argument("--out", help="write the rows as JSON here")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
@@ -155,7 +158,7 @@ def main(argv=None) -> int:
     for matcher, n, pairs, encode in runs:
         cmd = [sys.executable, __file__, "--child", "--n", str(n), "--matcher", matcher, "--size", args.size,
                "--pairs", pairs, "--coarse-size", str(args.coarse_size), "--num", str(args.num),
-               "--batch", str(args.batch), "--workdir", args.workdir, "--encode", encode]  # fmt: skip
+               "--batch", str(args.batch), "--workdir", args.workdir, "--encode", encode, "--bn", args.bn]  # fmt: skip
         proc = subprocess.run(cmd, capture_output=True, text=True)
         lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("ROW ")]
         if proc.returncode or not lines:

@@ -281,7 +281,8 @@ def test_oracle_retrieval_pairs(scene, tmp_path):
 
 @needs_pycolmap
 def test_cli_encode_once_and_cache_flags(tmp_path, monkeypatch, capsys):
-    """``--no-encode-once`` / ``--cache-gb`` reach the SPIDER matcher; a bound that is not positive is refused."""
+    """``--no-encode-once`` / ``--cache-gb`` / ``--bn-mode`` reach the SPIDER matcher; a bound that is not
+    positive is refused."""
     import calibrate as cli
     from spider_jax.sfm import matching
 
@@ -293,8 +294,9 @@ def test_cli_encode_once_and_cache_flags(tmp_path, monkeypatch, capsys):
 
     monkeypatch.setattr(matching, "make_calibration_matcher", capture)
     base = [str(tmp_path), "--out", str(tmp_path / "out"), "--random-weights", "--config", "tiny"]
-    assert cli.main(base) == 2 and cli.main([*base, "--no-encode-once", "--cache-gb", "0.5"]) == 2
-    assert [(k["encode_once"], k["cache_bytes"]) for k in seen] == [(True, 2**30), (False, 2**29)]
+    assert cli.main(base) == 2 and cli.main([*base, "--no-encode-once", "--cache-gb", "0.5", "--bn-mode", "eval"]) == 2
+    got = [(k["encode_once"], k["cache_bytes"], k["bn_mode"]) for k in seen]
+    assert got == [(True, 2**30, "official"), (False, 2**29, "eval")]
     assert cli.main([*base, "--cache-gb", "0"]) == 2 and len(seen) == 2
     assert "--cache-gb must be positive" in capsys.readouterr().err
 

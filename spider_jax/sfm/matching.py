@@ -61,13 +61,16 @@ class CachedSiftMatcher(SiftPairMatcher):
 # size: the matcher's choice (name, weights, architecture) and its calibration settings
 def make_calibration_matcher(name="spider", weights=None, random_weights=False, config=None, *, res="low",
                              num=5000, coarse_size=512, n_devices=1, encode_once=True,
-                             cache_bytes=DEFAULT_CACHE_BYTES):  # fmt: skip
+                             cache_bytes=DEFAULT_CACHE_BYTES, bn_mode="official"):  # fmt: skip
     """The matcher of ``calibrate.py`` and its cache-key entries: SIFT, or SPIDER with its batches split
     over the first ``n_devices`` local devices (:func:`spider_jax.mesh.data_mesh`). ``config='tiny'`` is
     the tiny CPU architecture (:data:`spider_jax.config.TINY_MODEL`) for ``random_weights`` runs.
     ``encode_once`` (default): each image's per-image work is computed once while a cache of
     ``cache_bytes`` (default 1 GiB) holds it (:class:`~spider_jax.matchers.SpiderPairMatcher`); ``False``
-    encodes both images of every pair (the pair-by-pair pass; the same matches to float32 rounding)."""
+    encodes both images of every pair (the pair-by-pair pass; the same matches to float32 rounding).
+    ``bn_mode``: ``'official'`` (default: per-pair statistics, as the released evaluation) or ``'eval'``
+    (running statistics: the VGG trunks become per-image work too, so encode once saves more; the matches
+    differ from ``'official'``'s by pixels in the fine flow)."""
     if name == "sift":
         return CachedSiftMatcher(), {}
     import json
@@ -79,6 +82,7 @@ def make_calibration_matcher(name="spider", weights=None, random_weights=False, 
 
     mesh = data_mesh(jax.local_devices()[:n_devices]) if n_devices > 1 else None
     kw = {"num": num, "coarse_size": coarse_size, "mesh": mesh, "encode_once": encode_once, "cache_bytes": cache_bytes}
+    kw["bn_mode"] = bn_mode
     matcher = make_matcher(name, weights, random_weights, config, res, **kw)
     extra = {"weights": os.path.abspath(weights) if weights else "random", "config_arg": json.dumps(config)}
     return matcher, extra
