@@ -47,7 +47,12 @@ def jax_pass(model, solver: str = "cholesky", iterations: int = 0, *, jit: bool 
     fn = pass_function(graphdef, treedef, list(weights))
     if jit:
         fn = jax.jit(fn)
-    return lambda img0, img1: tuple(fn(weights, img0, img1)[k] for k in OUTPUTS)
+
+    def run(img0, img1):  # one pass for all outputs (one call per output would trace the pass len(OUTPUTS) times)
+        out = fn(weights, img0, img1)
+        return tuple(out[k] for k in OUTPUTS)
+
+    return run
 
 
 def peak_rss_gib() -> float:
