@@ -197,7 +197,7 @@ def images(args, size):
 
 def against(args, model, report: dict) -> int:
     """The JAX pass (Cholesky) on the inputs a ``run_ort.py --save`` file holds, against its outputs (in the
-    graph's output order, which is ``OUTPUTS``'s)."""
+    graph's output order, which is ``OUTPUTS``'s); with ``--cg N`` also the JAX pass with the graph's solve."""
     saved = np.load(args.against)
     inputs = [saved[k] for k in saved.files if k.startswith("input/")]
     outs = [saved[k] for k in saved.files if not k.startswith("input/")]
@@ -207,7 +207,15 @@ def against(args, model, report: dict) -> int:
     log("jax, cholesky")
     ref, report["jax_cholesky"] = _timed(jax_pass(model, jit=True), *inputs, repeats=args.repeats)
     report["peak_rss_gib"] = {"jax": peak_rss_gib()}
-    report["ort_vs_jax_cholesky"] = deviation(dict(zip(OUTPUTS, outs)), ref, size)
+    got = dict(zip(OUTPUTS, outs))
+    report["ort_vs_jax_cholesky"] = deviation(got, ref, size)
+    if args.cg:  # and against the JAX pass with the graph's CG solve: the converter alone
+        jax.clear_caches()
+        log("jax, cg")
+        cg, report["jax_cg"] = _timed(jax_pass(model, "cg", args.cg, jit=True), *inputs, repeats=args.repeats)
+        report["peak_rss_gib"]["jax_cg"] = peak_rss_gib()
+        report["ort_vs_jax_cg"] = deviation(got, cg, size)
+        report["jax_cg_vs_cholesky"] = deviation(cg, ref, size)
     print(json.dumps(report, indent=1, default=float))
     return 0
 
