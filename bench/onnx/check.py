@@ -120,11 +120,14 @@ def patch_unroll_scans() -> None:
 
     from spider_jax.models import backbone, layers, warp_head
 
+    def _block(a, i):  # a concrete stack (the closed-over weights): its slice as a numpy constant
+        return a[i] if isinstance(a, jax.core.Tracer) else np.asarray(a)[i]
+
     def unrolled(stack, step, carry, *, collect: bool = False, remat: bool = False):
         graphdef, state = nnx.split(stack)
         per_block = []
         for i in range(jax.tree.leaves(state)[0].shape[0]):
-            carry = step(nnx.merge(graphdef, jax.tree.map(lambda a, i=i: a[i], state)), carry)
+            carry = step(nnx.merge(graphdef, jax.tree.map(lambda a, i=i: _block(a, i), state)), carry)
             per_block.append(carry)
         return carry, (jax.tree.map(lambda *xs: jnp.stack(xs), *per_block) if collect else None)
 
