@@ -115,7 +115,8 @@ def patch_unroll_scans() -> None:
     """``--unroll``: trace every ``scan_stack`` (ViT, decoders, warp-head blocks) as a Python loop over the
     blocks. jax2onnx 0.17.1 lowers ``lax.scan`` to an ONNX ``Loop`` whose stacked weights are loop-carried
     values (the Loop's ``v_initial`` inputs, passed through its body), not outer-scope reads; unrolled, each
-    block reads its own slice of the initializers."""
+    block's weights are sliced in numpy at trace time into initializers of their own (no Slice of a stack in
+    the graph). At 384x512 ONNX Runtime runs this graph 2x faster, in 7.0 GiB instead of 9.2 (README)."""
     from flax import nnx
 
     from spider_jax.models import backbone, layers, warp_head
