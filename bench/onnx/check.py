@@ -47,7 +47,12 @@ def jax_pass(model, solver: str = "cholesky", iterations: int = 0, *, jit: bool 
     fn = pass_function(graphdef, treedef, list(weights))
     if jit:
         fn = jax.jit(fn)
-    return lambda img0, img1: tuple(fn(weights, img0, img1)[k] for k in OUTPUTS)
+
+    def run(img0, img1):  # one pass for all outputs (one call per output would trace the pass len(OUTPUTS) times)
+        out = fn(weights, img0, img1)
+        return tuple(out[k] for k in OUTPUTS)
+
+    return run
 
 
 def peak_rss_gib() -> float:
@@ -110,16 +115,20 @@ def patch_unroll_scans() -> None:
     """``--unroll``: trace every ``scan_stack`` (ViT, decoders, warp-head blocks) as a Python loop over the
     blocks. jax2onnx 0.17.1 lowers ``lax.scan`` to an ONNX ``Loop`` whose stacked weights are loop-carried
     values (the Loop's ``v_initial`` inputs, passed through its body), not outer-scope reads; unrolled, each
-    block reads its own slice of the initializers."""
+    block's weights are sliced in numpy at trace time into initializers of their own (no Slice of a stack in
+    the graph). At 384x512 ONNX Runtime runs this graph 2x faster, in 7.0 GiB instead of 9.2 (README)."""
     from flax import nnx
 
     from spider_jax.models import backbone, layers, warp_head
+
+    def _block(a, i):  # a concrete stack (the closed-over weights): its slice as a numpy constant
+        return a[i] if isinstance(a, jax.core.Tracer) else np.asarray(a)[i]
 
     def unrolled(stack, step, carry, *, collect: bool = False, remat: bool = False):
         graphdef, state = nnx.split(stack)
         per_block = []
         for i in range(jax.tree.leaves(state)[0].shape[0]):
-            carry = step(nnx.merge(graphdef, jax.tree.map(lambda a, i=i: a[i], state)), carry)
+            carry = step(nnx.merge(graphdef, jax.tree.map(lambda a, i=i: _block(a, i), state)), carry)
             per_block.append(carry)
         return carry, (jax.tree.map(lambda *xs: jnp.stack(xs), *per_block) if collect else None)
 
@@ -192,7 +201,7 @@ def images(args, size):
 
 def against(args, model, report: dict) -> int:
     """The JAX pass (Cholesky) on the inputs a ``run_ort.py --save`` file holds, against its outputs (in the
-    graph's output order, which is ``OUTPUTS``'s)."""
+    graph's output order, which is ``OUTPUTS``'s); with ``--cg N`` also the JAX pass with the graph's solve."""
     saved = np.load(args.against)
     inputs = [saved[k] for k in saved.files if k.startswith("input/")]
     outs = [saved[k] for k in saved.files if not k.startswith("input/")]
@@ -202,7 +211,15 @@ def against(args, model, report: dict) -> int:
     log("jax, cholesky")
     ref, report["jax_cholesky"] = _timed(jax_pass(model, jit=True), *inputs, repeats=args.repeats)
     report["peak_rss_gib"] = {"jax": peak_rss_gib()}
-    report["ort_vs_jax_cholesky"] = deviation(dict(zip(OUTPUTS, outs)), ref, size)
+    got = dict(zip(OUTPUTS, outs))
+    report["ort_vs_jax_cholesky"] = deviation(got, ref, size)
+    if args.cg:  # and against the JAX pass with the graph's CG solve: the converter alone
+        jax.clear_caches()
+        log("jax, cg")
+        cg, report["jax_cg"] = _timed(jax_pass(model, "cg", args.cg, jit=True), *inputs, repeats=args.repeats)
+        report["peak_rss_gib"]["jax_cg"] = peak_rss_gib()
+        report["ort_vs_jax_cg"] = deviation(got, cg, size)
+        report["jax_cg_vs_cholesky"] = deviation(cg, ref, size)
     print(json.dumps(report, indent=1, default=float))
     return 0
 
