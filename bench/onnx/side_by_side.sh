@@ -53,8 +53,10 @@ import json, sys
 rnd, impl, rc, out, before, after, results, batch = sys.argv[1:]
 rows = [json.loads(l) for l in open(out) if l.strip().startswith("{")]
 rows = [d for d in rows if "median_s" in d] or [{"error": f"exit {rc}, no JSON line"}]
-d = {"round": int(rnd), "impl": impl, "batch": batch, "rc": int(rc), "loadavg_before": before,
-     "loadavg_after": after, **{k: v for k, v in rows[-1].items() if k != "impl"}}
+# the bench's own "batch" (pairs per call) must not replace this invocation's id
+row = {("pairs_per_call" if k == "batch" else k): v for k, v in rows[-1].items() if k != "impl"}
+d = {**row, "round": int(rnd), "impl": impl, "batch": batch, "rc": int(rc), "loadavg_before": before,
+     "loadavg_after": after}
 open(results, "a").write(json.dumps(d) + "\n")
 print(f"  {impl}: median_s={d.get('median_s')} run_s={d.get('run_s')} peak_rss_gb={d.get('peak_rss_gb')} "
       f"load {before} -> {after} rc={rc}", flush=True)
