@@ -69,7 +69,8 @@ def run_matching(args) -> dict:
     spec = args.pairs.replace(":", "")
     out = os.path.join(args.workdir, f"out_spider_{args.encode}_{args.bn}_{args.n}_{H}x{W}_{spec}")
     # warm-up: compile (and XLA:CPU's slow first run) on one pair outside the timing, then an empty cache
-    shutil.rmtree(out, ignore_errors=True)
+    for folder in (out, out + "_warmup"):  # a warm-up pair read from an earlier run's cache would compile nothing
+        shutil.rmtree(folder, ignore_errors=True)
     t0 = time.perf_counter()
     match_pairs_to_cache(images, pairs[:1], matcher, MatchCache(out + "_warmup", {}), batch=args.batch)
     warmup_s = time.perf_counter() - t0
