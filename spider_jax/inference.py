@@ -109,8 +109,10 @@ def compiler_options(model: SPIDER, backend: str | None = None) -> dict | None:
 
 # A compile of the released model leaves ~0.5 GiB of freed compiler memory in glibc's heap, which the run
 # then stacks its own memory on: bfloat16 at 384x512 peaked at 3.80 GiB, 3.28 with the heap trimmed between
-# compile and run (README "Performance"). Compiles longer than this many seconds are followed by a trim.
-TRIM_AFTER_COMPILE_S = 1.0
+# compile and run (README "Performance"). Compiles longer than this many seconds are followed by a trim (the
+# released pass compiles in 15-25 s on 2 cores; small programs are left alone: a trimmed heap is faulted in
+# again by the next allocations).
+TRIM_AFTER_COMPILE_S = 5.0
 _trims = {"count": 0}
 
 
