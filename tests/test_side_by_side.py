@@ -21,14 +21,19 @@ def _fake_python(path: Path, row: dict) -> None:
     path.chmod(0o755)
 
 
-@pytest.mark.skipif(shutil.which("taskset") is None, reason="side_by_side.sh pins with taskset")
-def test_the_summary_pairs_both_rows_of_a_round(tmp_path):
+def _stand_ins(tmp_path: Path) -> dict:
+    """The environment of a run on stand-ins for the official venv's and our interpreters."""
     dest = tmp_path / "official"
     _fake_python(dest / "venv" / "bin" / "python", {"median_s": 30.0, "peak_rss_gb": 4.0})
     # the benchmark's row has its own "batch" (pairs per call): it must not hide the round's row
     _fake_python(tmp_path / "ours" / "python", {"batch": 1, "median_s": 24.0, "peak_rss_gb": 4.6})
     env = {**os.environ, "DEST": str(dest), "OURS_PY": str(tmp_path / "ours" / "python"), "THREADS": "1"}
-    env["RESULTS"] = str(tmp_path / "results.jsonl")
+    return env | {"RESULTS": str(tmp_path / "results.jsonl")}
+
+
+@pytest.mark.skipif(shutil.which("taskset") is None, reason="side_by_side.sh pins with taskset")
+def test_the_summary_pairs_both_rows_of_a_round(tmp_path):
+    env = _stand_ins(tmp_path)
     out = subprocess.run(["bash", str(SCRIPT), "1"], env=env, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     summary = json.loads(out.stdout.strip().splitlines()[-1])["median_over_rounds"]
@@ -48,14 +53,10 @@ def test_help_prints_the_usage():
 def test_the_onnx_script_keeps_each_rows_invocation_id(tmp_path):
     """``bench/onnx/side_by_side.sh``: ONNX Runtime, ours and the official code, one row each, all with this
     invocation's id (the benchmark's own ``batch`` recorded as ``pairs_per_call``)."""
-    dest = tmp_path / "official"
-    _fake_python(dest / "venv" / "bin" / "python", {"median_s": 30.0, "peak_rss_gb": 4.0})
-    _fake_python(tmp_path / "ours" / "python", {"batch": 1, "median_s": 24.0, "peak_rss_gb": 4.6})
+    env = _stand_ins(tmp_path)
     _fake_python(tmp_path / "ort" / "python", {"median_s": 60.0, "peak_rss_gb": 7.0})
     (tmp_path / "spider.onnx").write_bytes(b"")
-    env = {**os.environ, "DEST": str(dest), "OURS_PY": str(tmp_path / "ours" / "python"), "THREADS": "1"}
     env |= {"ORT_PY": str(tmp_path / "ort" / "python"), "ONNX": str(tmp_path / "spider.onnx")}
-    env["RESULTS"] = str(tmp_path / "results.jsonl")
     script = SCRIPT.parents[1] / "onnx" / "side_by_side.sh"
     out = subprocess.run(["bash", str(script), "1"], env=env, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
