@@ -64,3 +64,20 @@ def test_the_onnx_script_keeps_each_rows_invocation_id(tmp_path):
     assert [r["impl"] for r in rows] == ["onnxruntime", "spider_jax", "official"]
     assert len({r["batch"] for r in rows}) == 1 and rows[1]["pairs_per_call"] == 1
     assert [r["median_s"] for r in rows] == [60.0, 24.0, 30.0]
+
+
+def test_the_shared_recorder_skips_logs_and_stage_rows_and_records_a_silent_failure(tmp_path):
+    """``bench/record_rows.py``, which both scripts call: result rows only, and an error row for a process
+    that printed none."""
+    recorder = SCRIPT.parents[1] / "record_rows.py"
+    out, results = tmp_path / "out.txt", tmp_path / "results.jsonl"
+    out.write_text('log {"not": "json"\n{"stage": "encoder", "s": 7.0}\n{"median_s": 3.0, "batch": 2, "impl": "x"}\n')
+    common = ["--round", "2", "--batch", "ID", "--loadavg-before", "1 2 3"]
+    for impl, rc in (("ours", 0), ("theirs", 1)):
+        cmd = ["python3", str(recorder), str(out), str(results), "--impl", impl, "--rc", str(rc), *common]
+        subprocess.run(cmd, check=True, capture_output=True, timeout=60)
+        out.write_text("Traceback: no row\n")
+    rows = [json.loads(line) for line in open(results)]
+    assert rows[0] == {"median_s": 3.0, "pairs_per_call": 2, "round": 2, "impl": "ours", "batch": "ID", "rc": 0,
+                       "loadavg_before": "1 2 3"}  # fmt: skip
+    assert rows[1]["error"] == "exit 1, no JSON line" and rows[1]["impl"] == "theirs" and len(rows) == 2

@@ -57,30 +57,8 @@ pinned() {  # run "$@" pinned to $CPUS with the thread settings
 }
 
 record() {  # record ROUND IMPL RC STDOUT_FILE LOADAVG
-  python3 - "$@" "$RESULTS" "$BATCH" <<'PY'
-import json, sys
-rnd, impl, rc, out, load, results, batch = sys.argv[1:]
-rows = []
-for line in open(out):
-    line = line.strip()
-    if line.startswith("{"):
-        try:
-            d = json.loads(line)
-        except ValueError:
-            continue
-        if "stage" in d:
-            continue
-        rows.append(d)
-if not rows:
-    rows = [{"error": f"exit {rc}, no JSON line"}]
-with open(results, "a") as f:
-    for d in rows:
-        # the bench's own "batch" (pairs per call) must not replace this invocation's id
-        row = {("pairs_per_call" if k == "batch" else k): v for k, v in d.items() if k != "impl"}
-        d = {**row, "round": int(rnd), "impl": impl, "batch": batch, "rc": int(rc), "loadavg_before": load}
-        f.write(json.dumps(d) + "\n")
-        print(f"  {impl}: median_s={d.get('median_s')} peak_rss_gb={d.get('peak_rss_gb')} rc={rc}")
-PY
+  python3 "$HERE/../record_rows.py" "$4" "$RESULTS" --round "$1" --impl "$2" --rc "$3" --batch "$BATCH" \
+    --loadavg-before "$5"
 }
 
 echo "batch $BATCH: $ROUNDS rounds, size $SIZE, runs $RUNS, threads $THREADS (cpus $CPUS) -> $RESULTS"

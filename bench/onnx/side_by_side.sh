@@ -40,7 +40,7 @@ pinned() {
     OPENBLAS_NUM_THREADS="$THREADS" "$@"
 }
 
-one() {  # one ROUND IMPL CMD...: run, then append its last JSON line with the load averages to RESULTS
+one() {  # one ROUND IMPL CMD...: run, then append its result rows with the load averages to RESULTS
   local rnd=$1 impl=$2 before after rc
   shift 2
   before=$(cut -d' ' -f1-3 /proc/loadavg)
@@ -48,19 +48,8 @@ one() {  # one ROUND IMPL CMD...: run, then append its last JSON line with the l
   rc=$?
   after=$(cut -d' ' -f1-3 /proc/loadavg)
   (( rc == 0 )) || tail -5 "$TMP/$impl.err" >&2
-  python3 - "$rnd" "$impl" "$rc" "$TMP/$impl.out" "$before" "$after" "$RESULTS" "$BATCH" <<'PY'
-import json, sys
-rnd, impl, rc, out, before, after, results, batch = sys.argv[1:]
-rows = [json.loads(l) for l in open(out) if l.strip().startswith("{")]
-rows = [d for d in rows if "median_s" in d] or [{"error": f"exit {rc}, no JSON line"}]
-# the bench's own "batch" (pairs per call) must not replace this invocation's id
-row = {("pairs_per_call" if k == "batch" else k): v for k, v in rows[-1].items() if k != "impl"}
-d = {**row, "round": int(rnd), "impl": impl, "batch": batch, "rc": int(rc), "loadavg_before": before,
-     "loadavg_after": after}
-open(results, "a").write(json.dumps(d) + "\n")
-print(f"  {impl}: median_s={d.get('median_s')} run_s={d.get('run_s')} peak_rss_gb={d.get('peak_rss_gb')} "
-      f"load {before} -> {after} rc={rc}", flush=True)
-PY
+  python3 "$HERE/../record_rows.py" "$TMP/$impl.out" "$RESULTS" --round "$rnd" --impl "$impl" --rc "$rc" \
+    --batch "$BATCH" --loadavg-before "$before" --loadavg-after "$after"
 }
 
 echo "batch $BATCH: $ROUNDS round(s), size $SIZE, runs $RUNS, threads $THREADS (cpus $CPUS) -> $RESULTS"
