@@ -13,7 +13,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from spider_jax.config import SpiderConfig
-from spider_jax.models.layers import Conv2d, apply_rope, attention, gelu, make_stack, rope_tables, scan_stack
+from spider_jax.models.layers import Conv2d, apply_rope, attention, gelu, linear, make_stack, rope_tables, scan_stack
 
 
 def _ln(dim: int, rngs: nnx.Rngs) -> nnx.LayerNorm:
@@ -22,8 +22,8 @@ def _ln(dim: int, rngs: nnx.Rngs) -> nnx.LayerNorm:
 
 class Mlp(nnx.Module):
     def __init__(self, dim: int, hidden: int, *, rngs: nnx.Rngs):
-        self.fc1 = nnx.Linear(dim, hidden, rngs=rngs)
-        self.fc2 = nnx.Linear(hidden, dim, rngs=rngs)
+        self.fc1 = linear(dim, hidden, rngs=rngs)
+        self.fc2 = linear(hidden, dim, rngs=rngs)
 
     def __call__(self, x):
         return self.fc2(gelu(self.fc1(x)))
@@ -32,8 +32,8 @@ class Mlp(nnx.Module):
 class SelfAttention(nnx.Module):
     def __init__(self, dim: int, heads: int, *, rngs: nnx.Rngs):
         self.heads = heads
-        self.qkv = nnx.Linear(dim, 3 * dim, rngs=rngs)
-        self.proj = nnx.Linear(dim, dim, rngs=rngs)
+        self.qkv = linear(dim, 3 * dim, rngs=rngs)
+        self.proj = linear(dim, dim, rngs=rngs)
 
     def __call__(self, x, rope):
         b, n, c = x.shape
@@ -45,10 +45,10 @@ class SelfAttention(nnx.Module):
 class CrossAttention(nnx.Module):
     def __init__(self, dim: int, heads: int, *, rngs: nnx.Rngs):
         self.heads = heads
-        self.projq = nnx.Linear(dim, dim, rngs=rngs)
-        self.projk = nnx.Linear(dim, dim, rngs=rngs)
-        self.projv = nnx.Linear(dim, dim, rngs=rngs)
-        self.proj = nnx.Linear(dim, dim, rngs=rngs)
+        self.projq = linear(dim, dim, rngs=rngs)
+        self.projk = linear(dim, dim, rngs=rngs)
+        self.projv = linear(dim, dim, rngs=rngs)
+        self.proj = linear(dim, dim, rngs=rngs)
 
     def __call__(self, x, mem, rope_x, rope_mem):
         b, n, c = x.shape
@@ -109,7 +109,7 @@ class Backbone(nnx.Module):
             lambda r: EncoderBlock(cfg.enc_dim, cfg.enc_heads, cfg.mlp_ratio, rngs=r), cfg.enc_depth, rngs
         )
         self.enc_norm = _ln(cfg.enc_dim, rngs)
-        self.decoder_embed = nnx.Linear(cfg.enc_dim, cfg.dec_dim, rngs=rngs)
+        self.decoder_embed = linear(cfg.enc_dim, cfg.dec_dim, rngs=rngs)
 
         def dec_block(r):
             return DecoderBlock(cfg.dec_dim, cfg.dec_heads, cfg.mlp_ratio, rngs=r)

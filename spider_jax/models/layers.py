@@ -9,6 +9,8 @@ float32.
 
 from __future__ import annotations
 
+import functools
+import math
 from collections.abc import Callable
 
 import jax
@@ -87,6 +89,39 @@ def set_bn_mode(model: nnx.Module, mode: str) -> None:
             module.mode = mode
 
 
+_LECUN_NORMAL = jax.nn.initializers.lecun_normal()
+_TRUNCATED_STD = 0.87962566103423978  # the stddev of a standard normal truncated to (-2, 2), as jax's
+
+
+@functools.partial(jax.jit, static_argnums=2)
+def _first(draw, stddev, shape):
+    return draw[: math.prod(shape)].reshape(shape) * stddev
+
+
+def lecun_normal_init(key, shape, dtype=jnp.float32):
+    """``jax.nn.initializers.lecun_normal()(key, shape, dtype)`` (flax's default kernel initialiser), value
+    for value, in a fraction of the compilations. Outside ``jit`` jax compiles the truncated-normal draw once
+    per parameter shape (~0.27 s each on XLA:CPU: ~40 s for the ~180 shapes of the tiny model, in every
+    process that builds one). With the partitionable threefry (jax's default), element ``i`` of a draw
+    depends on the key and ``i`` only, so the ``n`` values of a shape are the first ``n`` of a draw of the
+    next power of two: one compiled draw per power of two (checked bit for bit against jax's in
+    ``tests/test_layers.py``). One module-level function, so that modules built with it compare equal."""
+    shape = tuple(int(d) for d in shape)
+    n = math.prod(shape)
+    if len(shape) < 2 or n == 0 or not jax.config.jax_threefry_partitionable:
+        return _LECUN_NORMAL(key, shape, dtype)
+    # jax's variance_scaling(1.0, "fan_in", "truncated_normal", in_axis=-2, out_axis=-1), same arithmetic
+    fan_in = shape[-2] * (n / shape[-2] / shape[-1] / 1)
+    stddev = jnp.sqrt(jnp.array(1.0 / fan_in, dtype=dtype)) / jnp.array(_TRUNCATED_STD, dtype)
+    draw = jax.random.truncated_normal(key, -2, 2, (1 << (n - 1).bit_length(),), dtype)
+    return _first(draw, stddev, shape)
+
+
+def linear(din: int, dout: int, *, rngs: nnx.Rngs, use_bias: bool = True) -> nnx.Linear:
+    """``nnx.Linear`` with its default initialisation, drawn by :func:`lecun_normal_init`."""
+    return nnx.Linear(din, dout, use_bias=use_bias, kernel_init=lecun_normal_init, rngs=rngs)
+
+
 class Conv2d(nnx.Module):
     """2-D convolution on NHWC maps with ``kernel [kh, kw, cin / groups, cout]`` (Flax layout).
 
@@ -100,8 +135,7 @@ class Conv2d(nnx.Module):
                  stride: int = 1):  # fmt: skip
         if groups not in (1, cin) or (groups == cin and cout != cin):
             raise ValueError("only dense or depthwise (groups == cin == cout) convolutions are supported")
-        init = nnx.initializers.lecun_normal()
-        self.kernel = nnx.Param(init(rngs.params(), (k, k, cin // groups, cout), jnp.float32))
+        self.kernel = nnx.Param(lecun_normal_init(rngs.params(), (k, k, cin // groups, cout), jnp.float32))
         self.bias = nnx.Param(jnp.zeros((cout,), jnp.float32)) if bias else None
         self.k, self.groups, self.stride = k, groups, stride
         self.dtype = None  # compute dtype (spider_jax.models.policy); None = float32

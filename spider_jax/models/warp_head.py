@@ -17,6 +17,7 @@ from flax import nnx
 
 from spider_jax.config import SCALES, SpiderConfig
 from spider_jax.geometry.coords import linspace_centres, normalized_grid
+from spider_jax.models import layers as L
 from spider_jax.models.layers import BatchNorm, at_least_f32, attention, call, conv, gelu, make_stack, scan_stack
 from spider_jax.ops.correlation import local_correlation
 from spider_jax.ops.linalg import METHODS, spd_solve
@@ -86,11 +87,11 @@ class MatchBlock(nnx.Module):
     def __init__(self, dim: int, heads: int, *, rngs: nnx.Rngs):
         self.heads = heads
         self.norm1 = nnx.LayerNorm(dim, epsilon=1e-5, rngs=rngs)
-        self.qkv = nnx.Linear(dim, 3 * dim, use_bias=False, rngs=rngs)
-        self.proj = nnx.Linear(dim, dim, rngs=rngs)
+        self.qkv = L.linear(dim, 3 * dim, use_bias=False, rngs=rngs)
+        self.proj = L.linear(dim, dim, rngs=rngs)
         self.norm2 = nnx.LayerNorm(dim, epsilon=1e-5, rngs=rngs)
-        self.fc1 = nnx.Linear(dim, 4 * dim, rngs=rngs)
-        self.fc2 = nnx.Linear(4 * dim, dim, rngs=rngs)
+        self.fc1 = L.linear(dim, 4 * dim, rngs=rngs)
+        self.fc2 = L.linear(4 * dim, dim, rngs=rngs)
 
     def __call__(self, x):
         b, n, c = x.shape
@@ -105,7 +106,7 @@ class EmbeddingDecoder(nnx.Module):
     def __init__(self, cfg: SpiderConfig, *, rngs: nnx.Rngs):
         dim = cfg.gp_dim + cfg.proj_dims[0]
         self.blocks = make_stack(lambda r: MatchBlock(dim, cfg.tf_heads, rngs=r), cfg.tf_depth, rngs)
-        self.to_out = nnx.Linear(dim, cfg.cls_res**2 + 1, rngs=rngs)
+        self.to_out = L.linear(dim, cfg.cls_res**2 + 1, rngs=rngs)
         self.remat = False  # recompute each block in the backward pass (spider_jax.models.policy)
 
     def __call__(self, gp_posterior, feats):
