@@ -54,9 +54,9 @@ def test_gpu_run_dry_run(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     rows = [json.loads(line) for line in (tmp_path / "results.jsonl").read_text().splitlines()]
     status = {r["measurement"]: r for r in rows if "status" in r and "rc" in r}
-    for name in ("parity_gpu", "infer_bfloat16", "infer_float32", "infer_official", "train_default"):
+    for name in ("parity_gpu", "infer_bfloat16", "infer_float32", "train_default"):
         assert status[name]["status"] == "ok", (name, status.get(name, {}).get("log_tail"))
-    assert status["compat"]["status"] == status["train_float32"]["status"] == "skipped"
+    assert {status[k]["status"] for k in ("compat", "train_float32", "infer_official")} == {"skipped"}
     assert "official_float32" in status  # ok with the official sources and torch, else skipped
     env_row = next(r for r in rows if r["measurement"] == "env")
     assert env_row["backend"] == "cpu" and env_row["versions"]["jax"]
@@ -64,7 +64,7 @@ def test_gpu_run_dry_run(tmp_path):
 
     assert status["parity_gpu"]["failed"] == 0 and status["parity_gpu"]["compared"] > 0
     assert 0 <= status["parity_gpu"]["worst_error_over_tolerance"] <= 1
-    for precision in ("float32", "official", "bfloat16"):
+    for precision in ("float32", "bfloat16"):
         (inf,) = [r for r in rows if r["measurement"] == f"infer_{precision}" and "rc" not in r]
         assert inf["precision"] == precision and inf["batch"] == 1 and inf["size"] == [64, 64]
         assert inf["pairs_per_s"] > 0 and inf["compile_s"] > 0 and inf["xla_temp_bytes"] > 0

@@ -28,8 +28,9 @@
 #               script (bench/gpu/official_src/{spider,mast3r}, or OFFICIAL_SRC), never committed
 #
 # --dry-run: the same steps on CPU at tiny sizes (micro widths, 64x64 / 32x32, 1 run) into OUT_DIR, without
-# installing anything, without the compat step (.ci/run runs that subset) and without train_float32 (the
-# train_default code path at another precision); tests/test_compat.py runs it.
+# installing anything, without the compat step (.ci/run runs that subset), without train_float32 (the
+# train_default code path at another precision) and without infer_official (infer_float32's at another
+# precision); tests/test_compat.py runs it.
 # Environment: PYTHON (default python3), BUDGET_S, COMPAT_S, SKIP_COMPAT, SCALE (timeout multiplier; dry run
 # 5), JAX_CACHE_DIR (persistent compilation cache, default .cache/jax_cache), TRAIN_BATCH (default 16),
 # MAX_BATCH (cap of the largest inference batch, default 64), OFFICIAL_SRC, OFFICIAL_PYTHON.
@@ -174,7 +175,12 @@ else
   echo "official sources ($OFFICIAL_SRC/spider) or torch missing: official steps skipped" >"$DEST/logs/official.log"
   "$PY" "$HERE/collect.py" step "$RES" official_float32 skipped 0 0 "$DEST/logs/official.log"
 fi
-step infer_official 150 40 bench official
+if [ "$DRY" = 0 ]; then
+  step infer_official 150 40 bench official
+else  # infer_float32's code path with --precision official (tests/test_policy.py checks that precision)
+  echo "dry run: infer_official is infer_float32 with --precision official" >"$DEST/logs/infer_official.log"
+  "$PY" "$HERE/collect.py" step "$RES" infer_official skipped 0 0 "$DEST/logs/infer_official.log"
+fi
 if [ "$DRY" = 0 ]; then  # for the record: parity with float32 matmuls at the default precision (TF32 on GPUs)
   parity_tf32() { JAX_COMPILATION_CACHE_DIR="$CACHE" "$PY" -m spider_jax.parity tests/data/micro.npz --mode both; }
   export -f parity_tf32
