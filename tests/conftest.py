@@ -58,14 +58,20 @@ def micro_model(micro_meta):
     return fixture_model(micro_meta)
 
 
-# The files that take longest (measured: CI's --durations), first: `pytest -n 2 --dist loadfile` hands whole
-# files to its two workers in collection order, so a long file collected last (test_train_mesh.py sorts
-# late) would run alone at the end while the other worker idles. Longest first keeps both busy to the end.
+# The files that take longest (measured: a full run's --durations=0, summed per file), first: `pytest -n 2 --dist
+# loadfile` hands whole files to its two workers in this order (pytest_configure turns off xdist's own reorder,
+# which sorts files by their number of tests and so ran the one-test test_train_mesh.py, ~5 min, alone at the
+# end while the other worker idled). Longest first keeps both busy to the end.
 LONGEST_FIRST = (
-    "test_aot.py", "test_train.py", "test_compat.py", "test_sharding.py", "test_model.py", "test_policy.py",
-    "test_parity.py", "test_train_mesh.py", "test_encode_once.py", "test_export.py", "test_calibrate_distributed.py",
-    "test_eval_distributed.py", "test_calibrate.py", "test_api.py",
+    "test_model.py", "test_train.py", "test_policy.py", "test_aot.py", "test_compat.py", "test_train_mesh.py",
+    "test_encode_once.py", "test_parity.py", "test_api.py", "test_eval_distributed.py", "test_calibrate.py",
+    "test_sharding.py", "test_convert.py", "test_eval.py", "test_export.py",
 )  # fmt: skip
+
+
+def pytest_configure(config):
+    if hasattr(config.option, "loadscopereorder"):  # pytest-xdist: keep the order of LONGEST_FIRST
+        config.option.loadscopereorder = False
 
 
 def pytest_collection_modifyitems(config, items):
