@@ -101,11 +101,11 @@ def _first(draw, stddev, shape):
 def lecun_normal_init(key, shape, dtype=jnp.float32):
     """``jax.nn.initializers.lecun_normal()(key, shape, dtype)`` (flax's default kernel initialiser), value
     for value, in a fraction of the compilations. Outside ``jit`` jax compiles the truncated-normal draw once
-    per parameter shape (~0.27 s each on XLA:CPU: ~40 s for the ~180 shapes of the tiny model, in every
+    per parameter shape (~0.27 s each on XLA:CPU: ~40 s for the ~150 shapes of the tiny model, in every
     process that builds one). With the partitionable threefry (jax's default), element ``i`` of a draw
     depends on the key and ``i`` only, so the ``n`` values of a shape are the first ``n`` of a draw of the
     next power of two: one compiled draw per power of two (checked bit for bit against jax's in
-    ``tests/test_layers.py``). One module-level function, so that modules built with it compare equal."""
+    ``tests/test_init.py``). One module-level function, so that modules built with it compare equal."""
     shape = tuple(int(d) for d in shape)
     n = math.prod(shape)
     if len(shape) < 2 or n == 0 or not jax.config.jax_threefry_partitionable:
