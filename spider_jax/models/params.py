@@ -177,8 +177,9 @@ def init_leaf(cfg: SpiderConfig, path: tuple, *, seed: int = 0, dtype: LeafDtype
 
     Draws flax's default initialiser with numpy, one generator per parameter (seeded by ``seed`` and the
     path), so no XLA compilation is needed (``SPIDER(cfg, rngs=nnx.Rngs(seed))`` compiles a
-    truncated-normal kernel per distinct shape). Its value depends only on ``seed`` and ``path``; a
-    bfloat16 leaf is the float32 one rounded to bfloat16, and no float32 copy of it is made.
+    truncated-normal draw per power of two of the kernel sizes: ``layers.lecun_normal_init``). Its value
+    depends only on ``seed`` and ``path``; a bfloat16 leaf is the float32 one rounded to bfloat16, and no
+    float32 copy of it is made.
     """
     want = shape_table(cfg)[path]
     if path[-1] not in _INIT:
