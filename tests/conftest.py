@@ -20,15 +20,18 @@ if _CACHE:
 
 # Compile-only subprocesses (the AOT tool's memory and collective read-outs, which never run the program)
 # compile at XLA:CPU's backend (LLVM) optimisation level 0: the same HLO program, partitioning, collectives
-# and memory plan (checked: the same temporaries to the byte) in ~55% of the CPU time. Programs that run
-# keep XLA's defaults: at level 0 the tiny warp-head train step's gradient came out NaN where the default
-# build's is finite, so level 0 is not the program users run.
+# and memory plan (checked: the same temporaries to the byte) in ~55% of the CPU time. So do the subprocesses
+# of the tests that compare one program built two ways, both at level 0 (the 4x2 mesh train step against one
+# device, two eval processes against one): what they check is the partitioning, which is the same HLO at
+# every backend level; the tiny train.py run took 81 s instead of 106 s, losses equal to ~1e-7. Every other
+# program that runs keeps XLA's defaults, the build users run (level 0 once gave a NaN gradient that the
+# default build hides: tests/test_nan_hazard.py).
 COMPILE_ONLY_XLA_FLAGS = "--xla_backend_optimization_level=0"
 
 
 def xla_flags(devices: int | None = None, *, compile_only: bool = False) -> str:
     """``XLA_FLAGS`` for a test's subprocess: ``devices`` fake CPU devices, and for a process that only
-    compiles, :data:`COMPILE_ONLY_XLA_FLAGS`."""
+    compiles, or one side of a comparison whose other side is built the same way, :data:`COMPILE_ONLY_XLA_FLAGS`."""
     flags = [COMPILE_ONLY_XLA_FLAGS] if compile_only else []
     flags += [f"--xla_force_host_platform_device_count={devices}"] if devices else []
     return " ".join(flags)

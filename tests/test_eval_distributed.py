@@ -19,15 +19,17 @@ import pytest
 
 from spider_jax.testing import layouts as S
 
-from .conftest import DATA
+from .conftest import DATA, xla_flags
 from .workers.processes import free_port, run_processes
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _env(devices: int) -> dict[str, str]:
+    """Both sides of each comparison at XLA:CPU's backend level 0 (conftest.xla_flags: the same partitioned
+    HLO in less compile time)."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_")}
-    return env | {"XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}", "PYTHONPATH": str(ROOT)}
+    return env | {"XLA_FLAGS": xla_flags(devices, compile_only=True), "PYTHONPATH": str(ROOT)}
 
 
 @pytest.mark.slow

@@ -15,11 +15,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from .conftest import xla_flags
+
 REPO = Path(__file__).resolve().parents[1]
 
 
 def _run(workdir: Path, *args: str) -> dict[str, list[float]]:
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=8", "PYTHONPATH": str(REPO)}
+    # Both runs at XLA:CPU's backend level 0 (conftest.xla_flags): the same partitioned HLO, ~25 s less compile
+    # a run; the default build's train step runs in tests/test_train.py.
+    env = {**os.environ, "XLA_FLAGS": xla_flags(8, compile_only=True), "PYTHONPATH": str(REPO)}
     cmd = [sys.executable, str(REPO / "train.py"), "--config", "warp_head_tiny", "--workdir", str(workdir),
            "--steps", "2", *args, "data.batch_size=8", "log_every=1"]  # fmt: skip
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
