@@ -11,21 +11,25 @@ import pytest
 # One persistent XLA compilation cache for the whole run (both pytest-xdist workers and the subprocesses the
 # tests start inherit it): the tiny model's programs are compiled by many tests in several processes, and an
 # identical program is compiled once. The cache key is the program, its options and the jax version, so a
-# stale entry is never used for changed code. SPIDER_TEST_JAX_CACHE="" turns it off.
+# stale entry is never used for changed code. SPIDER_TEST_JAX_CACHE="" turns it off. Every program is cached,
+# not only those that compile for over a second (jax's default): building the tiny model compiles ~20 small
+# initialisers, 11.0 s in a fresh process, 4.3 s when they come from the cache.
 _CACHE = os.environ.setdefault(
     "SPIDER_TEST_JAX_CACHE", str(Path(__file__).resolve().parents[1] / ".cache" / "jax_test_cache")
 )
 if _CACHE:
     os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _CACHE)
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 
 # Compile-only subprocesses (the AOT tool's memory and collective read-outs, which never run the program)
 # compile at XLA:CPU's backend (LLVM) optimisation level 0: the same HLO program, partitioning, collectives
 # and memory plan (checked: the same temporaries to the byte) in ~55% of the CPU time. So do the subprocesses
 # of the tests that compare one program built two ways, both at level 0 (the 4x2 mesh train step against one
 # device, two eval processes against one): what they check is the partitioning, which is the same HLO at
-# every backend level; the tiny train.py run took 81 s instead of 106 s, losses equal to ~1e-7. Every other
-# program that runs keeps XLA's defaults, the build users run (level 0 once gave a NaN gradient that the
-# default build hides: tests/test_nan_hazard.py).
+# every backend level; the tiny train.py run took 81 s instead of 106 s, losses equal to ~1e-7. So does the
+# Python 3.12 subset in .ci/run (it checks the Python layer; this suite runs the same jax's default build).
+# Every other program that runs keeps XLA's defaults, the build users run (level 0 once gave a NaN gradient
+# that the default build hides: tests/test_nan_hazard.py).
 COMPILE_ONLY_XLA_FLAGS = "--xla_backend_optimization_level=0"
 
 
