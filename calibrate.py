@@ -33,6 +33,13 @@ def parse_args(argv=None):
     ap.add_argument("--config", help="SpiderConfig/fixture JSON or 'tiny' for --random-weights")
     ap.add_argument("--pairs", default="exhaustive", help="exhaustive | sequential:K | retrieval:K")
     ap.add_argument("--mapper", default="incremental", choices=("incremental", "global"))
+    ap.add_argument(
+        "--mapper-option",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="a pycolmap mapper option, as COLMAP's --Mapper.NAME (repeatable), e.g. init_min_tri_angle=8",
+    )
     ap.add_argument("--camera-model", default="SIMPLE_RADIAL", choices=("PINHOLE", "SIMPLE_RADIAL", "OPENCV"))
     ap.add_argument("--camera-mode", default="auto", choices=("auto", "single", "per-folder", "per-image"),
                     help="which images share a camera: auto (EXIF make/model/focal and size; without EXIF, "
@@ -87,6 +94,7 @@ def main(argv=None) -> int:
             min_conf=args.min_conf,
             batch=args.batch or n_dev, seed=args.seed, progress=not args.no_progress, config=extra,
             max_error=args.max_error, rematch=args.rematch, min_registered=args.min_registered,
+            mapper_options=tuple(args.mapper_option),
         )  # fmt: skip
         summary = calibrate(args.images, args.out, matcher, options)
     except (CalibrationError, ValueError, OSError, ImportError) as e:

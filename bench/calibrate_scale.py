@@ -156,12 +156,13 @@ def run_one(args) -> dict:
     tag = f"{args.matcher}_{args.pairs.replace(':', '')}_{args.mapper}" + (f"_cell{cell:g}" if cell is not None else "")
     out = os.path.join(args.workdir, f"out_{args.views}_{tag}")
     row = {"matcher": args.matcher, "views": args.views, "pairs_spec": args.pairs, "mapper": args.mapper,
-           "size": args.size, "step": args.step, "cell": cell}  # fmt: skip
+           "size": args.size, "step": args.step, "cell": cell, "mapper_options": args.mapper_option}  # fmt: skip
     t0 = time.perf_counter()
     try:
         s = pipeline.calibrate(
             img_dir, out, matcher, pairs=args.pairs, mapper=args.mapper, camera_model="PINHOLE", single_camera=True,
             gt_dir=gt, batch=args.batch, progress=False, config=extra, rematch=True, cell=cell,
+            mapper_options=tuple(args.mapper_option),
         )  # fmt: skip
         sc = s["scores"]
         row |= {"registered": s["registered"], "registered_frac": s["registered"] / args.views, "n_pairs": s["n_pairs"]}
@@ -255,7 +256,8 @@ def table(rows) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         sec, rss = r.get("seconds", {}), r.get("peak_rss_mb", {})
-        cells = [r["matcher"], r["pairs_spec"], r["mapper"], r["views"], r.get("n_pairs", "-")]
+        mapper = " ".join([r["mapper"], *r.get("mapper_options", [])])
+        cells = [r["matcher"], r["pairs_spec"], mapper, r["views"], r.get("n_pairs", "-")]
         cells += [f"{sec[k]:.1f} / {rss.get(k, 0):.0f}" if k in sec else "-" for k in STAGES]
         cells += [
             f"{sec['total']:.0f}" if "total" in sec else "-",
@@ -277,6 +279,7 @@ def main(argv=None) -> int:
     ap.add_argument("--matcher", default="oracle", choices=("oracle", "sift"))
     ap.add_argument("--pairs", default="sequential:5")
     ap.add_argument("--mapper", default="global", choices=("incremental", "global"))
+    ap.add_argument("--mapper-option", action="append", default=[], metavar="NAME=VALUE", help="as calibrate.py's")
     ap.add_argument("--size", default="144x192", help="HxW of the rendered views")
     ap.add_argument("--step", type=float, default=0.5, help="corridor length between views")
     ap.add_argument("--seed", type=int, default=0)

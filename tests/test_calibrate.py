@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 
 import numpy as np
 import pytest
@@ -235,8 +236,18 @@ def test_oracle_global_mapper_and_resume(scene, tmp_path, mapper):
         def match_pairs(self, pairs, keys=None):
             raise AssertionError("re-mapping must not re-match")
 
-    again = calibrate(root / "images", out, NeverCalled(s, stride=2), mapper="incremental", **kw)
+    again = calibrate(root / "images", out, NeverCalled(s, stride=2), mapper="incremental",
+                      mapper_options=("init_min_tri_angle=8",), **kw)  # fmt: skip
     assert again["pairs_from_cache"] == 28 and again["registered"] == 8
+    assert again["config"]["mapper_options"] == ["init_min_tri_angle=8"]
+    # Mapper settings reach pycolmap (no initial pair has 10^6 inliers, even relaxed): no model, and the
+    # matches stay; a bad one fails before the matching.
+    with pytest.raises(CalibrationError, match="built no model"):
+        calibrate(root / "images", out, NeverCalled(s, stride=2), mapper="incremental",
+                  mapper_options=("mapper.init_min_num_inliers=1000000",), **kw)  # fmt: skip
+    with pytest.raises(CalibrationError, match="no such option; did you mean mapper.init_min_tri_angle"):
+        calibrate(root / "images", out, NeverCalled(s, stride=2), mapper_options=("init_min_tri_angel=8",), **kw)
+    assert len([f for f in os.listdir(out / "matches") if f.endswith(".npz")]) == 28
     # Another matcher configuration refuses the cached matches.
     with pytest.raises(CalibrationError, match="another matcher configuration"):
         calibrate(root / "images", out, OracleMatcher(s, stride=1), **kw)
@@ -366,6 +377,34 @@ def _write_png(path, image):
 
     os.makedirs(os.path.dirname(path), exist_ok=True)
     Image.fromarray(image).save(path)
+
+
+@needs_pycolmap
+def test_mapper_options_are_typed_and_checked():
+    """``--mapper-option NAME=VALUE``: a pipeline option or a nested group's, by plain or dotted name, parsed
+    as the option's type; our own settings are overridable; anything else is a clear error."""
+    from spider_jax.sfm.mapping import mapper_options
+
+    o = mapper_options("incremental", 100, settings=("init_min_tri_angle=8", "mapper.abs_pose_min_num_inliers=15",
+                                                     "multiple_models=false", "min_num_matches=30"))  # fmt: skip
+    assert (o.mapper.init_min_tri_angle, o.mapper.abs_pose_min_num_inliers) == (8.0, 15)
+    assert o.multiple_models is False and o.min_num_matches == 30
+    assert mapper_options("incremental", 100).min_num_matches == 15  # ours, without settings
+    g = mapper_options("global", 100, settings=("min_model_size=5", "random_seed=7"))
+    assert (g.min_model_size, g.random_seed) == (5, 7)
+    bad = {
+        "init_min_tri_angel=8": "no such option; did you mean mapper.init_min_tri_angle",
+        "init_min_tri_angle=wide": "'wide' is not a float",
+        "multiple_models=maybe": "'maybe' is not a bool",
+        "abs_pose_min_num_inliers=1.5": "'1.5' is not an int",
+        "mapper=3": "IncrementalMapperOptions options cannot be set",
+        "image_names=a.png": "list options cannot be set",
+        "ba_local_backend.name=x": "'ba_local_backend' is not an option group",
+        "init_min_tri_angle": "expected NAME=VALUE",
+    }
+    for setting, message in bad.items():
+        with pytest.raises(CalibrationError, match=re.escape(message)):
+            mapper_options("incremental", 100, settings=(setting,))
 
 
 def test_bad_input_folders(tmp_path):

@@ -5,8 +5,10 @@ adjustment), the largest model kept and written atomically as ``sparse/0`` in bi
 
 from __future__ import annotations
 
+import difflib
 import os
 import shutil
+from collections.abc import Sequence
 
 from spider_jax.io import replace_dir
 from spider_jax.sfm import CalibrationError
@@ -15,31 +17,114 @@ from spider_jax.sfm.database import require_pycolmap
 MAPPERS = ("incremental", "global")
 
 
-def run_mapper(db_path, image_dir, work_dir, *, mapper="incremental", n_images: int, seed: int = 0,
-               num_threads: int = -1, min_num_matches: int = 15):  # fmt: skip
-    """Run the mapper into ``work_dir`` (deleted first); returns the reconstruction with most images.
+def mapper_options(mapper: str, n_images: int, seed: int = 0, num_threads: int = -1, min_num_matches: int = 15,
+                   settings: Sequence[str] = ()):  # fmt: skip
+    """pycolmap's options of ``mapper`` (``IncrementalPipelineOptions`` / ``GlobalPipelineOptions``): ours,
+    then ``settings``, ``NAME=VALUE`` strings that COLMAP's command line would take as ``--Mapper.NAME``.
+
+    ``NAME`` is an attribute of the pipeline options or of one of its nested option groups (``mapper``,
+    ``triangulation``, ...), found in that order; a dotted ``group.NAME`` picks the group. ``VALUE`` is parsed
+    as the option's type: bool (true/false/1/0), int, float or string. Settings win over ours
+    (``min_model_size``, ``min_num_matches``, ...).
 
     Raises:
-      CalibrationError: no model, or the largest registers fewer than two images.
+      CalibrationError: an unknown mapper or option name (with the closest names), an option that is not
+        a number, bool or string, or a value that is not of its type.
     """
     pycolmap = require_pycolmap()
     if mapper not in MAPPERS:
         raise CalibrationError(f"--mapper {mapper!r}: use one of {MAPPERS}")
-    shutil.rmtree(work_dir, ignore_errors=True)
-    os.makedirs(work_dir)
-    pycolmap.set_random_seed(seed)
     if mapper == "incremental":
         options = pycolmap.IncrementalPipelineOptions()
-        options.min_model_size = min(options.min_model_size, max(2, n_images // 2))
         options.ba_refine_principal_point = False
-        fn = pycolmap.incremental_mapping
     else:
         options = pycolmap.GlobalPipelineOptions()
-        options.min_model_size = min(options.min_model_size, max(2, n_images // 2))
-        fn = pycolmap.global_mapping
+    options.min_model_size = min(options.min_model_size, max(2, n_images // 2))
     options.random_seed = seed
     options.num_threads = num_threads
     options.min_num_matches = min_num_matches
+    for setting in settings:
+        _set_option(options, mapper, setting)
+    return options
+
+
+_SCALARS = (bool, int, float, str)
+
+
+def _fields(obj) -> dict:
+    """The public data attributes of a pybind options object."""
+    values = {name: getattr(obj, name) for name in dir(obj) if not name.startswith("_")}
+    return {name: v for name, v in values.items() if not callable(v)}
+
+
+def _is_group(value) -> bool:
+    """A nested options object (not a scalar, an enum, a list or a set)."""
+    return not isinstance(value, (*_SCALARS, list, set, tuple)) and not hasattr(type(value), "__members__")
+
+
+def _set_option(options, mapper: str, setting: str) -> None:
+    name, sep, text = setting.partition("=")
+    name, text = name.strip(), text.strip()
+    where = f"--mapper-option {setting!r} ({mapper} mapper)"
+    if not sep or not name:
+        raise CalibrationError(f"{where}: expected NAME=VALUE, e.g. init_min_tri_angle=8")
+    *path, leaf = name.split(".")
+    target = options
+    for group in path:
+        if not hasattr(target, group) or not _is_group(getattr(target, group)):
+            raise CalibrationError(f"{where}: {group!r} is not an option group")
+        target = getattr(target, group)
+    if not path and not hasattr(options, leaf):  # a nested group's option, by its plain name
+        groups = [v for v in _fields(options).values() if _is_group(v) and hasattr(v, leaf)]
+        if groups:
+            target = groups[0]
+    if not hasattr(target, leaf):
+        known = _option_names(options)
+        close = difflib.get_close_matches(name, known, n=3, cutoff=0.6)
+        hint = f"; did you mean {', '.join(close)}?" if close else ""
+        raise CalibrationError(f"{where}: no such option{hint} ({len(known)} options: python -c \"import pycolmap; "
+                               f"print(pycolmap.{type(options).__name__}().summary())\")")  # fmt: skip
+    current = getattr(target, leaf)
+    if not isinstance(current, _SCALARS):
+        raise CalibrationError(f"{where}: {type(current).__name__} options cannot be set from the command line")
+    try:
+        if isinstance(current, bool):
+            low = text.lower()
+            if low not in ("true", "false", "1", "0"):
+                raise ValueError(text)
+            value = low in ("true", "1")
+        else:
+            value = type(current)(text)
+        setattr(target, leaf, value)
+    except (ValueError, TypeError) as e:
+        kind = type(current).__name__
+        raise CalibrationError(f"{where}: {text!r} is not {'an' if kind == 'int' else 'a'} {kind} ({e})") from None
+
+
+def _option_names(options, prefix: str = "") -> list[str]:
+    names = []
+    for name, value in _fields(options).items():
+        if isinstance(value, _SCALARS):
+            names.append(prefix + name)
+        elif not prefix and _is_group(value):  # one level of groups
+            names += _option_names(value, f"{name}.")
+    return names
+
+
+def run_mapper(db_path, image_dir, work_dir, *, mapper="incremental", n_images: int, seed: int = 0,
+               num_threads: int = -1, min_num_matches: int = 15, settings: Sequence[str] = ()):  # fmt: skip
+    """Run the mapper into ``work_dir`` (deleted first); returns the reconstruction with most images.
+    ``settings``: :func:`mapper_options`.
+
+    Raises:
+      CalibrationError: a bad setting, no model, or the largest registers fewer than two images.
+    """
+    pycolmap = require_pycolmap()
+    options = mapper_options(mapper, n_images, seed, num_threads, min_num_matches, settings)
+    fn = pycolmap.incremental_mapping if mapper == "incremental" else pycolmap.global_mapping
+    shutil.rmtree(work_dir, ignore_errors=True)
+    os.makedirs(work_dir)
+    pycolmap.set_random_seed(seed)
     models = fn(str(db_path), str(image_dir), str(work_dir), options)
     models = [m for m in models.values() if m.num_reg_images() > 0]
     if not models:

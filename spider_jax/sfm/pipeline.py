@@ -59,6 +59,8 @@ class CalibrationOptions:
       rematch: delete the match cache first.
       min_registered: fewer registered images (at most the number of images) is a failure, not a model: a
         two-view model is what spurious matches that pass verification typically give.
+      mapper_options: ``NAME=VALUE`` settings of pycolmap's mapper options
+        (:func:`spider_jax.sfm.mapping.mapper_options`), checked before matching.
     """
 
     pairs: str = "exhaustive"
@@ -78,6 +80,7 @@ class CalibrationOptions:
     max_error: float = 4.0
     rematch: bool = False
     min_registered: int = 3
+    mapper_options: tuple[str, ...] = ()
 
 
 def default_cell(matcher_name: str, width: int, height: int) -> float:
@@ -205,6 +208,10 @@ def _images(run: _Run, main: bool) -> list[ImageInfo]:
             require_pycolmap()
         images = list_images(run.image_dir)
         run.camera_groups = camera_groups(images, _camera_mode(opts), opts.intrinsics)
+        if main:  # a bad mapper setting fails now, not after the matching
+            from spider_jax.sfm.mapping import mapper_options
+
+            mapper_options(opts.mapper, len(images), settings=opts.mapper_options)
     if opts.gt_dir is not None and not os.path.isdir(opts.gt_dir):
         raise CalibrationError(f"--gt {opts.gt_dir}: not a directory")
     os.makedirs(out_dir, exist_ok=True)
@@ -343,7 +350,13 @@ def _mapping(run: _Run, db_path: str, ver: dict, db: _Database):
     with run.timed("mapping"):
         try:
             rec, n_models = run_mapper(
-                db_path, run.image_dir, work, mapper=run.opts.mapper, n_images=len(run.images), seed=run.opts.seed
+                db_path,
+                run.image_dir,
+                work,
+                mapper=run.opts.mapper,
+                n_images=len(run.images),
+                seed=run.opts.seed,
+                settings=run.opts.mapper_options,
             )
         except CalibrationError as e:
             shutil.rmtree(work, ignore_errors=True)
@@ -404,6 +417,7 @@ def _summary(run: _Run, rec, registered: set[str], counts: dict, cells: list[flo
         "config": {
             "pairs": opts.pairs,
             "mapper": opts.mapper,
+            "mapper_options": list(opts.mapper_options),
             "camera_model": opts.camera_model,
             "camera_mode": _camera_mode(opts),
             "cell": cells[0] if len(set(cells)) == 1 else "per image",
