@@ -392,6 +392,7 @@ def test_mapper_options_are_typed_and_checked():
     assert mapper_options("incremental", 100).min_num_matches == 15  # ours, without settings
     g = mapper_options("global", 100, settings=("min_model_size=5", "random_seed=7"))
     assert (g.min_model_size, g.random_seed) == (5, 7)
+    assert str(mapper_options("incremental", 100, settings=("snapshot_path=/tmp/snaps",)).snapshot_path) == "/tmp/snaps"
     bad = {
         "init_min_tri_angel=8": "no such option; did you mean mapper.init_min_tri_angle",
         "init_min_tri_angle=wide": "'wide' is not a float",
@@ -400,6 +401,8 @@ def test_mapper_options_are_typed_and_checked():
         "mapper=3": "IncrementalMapperOptions options cannot be set",
         "image_names=a.png": "list options cannot be set",
         "ba_local_backend.name=x": "'ba_local_backend' is not an option group",
+        "snapshot_path.name=x": "'snapshot_path' is not an option group",  # a path, not a group
+        "name=x": "no such option",
         "init_min_tri_angle": "expected NAME=VALUE",
     }
     for setting, message in bad.items():

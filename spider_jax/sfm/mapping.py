@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import difflib
 import os
+import pathlib
 import shutil
 from collections.abc import Sequence
 
@@ -48,7 +49,7 @@ def mapper_options(mapper: str, n_images: int, seed: int = 0, num_threads: int =
     return options
 
 
-_SCALARS = (bool, int, float, str)
+_SCALARS = (bool, int, float, str, os.PathLike)  # what a command-line string can set
 
 
 def _fields(obj) -> dict:
@@ -58,7 +59,7 @@ def _fields(obj) -> dict:
 
 
 def _is_group(value) -> bool:
-    """A nested options object (not a scalar, an enum, a list or a set)."""
+    """A nested options object (not a scalar, a path, an enum, a list or a set)."""
     return not isinstance(value, (*_SCALARS, list, set, tuple)) and not hasattr(type(value), "__members__")
 
 
@@ -75,9 +76,11 @@ def _set_option(options, mapper: str, setting: str) -> None:
             raise CalibrationError(f"{where}: {group!r} is not an option group")
         target = getattr(target, group)
     if not path and not hasattr(options, leaf):  # a nested group's option, by its plain name
-        groups = [v for v in _fields(options).values() if _is_group(v) and hasattr(v, leaf)]
-        if groups:
-            target = groups[0]
+        groups = {g: v for g, v in _fields(options).items() if _is_group(v) and hasattr(v, leaf)}
+        if len(groups) > 1:
+            raise CalibrationError(f"{where}: {leaf!r} is in {len(groups)} groups: say which, "
+                                   + " or ".join(f"{g}.{leaf}" for g in groups))  # fmt: skip
+        target = next(iter(groups.values()), target)
     if not hasattr(target, leaf):
         known = _option_names(options)
         close = difflib.get_close_matches(name, known, n=3, cutoff=0.6)
@@ -93,11 +96,13 @@ def _set_option(options, mapper: str, setting: str) -> None:
             if low not in ("true", "false", "1", "0"):
                 raise ValueError(text)
             value = low in ("true", "1")
+        elif isinstance(current, os.PathLike):
+            value = pathlib.Path(text)
         else:
             value = type(current)(text)
         setattr(target, leaf, value)
-    except (ValueError, TypeError) as e:
-        kind = type(current).__name__
+    except (ValueError, TypeError, AttributeError) as e:
+        kind = "path" if isinstance(current, os.PathLike) else type(current).__name__
         raise CalibrationError(f"{where}: {text!r} is not {'an' if kind == 'int' else 'a'} {kind} ({e})") from None
 
 
