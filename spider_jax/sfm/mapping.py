@@ -25,12 +25,12 @@ def mapper_options(mapper: str, n_images: int, seed: int = 0, num_threads: int =
 
     ``NAME`` is an attribute of the pipeline options or of one of its nested option groups (``mapper``,
     ``triangulation``, ...), found in that order; a dotted ``group.NAME`` picks the group. ``VALUE`` is parsed
-    as the option's type: bool (true/false/1/0), int, float or string. Settings win over ours
+    as the option's type: bool (true/false/1/0), int, float, string or path. Settings win over ours
     (``min_model_size``, ``min_num_matches``, ...).
 
     Raises:
-      CalibrationError: an unknown mapper or option name (with the closest names), an option that is not
-        a number, bool or string, or a value that is not of its type.
+      CalibrationError: an unknown mapper or option name (with the closest names), a plain name in several
+        groups, an option that is not a number, bool, string or path, or a value that is not of its type.
     """
     pycolmap = require_pycolmap()
     if mapper not in MAPPERS:
