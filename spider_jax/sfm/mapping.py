@@ -117,7 +117,7 @@ def _option_names(options, prefix: str = "") -> list[str]:
 
 
 def run_mapper(db_path, image_dir, work_dir, *, mapper="incremental", n_images: int, seed: int = 0,
-               num_threads: int = -1, min_num_matches: int = 15, settings: Sequence[str] = ()):  # fmt: skip
+               settings: Sequence[str] = ()):  # fmt: skip
     """Run the mapper into ``work_dir`` (deleted first); returns the reconstruction with most images.
     ``settings``: :func:`mapper_options`.
 
@@ -125,7 +125,7 @@ def run_mapper(db_path, image_dir, work_dir, *, mapper="incremental", n_images: 
       CalibrationError: a bad setting, no model, or the largest registers fewer than two images.
     """
     pycolmap = require_pycolmap()
-    options = mapper_options(mapper, n_images, seed, num_threads, min_num_matches, settings)
+    options = mapper_options(mapper, n_images, seed, settings=settings)
     fn = pycolmap.incremental_mapping if mapper == "incremental" else pycolmap.global_mapping
     shutil.rmtree(work_dir, ignore_errors=True)
     os.makedirs(work_dir)
