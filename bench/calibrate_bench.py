@@ -63,7 +63,7 @@ def run_matching(args) -> dict:
     t0 = time.perf_counter()
     matcher, _ = make_calibration_matcher(
         "spider", random_weights=True, config=None, coarse_size=args.coarse_size, num=args.num,
-        encode_once=args.encode == "once", bn_mode=args.bn,
+        encode_once=args.encode == "once", bn_mode=args.bn, cache_bytes=int(args.cache_gb * 2**30),
     )  # fmt: skip
     build_s = time.perf_counter() - t0
     spec = args.pairs.replace(":", "")
@@ -79,6 +79,8 @@ def run_matching(args) -> dict:
     stats = match_pairs_to_cache(images, pairs, matcher, MatchCache(out, {}), batch=args.batch)
     row = {"matcher": f"spider/{args.encode}", "views": args.n, "size": args.size, "pairs_spec": args.pairs}
     row["bn_mode"] = args.bn
+    if args.encode == "once":
+        row["cache_gb"] = args.cache_gb
     row |= {"pairs": len(pairs), "build_s": build_s, "warmup_s": warmup_s, "seconds": {"matching": stats["seconds"]}}
     row["pairs_per_s"] = {"matching": len(pairs) / stats["seconds"]}
     row["images_per_s"] = {"matching": args.n / stats["seconds"]}
@@ -142,12 +144,15 @@ def main(argv=None) -> int:
     ap.add_argument("--num", type=int, default=2000, help="spider-tiny: warp samples per pair")
     ap.add_argument("--batch", type=int, default=4)
     ap.add_argument("--bn", default="official", choices=("official", "eval"), help="spider: BatchNorm mode")
+    ap.add_argument("--cache-gb", type=float, default=1.0, help="spider, --encode once: the per-image cache (GiB)")
     ap.add_argument("--workdir", default="/tmp/calib_bench")
     ap.add_argument("--out", help="write the rows as JSON here")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--n", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--matcher", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if not args.cache_gb > 0:
+        ap.error(f"--cache-gb must be positive, got {args.cache_gb}")
     os.makedirs(args.workdir, exist_ok=True)
     if args.child:
         args.pairs, args.encode = args.pairs[0], args.encode[0]
@@ -159,7 +164,8 @@ def main(argv=None) -> int:
     for matcher, n, pairs, encode in runs:
         cmd = [sys.executable, __file__, "--child", "--n", str(n), "--matcher", matcher, "--size", args.size,
                "--pairs", pairs, "--coarse-size", str(args.coarse_size), "--num", str(args.num),
-               "--batch", str(args.batch), "--workdir", args.workdir, "--encode", encode, "--bn", args.bn]  # fmt: skip
+               "--batch", str(args.batch), "--workdir", args.workdir, "--encode", encode, "--bn", args.bn,
+               "--cache-gb", str(args.cache_gb)]  # fmt: skip
         proc = subprocess.run(cmd, capture_output=True, text=True)
         lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("ROW ")]
         if proc.returncode or not lines:
