@@ -389,7 +389,9 @@ def test_mapper_options_are_typed_and_checked():
                                                      "multiple_models=false", "min_num_matches=30"))  # fmt: skip
     assert (o.mapper.init_min_tri_angle, o.mapper.abs_pose_min_num_inliers) == (8.0, 15)
     assert o.multiple_models is False and o.min_num_matches == 30
-    assert mapper_options("incremental", 100).min_num_matches == 15  # ours, without settings
+    ours = mapper_options("incremental", 100, seed=3)
+    assert (ours.min_model_size, ours.random_seed, ours.ba_refine_principal_point) == (10, 3, False)
+    assert ours.min_num_matches == pycolmap.IncrementalPipelineOptions().min_num_matches  # COLMAP's default
     g = mapper_options("global", 100, settings=("min_model_size=5", "random_seed=7"))
     assert (g.min_model_size, g.random_seed) == (5, 7)
     assert str(mapper_options("incremental", 100, settings=("snapshot_path=/tmp/snaps",)).snapshot_path) == "/tmp/snaps"

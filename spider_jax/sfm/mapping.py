@@ -18,15 +18,16 @@ from spider_jax.sfm.database import require_pycolmap
 MAPPERS = ("incremental", "global")
 
 
-def mapper_options(mapper: str, n_images: int, seed: int = 0, num_threads: int = -1, min_num_matches: int = 15,
-                   settings: Sequence[str] = ()):  # fmt: skip
-    """pycolmap's options of ``mapper`` (``IncrementalPipelineOptions`` / ``GlobalPipelineOptions``): ours,
-    then ``settings``, ``NAME=VALUE`` strings that COLMAP's command line would take as ``--Mapper.NAME``.
+def mapper_options(mapper: str, n_images: int, seed: int = 0, settings: Sequence[str] = ()):
+    """pycolmap's options of ``mapper`` (``IncrementalPipelineOptions`` / ``GlobalPipelineOptions``): COLMAP's
+    defaults and ours (a fixed principal point for the incremental mapper's bundle adjustment, ``min_model_size``
+    at most half the images, ``random_seed``), then ``settings``, ``NAME=VALUE`` strings that COLMAP's command
+    line would take as ``--Mapper.NAME``.
 
     ``NAME`` is an attribute of the pipeline options or of one of its nested option groups (``mapper``,
     ``triangulation``, ...), found in that order; a dotted ``group.NAME`` picks the group. ``VALUE`` is parsed
     as the option's type: bool (true/false/1/0), int, float, string or path. Settings win over ours
-    (``min_model_size``, ``min_num_matches``, ...).
+    (``min_model_size``, ``random_seed``, ...).
 
     Raises:
       CalibrationError: an unknown mapper or option name (with the closest names), a plain name in several
@@ -42,8 +43,6 @@ def mapper_options(mapper: str, n_images: int, seed: int = 0, num_threads: int =
         options = pycolmap.GlobalPipelineOptions()
     options.min_model_size = min(options.min_model_size, max(2, n_images // 2))
     options.random_seed = seed
-    options.num_threads = num_threads
-    options.min_num_matches = min_num_matches
     for setting in settings:
         _set_option(options, mapper, setting)
     return options
