@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from pathlib import Path
@@ -27,9 +28,10 @@ if _CACHE:
 # of the tests that compare one program built two ways, both at level 0 (the 4x2 mesh train step against one
 # device, two eval processes against one): what they check is the partitioning, which is the same HLO at
 # every backend level; the tiny train.py run took 81 s instead of 106 s, losses equal to ~1e-7. So does the
-# Python 3.12 subset in .ci/run (it checks the Python layer; this suite runs the same jax's default build).
-# Every other program that runs keeps XLA's defaults, the build users run (level 0 once gave a NaN gradient
-# that the default build hides: tests/test_nan_hazard.py).
+# Python 3.12 subset in .ci/run (it checks the Python layer; this suite runs the same jax's default build),
+# and the in-process comparisons marked ``xla_level0`` (below). Every other program that runs keeps XLA's
+# defaults, the build users run: parity against the official code, training that must learn, the commands
+# end to end (level 0 once gave a NaN gradient that the default build hides: tests/test_nan_hazard.py).
 COMPILE_ONLY_XLA_FLAGS = "--xla_backend_optimization_level=0"
 
 
@@ -39,6 +41,59 @@ def xla_flags(devices: int | None = None, *, compile_only: bool = False) -> str:
     flags = [COMPILE_ONLY_XLA_FLAGS] if compile_only else []
     flags += [f"--xla_force_host_platform_device_count={devices}"] if devices else []
     return " ".join(flags)
+
+
+# In-process tests that compare one program with another (batched against one pair at a time, cached against
+# uncached, remat against none, accumulated against plain steps) mark themselves ``xla_level0``: their
+# programs compile inside :func:`xla_level0`, at XLA's least effort (jax's ``jax_disable_most_optimizations``:
+# backend level 0, no expensive LLVM passes), both sides the same way, in about half the compile time (the
+# tiny fixture's both-orders pass: 17.6 -> 8.2 s). What they check is the HLO program, the same at every backend
+# level; a tolerance they measure in the test (noise between two programs) is measured at that level too.
+# Tests whose bounds were measured on the default build (precision policies, the export's noise table) keep it.
+LEVEL0 = "xla_level0"
+
+
+@contextlib.contextmanager
+def xla_level0():
+    """Compile at XLA's least effort inside; no compiled program crosses the scope's edges either way (jax's
+    in-memory caches are cleared on entry and on exit: a program built at level 0 never runs in a test of the
+    default build, nor one of the default build here). The persistent compilation cache keys on the options,
+    so its entries never mix the two."""
+    import jax
+
+    before = jax.config.read("jax_disable_most_optimizations")
+    jax.clear_caches()
+    jax.config.update("jax_disable_most_optimizations", True)
+    try:
+        yield
+    finally:
+        jax.config.update("jax_disable_most_optimizations", before)
+        jax.clear_caches()
+
+
+def _marks(obj) -> list:
+    marks = getattr(obj, "pytestmark", [])
+    return marks if isinstance(marks, list) else [marks]
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _module_at_xla_level0(request):
+    """A module marked ``pytestmark = pytest.mark.xla_level0``: all of it, its module fixtures included."""
+    if any(m.name == LEVEL0 for m in _marks(request.module)):
+        with xla_level0():
+            yield
+    else:
+        yield
+
+
+@pytest.fixture(autouse=True)
+def _test_at_xla_level0(request):
+    """A test marked ``@pytest.mark.xla_level0`` (its function-scoped fixtures too, not the wider ones)."""
+    if any(m.name == LEVEL0 for m in request.node.own_markers):
+        with xla_level0():
+            yield
+    else:
+        yield
 
 
 DATA = Path(__file__).parent / "data"
@@ -70,9 +125,9 @@ def micro_model(micro_meta):
 # which sorts files by their number of tests and so ran the one-test test_train_mesh.py, ~5 min, alone at the
 # end while the other worker idled). Longest first keeps both busy to the end.
 LONGEST_FIRST = (
-    "test_model.py", "test_train.py", "test_policy.py", "test_aot.py", "test_compat.py", "test_train_mesh.py",
-    "test_encode_once.py", "test_parity.py", "test_api.py", "test_eval_distributed.py", "test_calibrate.py",
-    "test_sharding.py", "test_convert.py", "test_eval.py", "test_export.py",
+    "test_model.py", "test_aot.py", "test_train.py", "test_policy.py", "test_train_mesh.py", "test_parity.py",
+    "test_compat.py", "test_api.py", "test_eval_distributed.py", "test_encode_once.py", "test_sharding.py",
+    "test_convert.py", "test_calibrate.py", "test_export.py", "test_from_colmap.py", "test_calibrate_distributed.py",
 )  # fmt: skip
 
 

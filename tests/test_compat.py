@@ -45,9 +45,10 @@ def test_gpu_run_dry_run(tmp_path):
     """``bash bench/gpu/run.sh --dry-run OUT``: every measurement of the GPU run leaves its JSON lines."""
     # The suite's compilation cache (tests/conftest.py): the dry run's train step is the program that
     # test_one_train_step_without_grain compiles (the tiny config, bfloat16, remat heads, 2 micro-batches of
-    # 32x32 pairs), so one of the two is a cache hit.
+    # 32x32 pairs), both at XLA's least effort (the dry run checks the script's plumbing and JSON lines, not
+    # the CPU's speed: the train step compiled in 141 s at XLA's defaults), so one of the two is a cache hit.
     cache = os.environ.get("JAX_COMPILATION_CACHE_DIR") or str(ROOT / ".cache" / "jax_cache_dry_run")
-    env = {**os.environ, "PYTHON": sys.executable, "JAX_CACHE_DIR": cache}
+    env = {**os.environ, "PYTHON": sys.executable, "JAX_CACHE_DIR": cache, "JAX_DISABLE_MOST_OPTIMIZATIONS": "1"}
     env.pop("OUT", None)
     proc = subprocess.run(["bash", str(ROOT / "bench/gpu/run.sh"), "--dry-run", str(tmp_path)], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=3600)  # fmt: skip
@@ -76,6 +77,7 @@ def test_gpu_run_dry_run(tmp_path):
 
 
 @pytest.mark.compat
+@pytest.mark.xla_level0  # the dry run's train step (above): one compile for both
 def test_one_train_step_without_grain():
     """One jitted, donated step of the tiny warp-head config (bfloat16, remat heads, 2 micro-batches) on
     synthetic pairs made without grain (``fixed_batches``): finite loss, non-zero gradients, step 1."""

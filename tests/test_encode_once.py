@@ -24,6 +24,8 @@ from spider_jax.sfm.images import ImageInfo
 from spider_jax.sfm.matching import PairJob, match_pairs_to_cache, schedule_pairs
 from spider_jax.sfm.pairs import exhaustive_pairs, sequential_pairs
 
+pytestmark = pytest.mark.xla_level0  # comparisons of programs built alike, noise measured here (tests/conftest.py)
+
 KEYS = ("warp_0to1", "certainty_0to1", "warp_1to0", "certainty_1to0", "desc0", "desc1", "desc_conf0", "desc_conf1")
 NOISE_FACTOR = 4  # the cached pass may differ from the batched one by this many times the batch-vs-single noise
 

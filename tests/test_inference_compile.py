@@ -93,3 +93,24 @@ def test_a_long_compile_is_followed_by_a_heap_trim(monkeypatch):
         np.testing.assert_allclose(f(jnp.ones(3)), np.sin(1.0) * (threshold + 2.0), rtol=1e-6)
         counts.append(inference._trims["count"] - before)
     assert counts[0] == 0 and counts[1] >= 1, counts
+
+
+def test_xla_level0_scope_builds_at_level_0_and_leaves_nothing_behind():
+    """The suite's ``xla_level0`` scope (tests/conftest.py): programs compiled inside get XLA's backend level 0,
+    and none of them (nor one compiled before it) is reused on the other side of its edges."""
+    from jax._src import compiler
+
+    from .conftest import xla_level0
+
+    def level() -> int:
+        return compiler.get_compile_options(1, 1).executable_build_options.debug_options.xla_backend_optimization_level
+
+    f = jax.jit(lambda x: x * 2.0)
+    f(1.0)
+    default = level()
+    with xla_level0():
+        assert f._cache_size() == 0  # the default build's program is not reused inside
+        assert level() == 0 != default
+        f(1.0)
+        assert f._cache_size() == 1
+    assert level() == default and f._cache_size() == 0  # nor the level-0 program outside

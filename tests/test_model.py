@@ -91,6 +91,7 @@ def _half_pixel_shift_refiner2(model, monkeypatch):
     monkeypatch.setattr(ConvRefiner, "__call__", shifted)
 
 
+@pytest.mark.xla_level0
 @pytest.mark.parametrize(
     "bug, first_wrong, still_right",
     [
@@ -165,6 +166,7 @@ def sym_fn():
     return nnx.jit(lambda m, a, b: m.both_orders(a, b))
 
 
+@pytest.mark.xla_level0
 def test_both_orders_shapes_mixed_sizes(micro_model, sym_fn):
     micro_model.set_bn_mode("eval")
     out = sym_fn(micro_model, _images(2, 48, 64, 0), _images(2, 64, 32, 1))
@@ -188,6 +190,7 @@ def _assert_close_to_scale(got, want, tol: float):
         assert err <= tol * scale, f"{jax.tree_util.keystr(path)}: max error {err:.3g} > {tol} x {scale:.3g}"
 
 
+@pytest.mark.xla_level0
 @pytest.mark.parametrize("mode", ["eval", "official"])
 def test_batched_pairs_equal_single_pairs(micro_model, sym_fn, mode):
     """Every pair of a batch gets what it gets alone, in both BatchNorm modes (official: per-pair stats),
@@ -203,6 +206,7 @@ def test_batched_pairs_equal_single_pairs(micro_model, sym_fn, mode):
         _assert_close_to_scale(pick(out), alone, 1e-4)
 
 
+@pytest.mark.xla_level0
 @pytest.mark.parametrize("group", [1, pytest.param(2, marks=pytest.mark.slow)])  # 2: extra compiles
 def test_heads_image_by_image_equal_the_batched_heads(micro_model, sym_fn, group):
     """Outside training the descriptor heads run ``head_group`` images at a time (``lax.map``, to hold
@@ -224,6 +228,7 @@ def test_heads_image_by_image_equal_the_batched_heads(micro_model, sym_fn, group
             chex.assert_trees_all_close(one[field], all_maps[field], atol=1e-5, rtol=1e-5)
 
 
+@pytest.mark.xla_level0
 def test_forward_equals_first_order_of_both_orders(micro_model, sym_fn):
     micro_model.set_bn_mode("official")
     a, b = _images(1, 48, 64, 4), _images(1, 48, 64, 5)
@@ -233,6 +238,7 @@ def test_forward_equals_first_order_of_both_orders(micro_model, sym_fn):
     chex.assert_trees_all_close(fwd["desc_view1"]["desc"], sym.desc1_0to1["desc"], atol=1e-5)
 
 
+@pytest.mark.xla_level0
 def test_highres_refinement_shapes(micro_model, sym_fn):
     micro_model.set_bn_mode("eval")
     lo0, lo1 = _images(1, 48, 64, 6), _images(1, 48, 64, 7)

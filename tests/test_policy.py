@@ -41,6 +41,7 @@ def _fixture_pair():
 _sym = nnx.jit(lambda m, a, b: m.both_orders(a, b))
 
 
+@pytest.mark.xla_level0
 @pytest.mark.parametrize("head", ["warp", "desc"])
 def test_training_forward_is_the_both_orders_inference(micro_model, head):
     micro_model.set_bn_mode("official")
@@ -257,6 +258,7 @@ def test_policy_names_are_checked(micro_model):
         TrainConfig(head="warp", model=TINY_MODEL, data=DataConfig(sources=()), eval_source=None, precision="x")
 
 
+@pytest.mark.xla_level0
 def test_inference_runs_under_a_training_remat_policy(micro_model):
     """A model configured for training (the released configs set ``remat='heads'``) runs inference, with
     the outputs of the same model without remat. Outside training the descriptor heads run image by image
@@ -287,6 +289,7 @@ def _tiny_cfg(remat: str) -> tuple[TrainConfig, dict]:
     return cfg, put_batch(fixed_batches(source, 1, (48, 64), 1)[0])
 
 
+@pytest.mark.xla_level0
 def test_remat_keeps_gradients():
     """The loss and gradients of the trained parameters, as the train step takes them, with and without
     rematerialisation (``TrainConfig.remat`` reaches the model through ``init_state``); each remat unit is

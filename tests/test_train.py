@@ -299,6 +299,7 @@ def test_every_config_builds_its_train_state(name):
     assert 0 < n_params < n_all  # the frozen backbone is not trained
 
 
+@pytest.mark.xla_level0
 def test_grad_accum_is_the_mean_of_its_micro_batches():
     """``grad_accum=2`` on 4 pairs = the mean of two plain steps on micro-batches 0 and 1 (rows 0, 2 and 1, 3),
     the second starting from the first one's BatchNorm statistics: with SGD at learning rate 1 the new
