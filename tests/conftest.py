@@ -71,15 +71,10 @@ def xla_level0():
         jax.clear_caches()
 
 
-def _marks(obj) -> list:
-    marks = getattr(obj, "pytestmark", [])
-    return marks if isinstance(marks, list) else [marks]
-
-
 @pytest.fixture(autouse=True, scope="module")
 def _module_at_xla_level0(request):
     """A module marked ``pytestmark = pytest.mark.xla_level0``: all of it, its module fixtures included."""
-    if any(m.name == LEVEL0 for m in _marks(request.module)):
+    if any(m.name == LEVEL0 for m in request.node.own_markers):  # the module node's own: its pytestmark
         with xla_level0():
             yield
     else:

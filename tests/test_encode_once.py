@@ -55,6 +55,7 @@ def runs(request, micro_meta, views):
         "cached": m.match_batch(a0, a1, cache=cache),
         "cache": cache,
         "pairs": pairs,
+        "level0": jax.config.read("jax_disable_most_optimizations"),  # the module's mark reached its fixtures
     }
 
 
@@ -66,6 +67,7 @@ def _max_diff(rs, qs, key, rel: bool):
 
 
 def test_per_image_keys_follow_the_batchnorm_mode(runs):
+    assert runs["level0"] and jax.config.read("jax_disable_most_optimizations")  # pytestmark (tests/conftest.py)
     keys = runs["matcher"].model.per_image_keys()
     # 'official' BatchNorm pools a same-size pair's statistics in the VGG trunks: only the ViT is per image
     assert keys == (("enc",) if runs["mode"] == "official" else ("enc", "vgg_warp", "warp_proj", "vgg_desc"))

@@ -114,3 +114,13 @@ def test_xla_level0_scope_builds_at_level_0_and_leaves_nothing_behind():
         f(1.0)
         assert f._cache_size() == 1
     assert level() == default and f._cache_size() == 0  # nor the level-0 program outside
+
+
+@pytest.mark.xla_level0
+@pytest.mark.parametrize("case", ["marked"])
+def test_a_marked_test_runs_inside_the_scope(case):
+    assert jax.config.read("jax_disable_most_optimizations"), case
+
+
+def test_an_unmarked_test_runs_outside_it():
+    assert not jax.config.read("jax_disable_most_optimizations")
