@@ -43,13 +43,14 @@ def xla_flags(devices: int | None = None, *, compile_only: bool = False) -> str:
     return " ".join(flags)
 
 
-# In-process tests that compare one program with another (batched against one pair at a time, cached against
-# uncached, remat against none, accumulated against plain steps) mark themselves ``xla_level0``: their
-# programs compile inside :func:`xla_level0`, at XLA's least effort (jax's ``jax_disable_most_optimizations``:
-# backend level 0, no expensive LLVM passes), both sides the same way, in about half the compile time (the
-# tiny fixture's both-orders pass: 17.6 -> 8.2 s). What they check is the HLO program, the same at every backend
-# level; a tolerance they measure in the test (noise between two programs) is measured at that level too.
-# Tests whose bounds were measured on the default build (precision policies, the export's noise table) keep it.
+# In-process tests that compare one program with another (batched against one pair at a time, cached against uncached,
+# remat against none, accumulated against plain steps; the parity tool's catching of planted mistakes, whose faithful
+# stages pass at level 0 too) mark themselves ``xla_level0``: their programs compile inside :func:`xla_level0`, at
+# XLA's least effort (jax's ``jax_disable_most_optimizations``: backend level 0, no expensive LLVM passes), both sides
+# the same way, in about half the compile time (the tiny fixture's both-orders pass: 17.6 -> 8.2 s). What they check
+# is the HLO program, the same at every backend level; a tolerance they measure in the test (noise between two
+# programs) is measured at that level too. Tests whose bounds were measured on the default build (precision policies,
+# the export's noise table) keep it.
 LEVEL0 = "xla_level0"
 
 
@@ -71,23 +72,22 @@ def xla_level0():
         jax.clear_caches()
 
 
+def _scope_of(node):
+    """:func:`xla_level0` where ``node`` (a module or a test) carries the mark itself, else nothing."""
+    return xla_level0() if any(m.name == LEVEL0 for m in node.own_markers) else contextlib.nullcontext()
+
+
 @pytest.fixture(autouse=True, scope="module")
 def _module_at_xla_level0(request):
     """A module marked ``pytestmark = pytest.mark.xla_level0``: all of it, its module fixtures included."""
-    if any(m.name == LEVEL0 for m in request.node.own_markers):  # the module node's own: its pytestmark
-        with xla_level0():
-            yield
-    else:
+    with _scope_of(request.node):  # the module node's own markers: its pytestmark
         yield
 
 
 @pytest.fixture(autouse=True)
 def _test_at_xla_level0(request):
     """A test marked ``@pytest.mark.xla_level0`` (its function-scoped fixtures too, not the wider ones)."""
-    if any(m.name == LEVEL0 for m in request.node.own_markers):
-        with xla_level0():
-            yield
-    else:
+    with _scope_of(request.node):
         yield
 
 
