@@ -76,14 +76,19 @@ def run_matching(args) -> dict:
     warmup_s = time.perf_counter() - t0
     if matcher.cache is not None:
         matcher.cache = type(matcher.cache)(matcher.cache.max_bytes)
-    stats = match_pairs_to_cache(images, pairs, matcher, MatchCache(out, {}), batch=args.batch)
+    timed = pairs
+    if args.encode == "pairs" and args.sample_pairs and args.sample_pairs < len(pairs):
+        timed = [pairs[i] for i in np.unique(np.linspace(0, len(pairs) - 1, args.sample_pairs).round().astype(int))]
+    stats = match_pairs_to_cache(images, timed, matcher, MatchCache(out, {}), batch=args.batch)
     row = {"matcher": f"spider/{args.encode}", "views": args.n, "size": args.size, "pairs_spec": args.pairs}
     row["bn_mode"] = args.bn
     if args.encode == "once":
         row["cache_gb"] = args.cache_gb
-    row |= {"pairs": len(pairs), "build_s": build_s, "warmup_s": warmup_s, "seconds": {"matching": stats["seconds"]}}
-    row["pairs_per_s"] = {"matching": len(pairs) / stats["seconds"]}
-    row["images_per_s"] = {"matching": args.n / stats["seconds"]}
+    row |= {"pairs": len(pairs), "pairs_timed": len(timed), "build_s": build_s, "warmup_s": warmup_s}
+    row["seconds"] = {"matching": stats["seconds"]}
+    row["pairs_per_s"] = {"matching": len(timed) / stats["seconds"]}
+    if len(timed) == len(pairs):
+        row["images_per_s"] = {"matching": args.n / stats["seconds"]}
     if matcher.cache is not None:
         row |= {"encodes": matcher.cache.encodes, "cache_hits": matcher.cache.hits}
     row["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -145,6 +150,12 @@ def main(argv=None) -> int:
     ap.add_argument("--batch", type=int, default=4)
     ap.add_argument("--bn", default="official", choices=("official", "eval"), help="spider: BatchNorm mode")
     ap.add_argument("--cache-gb", type=float, default=1.0, help="spider, --encode once: the per-image cache (GiB)")
+    ap.add_argument(
+        "--sample-pairs",
+        type=int,
+        help="spider, --encode pairs: time this many of the pairs, evenly "
+        "spaced (every pair pass is the same work, so a sample gives the rate of all)",
+    )
     ap.add_argument("--workdir", default="/tmp/calib_bench")
     ap.add_argument("--out", help="write the rows as JSON here")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
@@ -153,6 +164,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if not args.cache_gb > 0:
         ap.error(f"--cache-gb must be positive, got {args.cache_gb}")
+    if args.sample_pairs is not None and args.sample_pairs < 1:
+        ap.error(f"--sample-pairs must be at least 1, got {args.sample_pairs}")
     os.makedirs(args.workdir, exist_ok=True)
     if args.child:
         args.pairs, args.encode = args.pairs[0], args.encode[0]
@@ -165,7 +178,8 @@ def main(argv=None) -> int:
         cmd = [sys.executable, __file__, "--child", "--n", str(n), "--matcher", matcher, "--size", args.size,
                "--pairs", pairs, "--coarse-size", str(args.coarse_size), "--num", str(args.num),
                "--batch", str(args.batch), "--workdir", args.workdir, "--encode", encode, "--bn", args.bn,
-               "--cache-gb", str(args.cache_gb)]  # fmt: skip
+               "--cache-gb", str(args.cache_gb)] + (["--sample-pairs", str(args.sample_pairs)]
+                                                    if args.sample_pairs else [])  # fmt: skip
         proc = subprocess.run(cmd, capture_output=True, text=True)
         lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("ROW ")]
         if proc.returncode or not lines:
@@ -178,11 +192,13 @@ def main(argv=None) -> int:
         with open(args.out, "w") as f:
             json.dump(rows, f, indent=1)
     if any(r["matcher"].startswith("spider/") for r in rows):
-        print("\n| matcher | views | pairs spec | pairs | encodes | match s | match pairs/s | peak RSS MB |")
+        print("\n| matcher | views | pairs spec | pairs (timed) | encodes | match s | match pairs/s | peak RSS MB |")
         print("|---|---|---|---|---|---|---|---|")
         for r in rows:
             if r["matcher"].startswith("spider/"):
-                cells = [r["matcher"], r["views"], r["pairs_spec"], r["pairs"], r.get("encodes", 2 * r["pairs"]),
+                timed = r.get("pairs_timed", r["pairs"])
+                cells = [r["matcher"], r["views"], r["pairs_spec"], f"{r['pairs']} ({timed})",
+                         r.get("encodes", 2 * timed),
                          f"{r['seconds']['matching']:.1f}", f"{r['pairs_per_s']['matching']:.4f}",
                          f"{r['peak_rss_mb']:.0f}"]  # fmt: skip
                 print("| " + " | ".join(str(c) for c in cells) + " |")
