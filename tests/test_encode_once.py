@@ -107,8 +107,11 @@ def test_cache_is_bounded_evicts_and_stays_equal(runs, views):
     assert ImageCache(max_images=1).capacity(m.model, (48, 64)) == 1
 
 
-def test_pair_matcher_matches_equal(micro_meta, views, tmp_path):
-    """The sparse matches (descriptor reciprocity + warp samples) of ``encode_once`` and pair by pair."""
+@pytest.mark.parametrize("res", ["low", "high"])
+def test_pair_matcher_matches_equal(micro_meta, views, tmp_path, res):
+    """The sparse matches (descriptor reciprocity + warp samples) of ``encode_once`` and pair by pair; at
+    ``res='high'`` (``calibrate.py --res high``) the warps refined at the fine size and the crop pairs'
+    descriptor matches too."""
     paths = []
     for k, v in enumerate(views[:3]):
         paths.append(str(tmp_path / f"v{k}.png"))
@@ -116,8 +119,8 @@ def test_pair_matcher_matches_equal(micro_meta, views, tmp_path):
     jobs = [PairJob(f"{i} {j}", paths[i], paths[j]) for i, j in PAIRS[:3]]
     keys = [jax.random.key(k) for k in range(len(jobs))]
     m = fixture_matcher(micro_meta, coarse_size=64, fine_size=128)
-    ref = SpiderPairMatcher(m, num=500).match_pairs(jobs, keys)
-    once = SpiderPairMatcher(m, num=500, encode_once=True)
+    ref = SpiderPairMatcher(m, res, num=500).match_pairs(jobs, keys)
+    once = SpiderPairMatcher(m, res, num=500, encode_once=True)
     got = once.match_pairs(jobs, keys)
     assert (once.cache.encodes, once.cache.hits) == (3, 3)
     again = once.match_pairs(jobs, keys)  # a later call finds every image
