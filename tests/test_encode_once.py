@@ -120,6 +120,9 @@ def test_pair_matcher_matches_equal(micro_meta, views, tmp_path, res):
     keys = [jax.random.key(k) for k in range(len(jobs))]
     m = fixture_matcher(micro_meta, coarse_size=64, fine_size=128)
     ref = SpiderPairMatcher(m, res, num=500).match_pairs(jobs, keys)
+    if res == "high":  # the case reaches the crop pairs (the same batch: no new compile)
+        dense = m.match_batch([j.image0 for j in jobs], [j.image1 for j in jobs], res="high")
+        assert all(r.n_crop_pairs > 0 and r.fine_desc_matches is not None for r in dense)
     once = SpiderPairMatcher(m, res, num=500, encode_once=True)
     got = once.match_pairs(jobs, keys)
     assert (once.cache.encodes, once.cache.hits) == (3, 3)
