@@ -9,6 +9,7 @@ summation orders) differ by that much, and the cached pass must stay within a fe
 from __future__ import annotations
 
 import collections
+import dataclasses
 
 import jax
 import numpy as np
@@ -129,11 +130,47 @@ def test_pair_matcher_matches_equal(micro_meta, views, tmp_path, res):
     again = once.match_pairs(jobs, keys)  # a later call finds every image
     assert (once.cache.encodes, once.cache.hits) == (3, 9)
     for r, g in zip(ref + ref, got + again):
-        assert len(r) == len(g) and len(r) > 0
-        np.testing.assert_array_equal(r.source, g.source)
-        # matched pixels: the warp noise (~1e-6 normalized) times the image size, well under 0.01 px
-        for a, b in ((r.kpts0, g.kpts0), (r.kpts1, g.kpts1)):
-            np.testing.assert_allclose(a, b, atol=1e-2)
+        assert len(r) > 0
+        assert_same_matches(r, g)
+    # the comparison fails where a cached pass would really change a match: one dropped, one moved by a pixel
+    r = ref[0]
+    dropped = dataclasses.replace(r, **{f: getattr(r, f)[1:] for f in ("kpts0", "kpts1", "conf", "source")})
+    shifted = r.kpts1.copy()
+    shifted[len(r) // 2, 0] += 1.0
+    moved = dataclasses.replace(r, kpts1=shifted)
+    for planted in (dropped, moved):
+        with pytest.raises(AssertionError):
+            assert_same_matches(r, planted)
+    reversed_rows = dataclasses.replace(r, **{f: getattr(r, f)[::-1] for f in ("kpts0", "kpts1", "conf", "source")})
+    assert_same_matches(r, reversed_rows)  # the order is not compared
+
+
+# Cached vs uncached, measured on this test's pairs (both resolutions): keypoints within 2e-4 px, confidences
+# within 1.5e-6 relative. The bounds are ~50x that, for other CPUs' kernels (vector width, summation order).
+PX_ATOL = 1e-2
+CONF_RTOL = 1e-4
+
+
+def assert_same_matches(ref, got, atol: float = PX_ATOL, rtol: float = CONF_RTOL) -> None:
+    """``got`` holds the matches of ``ref``, each once, whatever their order: same source, both keypoints
+    within ``atol`` pixels, confidences within ``rtol``.
+
+    The order is not part of the contract: the warp samples come in the sampler's draw order (a Gumbel top-k
+    over densities that differ by float32 noise between two programs), so near-tied neighbours may swap.
+    """
+    assert len(ref) == len(got), f"{len(got)} matches, expected {len(ref)}"
+    a, b = (np.concatenate([m.kpts0, m.kpts1], axis=1).astype(np.float64) for m in (ref, got))
+    order = np.full(len(ref), -1)
+    for s in np.unique(np.r_[ref.source, got.source]):
+        ia, ib = np.flatnonzero(ref.source == s), np.flatnonzero(got.source == s)
+        assert len(ia) == len(ib), f"source {s}: {len(ib)} matches, expected {len(ia)}"
+        dist = np.abs(a[ia, None] - b[None, ib]).max(axis=-1)  # [n, n] largest coordinate difference, px
+        nearest = dist.argmin(axis=1)
+        far = np.flatnonzero(dist[np.arange(len(ia)), nearest] > atol)
+        assert not len(far), f"source {s}: match {ia[far[0]]} {a[ia[far[0]]]} has no counterpart within {atol} px"
+        assert len(np.unique(nearest)) == len(ia), f"source {s}: two matches pair with the same one"
+        order[ia] = ib[nearest]
+    np.testing.assert_allclose(got.conf[order], ref.conf, rtol=rtol, err_msg="confidences of the paired matches")
 
 
 def _lru_encodes(pairs, capacity: int, batch: int = 1) -> int:
