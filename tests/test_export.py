@@ -116,7 +116,9 @@ def test_matches_spider_matcher(outputs):
         assert exported[k].shape == matcher[k].shape, k
         err = np.max(np.abs(exported[k] - matcher[k])) / np.max(np.abs(matcher[k]))
         assert err <= tol[k], f"{k}: relative error {err:.2e} > {tol[k]:.2e}"
-        np.testing.assert_array_equal(exported["batched/" + k][0], exported[k])
+        # the batch-2 program is another program: its first pair agrees to the same noise, not bit for bit
+        batched = np.max(np.abs(exported["batched/" + k][0] - exported[k])) / np.max(np.abs(exported[k]))
+        assert batched <= tol[k], f"batched/{k}: relative error {batched:.2e} > {tol[k]:.2e}"
 
 
 def test_loader_needs_no_model_code(outputs):
