@@ -1,4 +1,4 @@
-"""The exported pass against SpiderMatcher on the same inputs, same run (#22, README "Deployment export").
+"""The exported pass against SpiderMatcher on the same inputs, same run (docs/EXPORT.md, "Artefact against the matcher").
 
     python bench/export_bench.py --config released --size 384x512 --out /tmp/export_released
     python bench/export_bench.py --fixture tests/data/micro.json --size 48x64 --out /tmp/export_micro

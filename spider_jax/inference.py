@@ -93,7 +93,7 @@ def image_pass(model: SPIDER, img, keys: tuple[str, ...]) -> dict:
 # XLA:CPU computes bfloat16 dots and convolutions in float32, and its while-loop invariant code motion hoists
 # the widening of each scanned stack's kernels out of the scan: a float32 copy of the encoder's and decoders'
 # weights among the temporaries (the released model at 384x512: 3.03 GB of temporaries, 1.19 GB without the
-# pass, at the same speed; README "Performance"). Without it each block's kernels are widened inside the loop.
+# pass, at the same speed; docs/PERFORMANCE.md, "bfloat16 weights and memory"). Without it each block's kernels are widened inside the loop.
 NO_LOOP_HOISTING = {"xla_disable_hlo_passes": "while-loop-invariant-code-motion"}
 
 
@@ -109,7 +109,7 @@ def compiler_options(model: SPIDER, backend: str | None = None) -> dict | None:
 
 # A compile of the released model leaves ~0.5 GiB of freed compiler memory in glibc's heap, which the run
 # then stacks its own memory on: bfloat16 at 384x512 peaked at 3.80 GiB, 3.28 with the heap trimmed between
-# compile and run (README "Performance"). Compiles longer than this many seconds are followed by a trim (the
+# compile and run (docs/PERFORMANCE.md, "Compile residue is given back before the run"). Compiles longer than this many seconds are followed by a trim (the
 # released pass compiles in 15-25 s on 2 cores; small programs are left alone: a trimmed heap is faulted in
 # again by the next allocations).
 TRIM_AFTER_COMPILE_S = 5.0

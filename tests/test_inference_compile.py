@@ -8,7 +8,7 @@ the backbone computes in bfloat16 on the CPU (``inference.compiler_options``), w
 a float32 copy of every scanned kernel stack out of the loop (XLA:CPU computes bfloat16 dots in float32).
 
 The released model's figure (384x512: temporaries 3.03 -> 1.19 GB, peak RSS 5.59 -> 3.84 GiB, same time) is a
-benchmark (README "Performance"); here a scanned stack of bfloat16 ``nnx.Linear`` blocks, run through the
+benchmark (docs/PERFORMANCE.md); here a scanned stack of bfloat16 ``nnx.Linear`` blocks, run through the
 same jitted-pass machinery as the matcher, shows the copy and its absence in XLA's memory plan."""
 
 from __future__ import annotations

@@ -116,7 +116,7 @@ def patch_unroll_scans() -> None:
     blocks. jax2onnx 0.17.1 lowers ``lax.scan`` to an ONNX ``Loop`` whose stacked weights are loop-carried
     values (the Loop's ``v_initial`` inputs, passed through its body), not outer-scope reads; unrolled, each
     block's weights are sliced in numpy at trace time into initializers of their own (no Slice of a stack in
-    the graph). At 384x512 ONNX Runtime runs this graph 2x faster, in 7.0 GiB instead of 9.2 (README)."""
+    the graph). At 384x512 ONNX Runtime runs this graph 2x faster, in 7.0 GiB instead of 9.2 (docs/EXPORT.md)."""
     from flax import nnx
 
     from spider_jax.models import backbone, layers, warp_head

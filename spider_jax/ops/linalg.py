@@ -11,7 +11,7 @@ batched call (cuSOLVER / TPU).
 
 ``method='cg'``: conjugate gradient with a fixed number of iterations, unrolled (matmuls, sums and
 divisions only: what an ONNX graph can hold, where a Cholesky factorisation has no operator). The
-deployment export to ONNX uses it (README "Deployment export"); the default stays Cholesky.
+deployment export to ONNX uses it (docs/EXPORT.md, "ONNX"); the default stays Cholesky.
 """
 
 from __future__ import annotations

@@ -86,7 +86,7 @@ class CalibrationOptions:
 def default_cell(matcher_name: str, width: int, height: int) -> float:
     """Keypoint cell in pixels: exact keypoints for SIFT, one pixel for the (fully dense) oracle, and for
     SPIDER ``max(W, H) / 192`` (2.7 px at the matcher's 512 resolution). Tracks form when a cell is hit by
-    several pairs; big cells cost accuracy, small ones tracks (README, Calibration, measures both)."""
+    several pairs; big cells cost accuracy, small ones tracks (docs/CALIBRATION.md, "Accuracy on synthetic scenes", measures both)."""
     if matcher_name == "sift":
         return 0.0
     if matcher_name == "oracle":
