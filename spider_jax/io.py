@@ -31,6 +31,12 @@ column-major over ``(width, height, channels)`` -- for a depth map, row after ro
 **Writers** never leave a half-written file under the final name: they write a temporary file in the
 same folder, flush it to disk, then ``os.replace`` it (atomic on POSIX), so a run killed mid-write leaves
 the previous version or nothing.
+
+**Output folders** follow one rule, "refuse, or replace only what we wrote" (:func:`check_output_dir`,
+:func:`replace_own_dir`): a command whose output is a folder refuses an existing path unless ``--overwrite``,
+and even then replaces only a folder that holds its own marker file (an export's ``manifest.json``, a
+checkpoint's ``metadata.json``, ...); a regular file, a symlink or any other folder is never deleted. The new
+folder is written beside the old one and swapped in once complete, so the old one stays until then.
 """
 
 from __future__ import annotations
@@ -61,7 +67,10 @@ __all__ = [
     "read_colmap_array",
     "write_colmap_array",
     "load_arrays",
+    "OutputExistsError",
+    "check_output_dir",
     "replace_dir",
+    "replace_own_dir",
     "safe_unpickle",
     "save_pickled_dict",
 ]
@@ -345,3 +354,61 @@ def replace_dir(tmp_dir, final_dir) -> None:
     os.replace(tmp_dir, final_dir)
     if old:
         shutil.rmtree(old, ignore_errors=True)
+
+
+class OutputExistsError(FileExistsError):
+    """An output path that exists and may not be replaced (no ``--overwrite``, or not a folder we wrote)."""
+
+
+def _owned(path: str, marker: str, fmt: str | None) -> bool:
+    """``path`` is a real folder (not a symlink) holding the regular file ``marker`` (whose JSON ``format`` is
+    ``fmt`` when given)."""
+    file = os.path.join(path, marker)
+    if os.path.islink(path) or not os.path.isdir(path) or os.path.islink(file) or not os.path.isfile(file):
+        return False
+    if fmt is None:
+        return True
+    try:
+        with open(file, "rb") as f:
+            obj = json.load(f)
+    except (OSError, ValueError):
+        return False
+    return isinstance(obj, dict) and obj.get("format") == fmt
+
+
+def check_output_dir(path, *, overwrite: bool, marker: str, fmt: str | None = None, what: str = "output",
+                     flag: str = "--overwrite", empty_ok: bool = False) -> None:  # fmt: skip
+    """Refuse to write the output folder ``path`` where that would lose someone's data; call it before any
+    work, and :func:`replace_own_dir` calls it again just before the swap.
+
+    ``path`` may not exist; with ``empty_ok``, it may be an empty folder; with ``overwrite``, it may be a folder
+    we wrote: one holding the file ``marker`` (with ``"format": fmt`` in its JSON when ``fmt`` is given).
+    Anything else (a regular file, a symlink, a foreign folder, or any existing path without ``overwrite``)
+    raises :class:`OutputExistsError` naming ``flag`` and what was found.
+    """
+    path = os.fspath(path)
+    if not os.path.lexists(path):
+        return
+    is_dir = os.path.isdir(path) and not os.path.islink(path)
+    if empty_ok and is_dir and not os.listdir(path):
+        return
+    own = _owned(path, marker, fmt)
+    if own and overwrite:
+        return
+    if own:
+        raise OutputExistsError(f"{path} already exists (an earlier {what}); pass {flag} to replace it")
+    kind = "a symlink" if os.path.islink(path) else "a folder" if is_dir else "a file"
+    label = f"{marker} with format {fmt!r}" if fmt else marker
+    why = f"even with {flag}" if overwrite else f"and {flag} would not help"
+    raise OutputExistsError(
+        f"{path} already exists and is {kind} this tool did not write (no {label} in it); refusing to replace it "
+        f"{why} ({flag} replaces only a folder this tool wrote): choose another path, or move it away yourself"
+    )
+
+
+def replace_own_dir(tmp_dir, final_dir, *, overwrite: bool, marker: str, fmt: str | None = None, **kw) -> None:
+    """:func:`replace_dir` after :func:`check_output_dir` (same arguments): the finished ``tmp_dir`` becomes
+    ``final_dir``; an old ``final_dir`` is replaced only when the rule allows it, and only once ``tmp_dir`` is
+    complete."""
+    check_output_dir(final_dir, overwrite=overwrite, marker=marker, fmt=fmt, **kw)
+    replace_dir(tmp_dir, final_dir)

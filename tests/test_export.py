@@ -183,6 +183,56 @@ def test_cli_refuses_bad_size(tmp_path, capsys):
     assert "multiples of 16" in capsys.readouterr().err
 
 
+def _snapshot(path: Path) -> dict:
+    """Every path under ``path`` (itself included) -> its bytes (None for a folder): equal iff untouched."""
+    paths = [path, *sorted(path.rglob("*"))] if path.is_dir() else [path]
+    return {str(p.relative_to(path.parent)): None if p.is_dir() else p.read_bytes() for p in paths}
+
+
+def _export_cli(out: Path, *extra: str) -> int:
+    from spider_jax.export.__main__ import main
+
+    return main(["--fixture", str(FIXTURE), "--size", "48x64", "--platforms", "cpu", "--out", str(out), *extra])
+
+
+@pytest.mark.parametrize("overwrite", [(), ("--overwrite",)], ids=["plain", "overwrite"])
+@pytest.mark.parametrize("kind", ["folder", "file", "foreign_manifest"])
+def test_cli_never_replaces_what_it_did_not_write(tmp_path, capsys, kind, overwrite):
+    """#35: --out onto a user's folder (a finished calibration, say) or file exited 0 and deleted it. Refused
+    (before the model is built), byte-identical afterwards, with or without --overwrite."""
+    out = tmp_path / "out"
+    if kind == "file":
+        out.write_bytes(b"someone's file\n")
+    else:
+        (out / "sparse" / "0").mkdir(parents=True)
+        (out / "sparse" / "0" / "cameras.bin").write_bytes(b"\x00\x01 calibration")
+        if kind == "foreign_manifest":  # a manifest.json of some other tool
+            (out / "manifest.json").write_text(json.dumps({"format": "other/1"}))
+    before = _snapshot(out)
+    assert _export_cli(out, *overwrite) == 2
+    err = capsys.readouterr().err
+    assert f"{out} already exists" in err and "--overwrite" in err
+    assert "refusing to replace it" in err
+    assert _snapshot(out) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]  # no temporary left either
+
+
+def test_cli_overwrite_replaces_an_earlier_artefact(tmp_path, capsys):
+    """An earlier artefact (its manifest.json) is refused without --overwrite and replaced whole with it."""
+    out = tmp_path / "micro"
+    out.mkdir()
+    (out / "manifest.json").write_text(json.dumps({"format": "spider_jax.export/1", "platforms": ["tpu"]}))
+    (out / "stale.txt").write_text("from the earlier export")
+    before = _snapshot(out)
+    assert _export_cli(out) == 2
+    assert "an earlier export artefact); pass --overwrite to replace it" in capsys.readouterr().err
+    assert _snapshot(out) == before
+    assert _export_cli(out, "--overwrite") == 0, capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == ["manifest.json", "module.jax_export", "weights.npz"]
+    assert json.loads((out / "manifest.json").read_text())["platforms"] == ["cpu"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["micro"]
+
+
 def test_cg_solve_matches_cholesky(micro_model):
     """The ONNX export's GP solver: on a GP-like kernel (``cos_kernel + 0.1 I``) of 40 tokens, 40 conjugate
     gradient steps reach the Cholesky solution to float32 noise, and the solver is a model option."""

@@ -29,13 +29,20 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--batch", type=int, default=1, help="pairs per call (default 1)")
     p.add_argument("--precision", default="float32", choices=("float32", "official", "bfloat16"))
     p.add_argument("--platforms", default="cpu,cuda,tpu", help="comma-separated jax.export platforms")
-    p.add_argument("--out", required=True, help="artefact folder (replaced)")
+    p.add_argument("--out", required=True, help="artefact folder (a new path; see --overwrite)")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace --out if it is an earlier artefact (a folder with manifest.json); the old one stays until "
+        "the new one is complete. A file or any other folder is never replaced",
+    )
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = parser().parse_args(argv)
     from spider_jax.export import write  # flax and the model: only for the writer
+    from spider_jax.io import OutputExistsError
 
     try:
         if args.random_weights != (args.config is not None):
@@ -44,6 +51,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         platforms = tuple(p.strip() for p in args.platforms.split(",") if p.strip())
         if args.batch < 1:
             raise write.ExportError(f"--batch must be >= 1, got {args.batch}")
+        write.check_out(args.out, args.overwrite)  # before the model is built and lowered
         t0 = time.perf_counter()
         matcher, source = write.make_matcher(
             weights=args.weights, fixture=args.fixture, config=args.config, seed=args.seed,
@@ -51,12 +59,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         )  # fmt: skip
         t1 = time.perf_counter()
         try:
-            manifest = write.write(args.out, matcher, size, batch=args.batch, platforms=platforms, source=source)
+            manifest = write.write(
+                args.out, matcher, size, batch=args.batch, platforms=platforms, source=source, overwrite=args.overwrite
+            )
         except write.ExportError as err:
             failed = {p: e for p, e in write.try_platforms(matcher, size, args.batch, platforms).items() if e}
             print(json.dumps({"error": str(err).splitlines()[0], "platforms_failing": failed}, indent=1))
             return 1
-    except write.ExportError as err:
+    except (write.ExportError, OutputExistsError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     summary = {

@@ -38,7 +38,7 @@ from spider_jax.export.artifact import (
 )
 from spider_jax.fixtures import fixture_matcher
 from spider_jax.inference import low_pass
-from spider_jax.io import atomic_write_json, replace_dir
+from spider_jax.io import atomic_write_json, check_output_dir, replace_own_dir
 from spider_jax.preprocess import normalize
 
 PLATFORMS = ("cpu", "cuda", "tpu")
@@ -143,22 +143,54 @@ def _storable(arr) -> np.ndarray:
     return arr.view(view) if view else arr
 
 
-def write(out, matcher: SpiderMatcher, size, *, batch: int = 1, platforms=PLATFORMS, source: dict | None = None):
-    """Export ``matcher``'s pass at ``size`` into the folder ``out`` (replaced whole); returns the manifest."""
+def check_out(out, overwrite: bool = False) -> None:
+    """Raise :class:`spider_jax.io.OutputExistsError` before any work unless ``out`` is new, or (``overwrite``)
+    an earlier artefact (:func:`spider_jax.io.check_output_dir`: a file or a foreign folder is never replaced)."""
+    check_output_dir(out, overwrite=overwrite, marker=MANIFEST_FILE, fmt=FORMAT, what="export artefact")
+
+
+def write(
+    out,
+    matcher: SpiderMatcher,
+    size,
+    *,
+    batch: int = 1,
+    platforms=PLATFORMS,
+    source: dict | None = None,
+    overwrite: bool = False,
+):
+    """Export ``matcher``'s pass at ``size`` into the new folder ``out``; returns the manifest.
+
+    An existing ``out`` is refused (:class:`spider_jax.io.OutputExistsError`) unless ``overwrite`` and it is an
+    earlier artefact, which is replaced only once the new one is complete (:func:`check_out`)."""
+    check_out(out, overwrite)
     exported, weights = export_pass(matcher, size, batch, platforms)
     out = Path(out)
-    tmp = out.parent / f"{out.name}.tmp{os.getpid()}"
+    tmp = out.parent / f".{out.name}.tmp{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
-    module = exported.serialize()
-    (tmp / MODULE_FILE).write_bytes(module)
-    arrays = {k: _storable(v) for k, v in weights.items()}
-    np.savez(tmp / WEIGHTS_FILE, **arrays)
+    try:
+        module = exported.serialize()
+        (tmp / MODULE_FILE).write_bytes(module)
+        np.savez(tmp / WEIGHTS_FILE, **{k: _storable(v) for k, v in weights.items()})
+        manifest = _manifest(exported, weights, matcher, size, batch, source)
+        manifest["module"] = {"file": MODULE_FILE, "bytes": len(module)}
+        manifest["weights"]["bytes"] = (tmp / WEIGHTS_FILE).stat().st_size
+        atomic_write_json(tmp / MANIFEST_FILE, manifest, default=str)
+        # checked again: ``out`` may have appeared (or changed) while we exported
+        replace_own_dir(tmp, out, overwrite=overwrite, marker=MANIFEST_FILE, fmt=FORMAT, what="export artefact")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)  # only left when something above failed
+    return manifest
+
+
+def _manifest(exported, weights: dict, matcher: SpiderMatcher, size, batch: int, source: dict | None) -> dict:
+    """The manifest's fields, in file order; ``module`` and the weights' ``bytes`` are filled by :func:`write`."""
     spec = lambda a: {"shape": list(a.shape), "dtype": str(a.dtype)}  # noqa: E731
     outs = jax.tree.leaves(exported.out_avals)
     out_tree = jax.tree_util.tree_unflatten(exported.out_tree, outs)
     cfg = matcher.model.cfg
-    manifest = {
+    return {
         "format": FORMAT,
         "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "size": list(size),
@@ -170,19 +202,16 @@ def write(out, matcher: SpiderMatcher, size, *, batch: int = 1, platforms=PLATFO
         "inputs": {"img0": spec(exported.in_avals[-2]), "img1": spec(exported.in_avals[-1])},
         "preprocessing": PREPROCESSING,
         "outputs": {k: spec(out_tree[k]) for k in OUTPUTS},
-        "module": {"file": MODULE_FILE, "bytes": len(module)},
+        "module": None,
         "weights": {
             "file": WEIGHTS_FILE,
-            "bytes": (tmp / WEIGHTS_FILE).stat().st_size,
+            "bytes": None,
             "count": len(weights),
             "arrays": {k: spec(v) for k, v in weights.items()},
         },
         "model": {"config": json.loads(cfg.to_json()), "source": source or {}},
         "versions": _versions(exported),
     }
-    atomic_write_json(tmp / MANIFEST_FILE, manifest, default=str)
-    replace_dir(tmp, out)
-    return manifest
 
 
 def make_matcher(
