@@ -35,7 +35,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--vgg-into", default="cnn1,cnn2", help="vgg19_bn: which fine encoders to fill")
     ap.add_argument("--config", help="SpiderConfig JSON for what a mast3r / vgg19_bn checkpoint does not define")
     ap.add_argument("--backbone-from", help="vgg19_bn / spider_two: take the backbone from this MASt3R .pth")
-    ap.add_argument("--overwrite", action="store_true", help="replace an existing output directory")
+    ap.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an earlier spider_jax checkpoint at --out (never a file or another folder)",
+    )
     weights.add_arguments(ap)
     return ap.parse_args(argv)
 

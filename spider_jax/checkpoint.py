@@ -29,7 +29,7 @@ import orbax.checkpoint as ocp
 from flax import nnx
 
 from spider_jax.config import SpiderConfig
-from spider_jax.io import atomic_write_json
+from spider_jax.io import atomic_write_json, check_output_dir
 from spider_jax.models.params import DTYPES, flatten, inference_dtypes, leaf_dtype, merge, nest, shape_table
 
 FORMAT = "spider_jax-checkpoint"
@@ -97,13 +97,12 @@ def save(
     ``model_or_pure_dict`` is a SPIDER(cfg) or its ``nnx.to_pure_dict`` (numpy or jax leaves).
     Floating parameters are stored as ``dtype`` ('float32' or 'bfloat16'). ``metadata`` (JSON-able:
     source checkpoint, converter report, ...) is stored with the format version and package versions.
-    An existing ``path`` raises ``FileExistsError`` unless ``overwrite``.
+    An existing ``path`` raises ``FileExistsError`` unless ``overwrite`` and it is a checkpoint (:func:`check_out`).
     """
     if dtype not in DTYPES:
         raise ValueError(f"dtype must be one of {sorted(DTYPES)}, got {dtype!r}")
     path = Path(path).absolute()
-    if path.exists() and not overwrite:
-        raise FileExistsError(f"{path} already exists; pass overwrite=True (--overwrite) to replace it")
+    check_out(path, overwrite)
     state = _pure_state(model_or_pure_dict, cfg, dtype)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.partial-{uuid.uuid4().hex[:8]}")
@@ -121,8 +120,17 @@ def save(
     return path
 
 
+def check_out(path: str | Path, overwrite: bool = False) -> None:
+    """Refuse (``FileExistsError``: :class:`spider_jax.io.OutputExistsError`) an existing ``path`` unless
+    ``overwrite`` and it is a spider_jax checkpoint (its ``metadata.json`` says so); a file or any other folder
+    is never replaced, even with ``overwrite`` (:func:`spider_jax.io.check_output_dir`)."""
+    check_output_dir(path, overwrite=overwrite, marker=METADATA, fmt=FORMAT, what="spider_jax checkpoint")
+
+
 def _move_into_place(tmp: Path, path: Path, overwrite: bool) -> None:
-    """Rename the finished ``tmp`` to ``path``; an old ``path`` is moved aside first and removed after."""
+    """Rename the finished ``tmp`` to ``path``; an old ``path`` (checked again: a checkpoint, with ``overwrite``)
+    is moved aside first and removed after."""
+    check_out(path, overwrite)
     old = None
     if overwrite and path.exists():
         old = path.with_name(f".{path.name}.old-{uuid.uuid4().hex[:8]}")

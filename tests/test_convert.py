@@ -330,6 +330,27 @@ def test_save_is_atomic_and_never_overwrites(micro, tmp_path, monkeypatch):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt"]
 
 
+@pytest.mark.parametrize("kind", ["file", "folder"])
+def test_overwrite_never_replaces_a_foreign_path(micro, tmp_path, capsys, kind):
+    """#35: --overwrite replaces an earlier checkpoint only; a user's file or folder stays, byte-identical."""
+    cfg, _, _, rule = micro
+    out = tmp_path / "out"
+    if kind == "file":
+        out.write_bytes(b"notes\n")
+    else:
+        out.mkdir()
+        (out / "metadata.json").write_text('{"format": "something else"}')
+    before = out.read_bytes() if kind == "file" else (out / "metadata.json").read_bytes()
+    assert convert_weights.main([str(MICRO_PTH), "--out", str(out), "--overwrite"]) == 2
+    err = capsys.readouterr().err
+    assert "did not write" in err and "even with --overwrite" in err
+    with pytest.raises(FileExistsError, match="did not write"):
+        checkpoint.save(out, nest(rule), cfg, overwrite=True)
+    assert (out.read_bytes() if kind == "file" else (out / "metadata.json").read_bytes()) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+    assert kind == "file" or sorted(p.name for p in out.iterdir()) == ["metadata.json"]
+
+
 def test_load_rejects_missing_partial_and_mismatched(micro, converted, tmp_path):
     cfg, *_ = micro
     out, _ = converted

@@ -289,8 +289,7 @@ def convert(
     :class:`MappingError` (unmapped key, missing parameter, shape mismatch — before anything is
     written), ``PthError`` for an unreadable file and ``FileExistsError`` for an existing ``out_dir``.
     """
-    if Path(out_dir).exists() and not overwrite:
-        raise FileExistsError(f"{out_dir} already exists; pass overwrite=True (--overwrite) to replace it")
+    checkpoint.check_out(out_dir, overwrite)  # before anything is read
     timings: dict = {}
     opts = {"allow_missing": allow_missing, "allow_unmapped": allow_unmapped}
     with _timed(timings, "read"):

@@ -85,8 +85,7 @@ def export_weights(
     """Write the model of ``workdir``'s checkpoint ``step`` (default: the newest readable) to ``out``;
     returns ``(out, step)``."""
     cfg = read_train_config(workdir, overrides)
-    if Path(out).exists() and not overwrite:  # before the model is built: that takes a while
-        raise FileExistsError(f"{out} already exists; pass overwrite=True (--overwrite) to replace it")
+    checkpoint.check_out(out, overwrite)  # before the model is built: that takes a while
     graphdef, _, state = init_state(build_model(cfg), cfg, make_optimizer(cfg.optim, cfg.steps))
     options = ocp.CheckpointManagerOptions(read_only=True, create=False, enable_async_checkpointing=False)
     directory = os.path.join(os.path.abspath(workdir), "checkpoints")
@@ -107,7 +106,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("workdir", help="a train.py --workdir")
     parser.add_argument("--out", required=True, help="the weights directory to write (must not exist)")
     parser.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32", help="stored weight dtype")
-    parser.add_argument("--overwrite", action="store_true", help="replace an existing output directory")
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an earlier spider_jax checkpoint at --out (never a file or another folder)",
+    )
     add_arguments(parser)
     parser.add_argument("overrides", nargs="*", help="config overrides, key=value (init=PATH for a moved backbone)")
     args = parser.parse_args(argv)
