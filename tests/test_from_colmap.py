@@ -196,7 +196,7 @@ def test_mvs_depth_own_scale_gives_the_true_warp(scene, inputs, tmp_path, capsys
         == open(os.path.join(inputs["images"], scene.names[0]), "rb").read()
     )
     assert from_colmap.main(argv) == 2
-    assert "not empty" in capsys.readouterr().err
+    assert "an earlier from_colmap layout); pass --overwrite" in capsys.readouterr().err
     assert from_colmap.main([*argv, "--overwrite", "--link", "symlink", "--max-overlap", "0.7"]) == 0
     assert os.path.islink(os.path.join(out, "images", scene.names[0]))
     views = from_colmap.read_model(inputs["model"])[0]
@@ -218,6 +218,27 @@ def test_scaled_model_with_metric_depth_recovers_the_scale(scene, inputs, tmp_pa
 
 
 @needs_pycolmap
+@needs_pycolmap
+@pytest.mark.parametrize("kind", ["file", "folder"])
+def test_overwrite_never_replaces_a_foreign_path(inputs, tmp_path, capsys, kind):
+    """#35: --overwrite replaced any non-empty folder. It replaces only an earlier layout (its from_colmap.json);
+    a user's folder or file is refused, before the model is read, and stays byte-identical."""
+    out = tmp_path / "out"
+    if kind == "file":
+        out.write_bytes(b"notes\n")
+    else:
+        out.mkdir()
+        (out / "pairs.txt").write_text("someone's pairs\n")
+    before = out.read_bytes() if kind == "file" else (out / "pairs.txt").read_bytes()
+    argv = [inputs["model"], inputs["images"], "--depth", inputs["mvs"], "--out", str(out), "--max-overlap", "1"]
+    for extra in (["--overwrite"], []):
+        assert from_colmap.main([*argv, *extra]) == 2
+        assert (out.read_bytes() if kind == "file" else (out / "pairs.txt").read_bytes()) == before
+        assert kind == "file" or sorted(p.name for p in out.iterdir()) == ["pairs.txt"]
+        assert "did not write" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
 def test_inconsistent_depth_and_distorted_camera_are_refused(scene, inputs, tmp_path):
     rnd = tmp_path / "random"
     rnd.mkdir()

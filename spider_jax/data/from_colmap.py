@@ -40,7 +40,7 @@ from typing import NamedTuple
 import numpy as np
 
 from spider_jax.data.sources import DEPTH_EXTS, SampleError, read_depth, read_image
-from spider_jax.io import atomic_write_json, atomic_write_text, replace_dir
+from spider_jax.io import OutputExistsError, atomic_write_json, atomic_write_text, check_output_dir, replace_own_dir
 
 # COLMAP camera model -> (index of fx, index of fy (= fx for one focal), cx, cy, first distortion index)
 PINHOLE_LIKE = {
@@ -51,6 +51,7 @@ PINHOLE_LIKE = {
     "OPENCV": (0, 1, 2, 3, 4),
 }
 MVS_SUFFIXES = {"geometric": ".geometric.bin", "photometric": ".photometric.bin"}
+SUMMARY_FILE = "from_colmap.json"  # also the mark of a layout this command wrote (--overwrite replaces only those)
 
 
 class ConversionError(ValueError):
@@ -178,10 +179,10 @@ def _check_out(out: str, inputs: list[str], overwrite: bool) -> None:
         d_abs = os.path.realpath(d)
         if d_abs == out_abs or d_abs.startswith(out_abs + os.sep):
             raise ConversionError(f"--out {out} would contain the input {d}: choose another folder")
-    if os.path.isdir(out) and os.listdir(out) and not overwrite:
-        raise ConversionError(f"--out {out} exists and is not empty: choose another folder or pass --overwrite")
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise ConversionError(f"--out {out} exists and is not a folder")
+    try:  # a new or empty folder, or with --overwrite an earlier layout (its from_colmap.json): nothing else
+        check_output_dir(out, overwrite=overwrite, marker=SUMMARY_FILE, what="from_colmap layout", empty_ok=True)
+    except OutputExistsError as e:
+        raise ConversionError(f"--out {e}") from None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -196,7 +197,8 @@ class ConversionOptions:
         overlapping pairs (0: all).
       min_points: fewest observations of 3D points on valid depth for the scale; max_spread: largest relative
         MAD of the scale (and, for MVS depth, largest distance of the measured scale from 1).
-      overwrite: replace a non-empty ``out``.
+      overwrite: replace an earlier layout at ``out`` (one with ``from_colmap.json``); any other non-empty
+        folder or a file is refused even so.
     """
 
     link: str = "copy"
@@ -388,8 +390,11 @@ def _write_layout(out: str, image_dir: str, depths: _Depths, scale: float, pairs
             np.save(stem + ".npy", np.where(depth > 0, depth, 0).astype(np.float32))
         lines = [f"images/{depths.views[i].name} images/{depths.views[j].name}" for i, j, _, _ in pairs]
         atomic_write_text(os.path.join(tmp, "pairs.txt"), "\n".join(lines) + "\n")
-        atomic_write_json(os.path.join(tmp, "from_colmap.json"), summary)
-        replace_dir(tmp, out)
+        atomic_write_json(os.path.join(tmp, SUMMARY_FILE), summary)
+        try:  # checked again: --out may have appeared meanwhile
+            replace_own_dir(tmp, out, overwrite=opts.overwrite, marker=SUMMARY_FILE, empty_ok=True)
+        except OutputExistsError as e:
+            raise ConversionError(f"--out {e}") from None
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
@@ -404,7 +409,9 @@ def main(argv=None) -> int:
     parser.add_argument("image_dir", help="the images the model's names are relative to")
     parser.add_argument("--depth", required=True, help="folder of depth maps, by image name (module docstring)")
     parser.add_argument("--out", required=True, help="the layout's root (a new or empty folder)")
-    parser.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
+    parser.add_argument(
+        "--overwrite", action="store_true", help="replace an earlier layout at --out (its from_colmap.json), no other"
+    )
     parser.add_argument("--link", choices=("copy", "symlink"), default="copy", help="how images get into --out")
     parser.add_argument("--mvs", choices=tuple(MVS_SUFFIXES), default="geometric", help="preferred MVS depth map")
     parser.add_argument("--depth-scale", type=float, default=1e-3, help="metres per unit of 16-bit .png depth")
