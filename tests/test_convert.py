@@ -38,6 +38,7 @@ from spider_jax.models.params import (
 from spider_jax.models.spider import SPIDER
 
 from .conftest import DATA, shared_fixture
+from .test_pth import damaged_copy
 
 MICRO_PTH = DATA / "micro_spider_two.pth"
 HEADS = ("cnn1", "cnn2", "warp_head", "head1", "head2")
@@ -349,6 +350,23 @@ def test_overwrite_never_replaces_a_foreign_path(micro, tmp_path, capsys, kind):
     assert (out.read_bytes() if kind == "file" else (out / "metadata.json").read_bytes()) == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
     assert kind == "file" or sorted(p.name for p in out.iterdir()) == ["metadata.json"]
+
+
+@pytest.mark.parametrize("damage", ["member", "truncated"])
+def test_cli_refuses_a_damaged_checkpoint_and_writes_nothing(tmp_path, capsys, damage):
+    """#35: a .pth with 4 KiB zeroed inside a storage converted to wrong weights, exit 0. Refused naming the
+    member (the zip CRC), like a truncated file; no output folder, no temporary."""
+    src = tmp_path / "spider_two.pth"
+    if damage == "member":
+        damaged_copy(src)
+        message = "member micro_spider_two/data/197 is damaged"
+    else:
+        src.write_bytes(MICRO_PTH.read_bytes()[:-100_000])
+        message = "truncated or corrupt zip"
+    assert convert_weights.main([str(src), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {src}: ") and message in err and err.count("\n") == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["spider_two.pth"]
 
 
 def test_load_rejects_missing_partial_and_mismatched(micro, converted, tmp_path):

@@ -319,6 +319,49 @@ def test_truncated_legacy_and_foreign_files(tmp_path):
         load_pth(tmp_path / "script.pt")
 
 
+def _member_data(path: Path, member: str) -> tuple[int, int]:
+    """``(offset, size)`` of ``member``'s bytes in the zip ``path`` (after its local header)."""
+    with zipfile.ZipFile(path) as zf:
+        info = zf.getinfo(member)
+    with open(path, "rb") as f:
+        f.seek(info.header_offset + 26)
+        name_len, extra_len = struct.unpack("<HH", f.read(4))
+    return info.header_offset + 30 + name_len + extra_len, info.file_size
+
+
+def damaged_copy(dst: Path, member: str = "micro_spider_two/data/197") -> Path:
+    """MICRO_PTH with 4 KiB zeroed in the middle of ``member``'s data (the zip directory still intact)."""
+    raw = bytearray(MICRO_PTH.read_bytes())
+    start, size = _member_data(MICRO_PTH, member)
+    at = start + size // 2 - 2048
+    assert any(raw[at : at + 4096])  # real weights there, so zeros change them
+    raw[at : at + 4096] = bytes(4096)
+    dst.write_bytes(bytes(raw))
+    return dst
+
+
+def test_damaged_member_is_refused_naming_it(tmp_path):
+    """#35: 4 KiB overwritten inside a storage used to load (and convert) silently; zipfile.testzip names it."""
+    bad = damaged_copy(tmp_path / "bad.pth")
+    with zipfile.ZipFile(bad) as zf:
+        assert zf.testzip() == "micro_spider_two/data/197"
+    with pytest.raises(PthError, match=r"bad.pth: member micro_spider_two/data/197 is damaged \(CRC-32 [0-9a-f]{8}, "):
+        load_pth(bad)
+    load_pth(bad, verify=False)  # the check is what refuses it: the structure is intact
+
+
+def test_member_past_the_end_is_refused(tmp_path):
+    """A member whose data the directory places past the end of the file (a torn copy, directory rewritten)."""
+    raw = MICRO_PTH.read_bytes()
+    # the member's central-directory entry: its name at +46, its sizes at +20 and +24; grow them past the end
+    entry = raw.rfind(b"micro_spider_two/data/197") - 46
+    assert raw[entry : entry + 4] == b"PK\x01\x02"
+    big = struct.pack("<II", len(raw), len(raw))
+    (tmp_path / "torn.pth").write_bytes(raw[: entry + 20] + big + raw[entry + 28 :])
+    with pytest.raises(PthError, match=r"member micro_spider_two/data/197 is damaged \(.*past the end of the file"):
+        load_pth(tmp_path / "torn.pth")
+
+
 @pytest.mark.parametrize(
     "value, blobs, match",
     [

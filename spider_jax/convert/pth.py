@@ -18,8 +18,13 @@ over that storage. Nothing is copied, so loading a 2.8 GB checkpoint costs only 
 are read when a converter touches an array. Tensors that share a torch storage share memory. Every
 array's ``.base`` chain (tensor -> storage array -> memoryview -> ``mmap``) is the holder that keeps
 the mapping open exactly as long as an array is alive; no explicit close is needed (nor possible
-while arrays exist). Storage CRCs are not
-checked, since that would mean reading every byte.
+while arrays exist).
+
+Before anything is unpickled, every member is checked against the zip directory (:func:`verify_members`):
+its data must lie inside the file and its CRC-32 must match, so a damaged or truncated download is refused
+naming the member (``data/197``) rather than converted into wrong weights. That reads every byte once, in
+16 MiB chunks with ``zlib.crc32`` through ``readinto`` (page cache, no copy held, nothing mapped): about a
+second per GB from a warm cache; a converter touches every byte anyway.
 
 Only an allow-list of globals may be named by the pickle (read with a subclass of
 :class:`spider_jax.io.AllowListUnpickler`: tensor rebuilders, storage dtype markers,
@@ -45,6 +50,7 @@ import operator
 import pickle
 import struct
 import zipfile
+import zlib
 from collections import OrderedDict
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
@@ -56,12 +62,13 @@ import numpy as np
 
 from spider_jax.io import NUMPY_GLOBALS, AllowListUnpickler
 
-__all__ = ["LazyTensor", "PthError", "iter_tensors", "load_pth", "save_pth"]
+__all__ = ["LazyTensor", "PthError", "iter_tensors", "load_pth", "save_pth", "verify_members"]
 
 _ALIGN = 64  # torch.save starts every record on a 64-byte boundary
 _CHUNK = 64 << 20  # bytes per write call when streaming a blob
 _ZIP_MAGIC = b"PK\x03\x04"
 _LOCAL_HEADER = 30  # fixed part of a zip local file header
+_CRC_CHUNK = 1 << 24  # bytes read at a time by verify_members
 _PADDING_FIELD = 0x4246  # extra-field id b"FB" that torch uses for alignment padding
 
 # torch storage class name -> element dtype; the same table drives reading and writing.
@@ -286,13 +293,62 @@ def _check_header(head: bytes, path: Path) -> None:
     raise PthError(f"{path}: not a PyTorch checkpoint (no zip signature; starts with {head[:8]!r})")
 
 
-def load_pth(path: str | Path) -> Any:
+def _damaged(path: Path, member: str, why: str) -> PthError:
+    return PthError(
+        f"{path}: member {member} is damaged ({why}); the file is corrupt or incomplete, so nothing was read "
+        "from it: re-download or re-save it"
+    )
+
+
+def _stored_crc(f: Any, start: int, size: int, buf: memoryview) -> int | None:
+    """CRC-32 of ``size`` bytes of ``f`` from ``start``; None when the file ends first."""
+    f.seek(start)
+    crc = 0
+    while size:
+        n = f.readinto(buf[: min(size, len(buf))])
+        if not n:
+            return None
+        crc = zlib.crc32(buf[:n], crc)
+        size -= n
+    return crc
+
+
+def verify_members(f: Any, zf: zipfile.ZipFile, mm: mmap.mmap, path: Path) -> None:
+    """Check every member of the open checkpoint ``f`` (``zf`` over it, ``mm`` its mapping) against the zip
+    directory: sizes, data inside the file, CRC-32; raises :class:`PthError` naming the first damaged member."""
+    infos = zf.infolist()
+    buf = memoryview(bytearray(min(_CRC_CHUNK, max((i.file_size for i in infos), default=0))))
+    for info in infos:
+        if info.compress_type != zipfile.ZIP_STORED:  # zipfile inflates it and checks the CRC at its end
+            try:
+                with zf.open(info) as member:
+                    while member.read(_CRC_CHUNK):
+                        pass
+            except (zipfile.BadZipFile, OSError, EOFError, zlib.error) as e:
+                raise _damaged(path, info.filename, str(e)) from None
+            continue
+        if info.compress_size != info.file_size:
+            raise _damaged(path, info.filename, f"stored, yet {info.compress_size} bytes for {info.file_size}")
+        try:
+            start = _data_offset(mm, info)
+        except PthError:
+            raise _damaged(path, info.filename, "no local zip header at its offset") from None
+        if start + info.file_size > len(mm):
+            raise _damaged(path, info.filename, f"its {info.file_size} bytes run past the end of the file (truncated)")
+        crc = _stored_crc(f, start, info.file_size, buf)
+        if crc != info.CRC:
+            got = "the file ends first" if crc is None else f"{crc:08x}"
+            raise _damaged(path, info.filename, f"CRC-32 {got}, the zip directory says {info.CRC:08x}")
+
+
+def load_pth(path: str | Path, *, verify: bool = True) -> Any:
     """Load a torch>=1.6 ``.pth`` without torch; tensors become lazy read-only numpy views.
 
     Returns the unpickled top-level object: for SPIDER/MASt3R releases a dict with ``'model'`` (the
     state_dict) and ``'args'`` (an ``argparse.Namespace``); for torchvision a bare ``OrderedDict``.
     bfloat16 tensors come back as ``ml_dtypes.bfloat16`` arrays; ``nn.Parameter`` as plain arrays.
-    Raises :class:`PthError` for legacy/corrupt/non-checkpoint files and for disallowed globals.
+    Raises :class:`PthError` for legacy/corrupt/non-checkpoint files and for disallowed globals; with
+    ``verify`` (the default) every member's CRC-32 and extent are checked first (:func:`verify_members`).
     """
     path = Path(path)
     with open(path, "rb") as f:
@@ -304,6 +360,8 @@ def load_pth(path: str | Path) -> Any:
             raise PthError(f"{path}: truncated or corrupt zip ({e}); re-download or re-save it") from None
         with zf:
             prefix = _archive_prefix(zf, path.name)
+            if verify:
+                verify_members(f, zf, mm, path)
             if prefix + "byteorder" in zf.namelist() and zf.read(prefix + "byteorder") != b"little":
                 raise PthError(f"{path}: big-endian checkpoints are not supported")
             with zf.open(prefix + "data.pkl") as pkl:
