@@ -192,6 +192,25 @@ def test_overrides():
             _cfg([bad])
 
 
+def test_override_typo_names_the_closest_key(tmp_path, capsys):
+    """#35: ``optim.lrr=3e-4`` said only ``'lrr'`` (a bare KeyError): now the level, the closest key, the valid
+    ones; a bad index says how many entries there are. Refused by train.py before anything is built."""
+    import train
+
+    assert train.main(["--config", "warp_head", "--workdir", str(tmp_path / "run"), "optim.lrr=3e-4"]) == 2
+    err = capsys.readouterr().err
+    assert "cannot apply override 'optim.lrr=3e-4': unknown key 'lrr' in optim; did you mean 'lr'? valid: lr, " in err
+    assert "b1, b2" in err and not (tmp_path / "run").exists()
+    with pytest.raises(ValueError, match=r"unknown key 'stepz' in the config; did you mean 'steps'\? valid: head, "):
+        _cfg(["stepz=3"])
+    with pytest.raises(ValueError, match=r"unknown key 'rooot' in data.sources.0; did you mean 'root'\?"):
+        _cfg(["data.sources.0.rooot=/x"])
+    with pytest.raises(ValueError, match=r"data.sources has \d+ entries: index 0\.\.\d+, not '5'"):
+        _cfg(["data.sources.5.root=/x"])
+    with pytest.raises(ValueError, match="steps is a int, it has no key 'x'"):
+        _cfg(["steps.x=1"])
+
+
 def test_desc_head_trains_and_evaluates(tmp_path):
     cfg = apply_overrides(
         configs.load("desc_head_tiny"),

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import difflib
 import json
 from typing import Any
 
@@ -151,15 +152,29 @@ def _parse(text: str, current: Any):
     return value
 
 
-def _replace(obj, path: list[str], text: str):
+def _unknown_key(obj, head: str, where: str) -> ValueError:
+    """An override's key that ``obj`` (at ``where``) lacks: the closest valid key and all of them."""
+    names = [f.name for f in dataclasses.fields(obj)]
+    close = difflib.get_close_matches(head, names, n=1)
+    hint = f"; did you mean {close[0]!r}?" if close else ";"
+    return ValueError(f"unknown key {head!r} in {where or 'the config'}{hint} valid: {', '.join(names)}")
+
+
+def _replace(obj, path: list[str], text: str, where: str = ""):
     head, rest = path[0], path[1:]
+    here = f"{where}.{head}" if where else head
     if isinstance(obj, tuple):
+        if not (head.isdigit() and int(head) < len(obj)):
+            valid = f"index 0..{len(obj) - 1}" if obj else "nothing to index"
+            raise ValueError(f"{where} has {len(obj)} entries: {valid}, not {head!r}")
         i = int(head)
-        return obj[:i] + (_replace(obj[i], rest, text) if rest else _parse(text, obj[i]),) + obj[i + 1 :]
-    if not dataclasses.is_dataclass(obj) or head not in {f.name for f in dataclasses.fields(obj)}:
-        raise KeyError(head)
+        return obj[:i] + (_replace(obj[i], rest, text, here) if rest else _parse(text, obj[i]),) + obj[i + 1 :]
+    if not dataclasses.is_dataclass(obj):
+        raise ValueError(f"{where} is a {type(obj).__name__}, it has no key {head!r}")
+    if head not in {f.name for f in dataclasses.fields(obj)}:
+        raise _unknown_key(obj, head, where)
     current = getattr(obj, head)
-    return dataclasses.replace(obj, **{head: _replace(current, rest, text) if rest else _parse(text, current)})
+    return dataclasses.replace(obj, **{head: _replace(current, rest, text, here) if rest else _parse(text, current)})
 
 
 def apply_overrides(cfg: TrainConfig, overrides: list[str]) -> TrainConfig:
