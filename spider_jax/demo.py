@@ -147,6 +147,26 @@ def _images(args):
     return load_image(args.image0), load_image(args.image1)
 
 
+def _check_outputs(args) -> str:
+    """The output paths, checked before the model is built: image files (a format OpenCV writes), not a
+    folder, not one of the input images, not each other. Returns the ``--matches-out`` path."""
+    matches_out = args.matches_out or f"{os.path.splitext(args.out)[0]}_matches.npz"
+    inputs = [p for p in (args.image0, args.image1) if p and not args.synthetic and os.path.exists(p)]
+    outs = [("--out", args.out), ("--warp-out", args.warp_out), ("--matches-out", matches_out)]
+    outs = [(flag, path) for flag, path in outs if path]
+    for k, (flag, path) in enumerate(outs):
+        if os.path.isdir(path):
+            raise ValueError(f"{flag} {path} is a folder; give a file name")
+        if any(os.path.samefile(path, p) for p in inputs if os.path.exists(path)):
+            raise ValueError(f"{flag} {path} is an input image; refusing to overwrite it")
+        if flag != "--matches-out" and not cv2.haveImageWriter(path):
+            raise ValueError(f"{flag} {path}: no image format for this extension (use .png or .jpg)")
+        for other_flag, other in outs[:k]:
+            if os.path.abspath(other) == os.path.abspath(path):
+                raise ValueError(f"{flag} and {other_flag} are the same file ({path})")
+    return matches_out
+
+
 def _matcher(args) -> SpiderMatcher:
     if not args.weights and not args.random_weights:
         raise ValueError("--weights DIR is required (random weights draw noise); --random-weights forces them")
@@ -178,15 +198,15 @@ def main(argv=None) -> int:
     ap.add_argument("--warp-out", help="also write the warp visualisation here")
     args = ap.parse_args(argv)
     try:
-        matcher = _matcher(args)
         img0, img1 = _images(args)
+        matches_out = _check_outputs(args)
+        matcher = _matcher(args)
     except (ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     result = matcher.match(img0, img1, res=args.res)
     matches = matcher.match_keypoints(result, jax.random.key(args.seed), ensemble=args.ensemble)
     cv2.imwrite(args.out, draw_matches(img0, img1, matches, args.max_draw, args.seed, args.colour)[..., ::-1])
-    matches_out = args.matches_out or f"{os.path.splitext(args.out)[0]}_matches.npz"
     save_matches(matches_out, matches)
     if args.warp_out:
         cv2.imwrite(args.warp_out, draw_warp(img0, img1, result)[..., ::-1])

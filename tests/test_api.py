@@ -6,6 +6,8 @@ fixture's size) so that every test shares two compiled passes (low, high)."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import jax
 import numpy as np
 import pytest
@@ -194,6 +196,33 @@ def test_demo_drawings(matcher, low, pair):
     assert (canvas != demo.side_by_side(pair["image0"], pair["image1"])).any()
     assert demo.draw_warp(pair["image0"], pair["image1"], low).shape == (48, 128, 3)
     assert demo.main(["--synthetic"]) == 2  # refuses random weights unless asked
+
+
+@pytest.mark.parametrize(
+    ("flags", "message"),
+    [
+        (["--out", "{a}"], "--out {a} is an input image; refusing to overwrite it"),
+        (["--warp-out", "{b}"], "--warp-out {b} is an input image"),
+        (["--out", "{tmp}"], "--out {tmp} is a folder"),
+        (["--out", "{tmp}/m.png", "--warp-out", "{tmp}/m.png"], "--warp-out and --out are the same file"),
+        (["--out", "{tmp}/m.txt"], "no image format"),
+    ],
+    ids=["out_is_input", "warp_out_is_input", "folder", "same_file", "no_format"],
+)
+def test_demo_refuses_outputs_over_its_inputs(tmp_path, capsys, flags, message):
+    """#35: ``--out A.jpg`` overwrote the input picture after the match; now refused before the model is built."""
+    from spider_jax import demo
+
+    names = {"a": str(tmp_path / "a.png"), "b": str(tmp_path / "b.png"), "tmp": str(tmp_path)}
+    for key in ("a", "b"):
+        Image.fromarray(np.full((32, 48, 3), 7 if key == "a" else 9, np.uint8)).save(names[key])
+    before = {key: Path(names[key]).read_bytes() for key in ("a", "b")}
+    argv = [names["a"], names["b"], "--random-weights", "--config", str(DATA / "micro.json")]
+    argv += [f.format(**names) for f in flags]
+    assert demo.main(argv) == 2
+    assert message.format(**names) in capsys.readouterr().err
+    assert {key: Path(names[key]).read_bytes() for key in ("a", "b")} == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.png", "b.png"]
 
 
 def test_demo_draws_a_spread_subset_and_writes_every_match(tmp_path, capsys):
