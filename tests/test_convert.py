@@ -38,6 +38,7 @@ from spider_jax.models.params import (
 from spider_jax.models.spider import SPIDER
 
 from .conftest import DATA, shared_fixture
+from .test_pth import damaged_copy
 
 MICRO_PTH = DATA / "micro_spider_two.pth"
 HEADS = ("cnn1", "cnn2", "warp_head", "head1", "head2")
@@ -328,6 +329,44 @@ def test_save_is_atomic_and_never_overwrites(micro, tmp_path, monkeypatch):
     checkpoint.save(target, model, cfg, metadata={"tag": "second"}, overwrite=True)
     assert checkpoint.read_metadata(target)["tag"] == "second"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt"]
+
+
+@pytest.mark.parametrize("kind", ["file", "folder"])
+def test_overwrite_never_replaces_a_foreign_path(micro, tmp_path, capsys, kind):
+    """#35: --overwrite replaces an earlier checkpoint only; a user's file or folder stays, byte-identical."""
+    cfg, _, _, rule = micro
+    out = tmp_path / "out"
+    if kind == "file":
+        out.write_bytes(b"notes\n")
+    else:
+        out.mkdir()
+        (out / "metadata.json").write_text('{"format": "something else"}')
+    before = out.read_bytes() if kind == "file" else (out / "metadata.json").read_bytes()
+    assert convert_weights.main([str(MICRO_PTH), "--out", str(out), "--overwrite"]) == 2
+    err = capsys.readouterr().err
+    assert "did not write" in err and "even with --overwrite" in err
+    with pytest.raises(FileExistsError, match="did not write"):
+        checkpoint.save(out, nest(rule), cfg, overwrite=True)
+    assert (out.read_bytes() if kind == "file" else (out / "metadata.json").read_bytes()) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+    assert kind == "file" or sorted(p.name for p in out.iterdir()) == ["metadata.json"]
+
+
+@pytest.mark.parametrize("damage", ["member", "truncated"])
+def test_cli_refuses_a_damaged_checkpoint_and_writes_nothing(tmp_path, capsys, damage):
+    """#35: a .pth with 4 KiB zeroed inside a storage converted to wrong weights, exit 0. Refused naming the
+    member (the zip CRC), like a truncated file; no output folder, no temporary."""
+    src = tmp_path / "spider_two.pth"
+    if damage == "member":
+        damaged_copy(src)
+        message = "member micro_spider_two/data/197 is damaged"
+    else:
+        src.write_bytes(MICRO_PTH.read_bytes()[:-100_000])
+        message = "truncated or corrupt zip"
+    assert convert_weights.main([str(src), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {src}: ") and message in err and err.count("\n") == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["spider_two.pth"]
 
 
 def test_load_rejects_missing_partial_and_mismatched(micro, converted, tmp_path):
