@@ -298,38 +298,61 @@ class _Database(NamedTuple):
 
 
 def _database(run: _Run, pair_list, cache: MatchCache, index: KeypointIndex) -> _Database:
-    """Cameras, images, keypoints and matches (the second pass over the cache) into a temporary database."""
+    """Cameras, images, keypoints and matches (the second pass over the cache) into a temporary database,
+    removed when this stage fails."""
+    db_tmp = os.path.join(run.out_dir, f"database.db.tmp{os.getpid()}")
+    with _removed_on_failure(db_tmp):
+        with run.timed("database"):
+            ids = _create_database(run, db_tmp)
+            written, feat_stats = _write_features(run, db_tmp, ids, pair_list, cache, index)
+        if not written:
+            raise CalibrationError(f"no pair of the {len(run.images)} images has a single match: nothing to calibrate")
+    return _Database(db_tmp, written, feat_stats)
+
+
+@contextlib.contextmanager
+def _removed_on_failure(path: str):
+    """``path`` (a temporary file) is deleted when the block raises, interrupts included."""
+    try:
+        yield
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.remove(path)
+        raise
+
+
+def _create_database(run: _Run, db_tmp: str) -> dict:
     from spider_jax.sfm import database as dbm
 
-    images, opts = run.images, run.opts
-    with run.timed("database"):
-        db_tmp = os.path.join(run.out_dir, f"database.db.tmp{os.getpid()}")
-        groups = run.camera_groups
-        ids = dbm.create_database(db_tmp, run.image_dir, images, camera_model=opts.camera_model, groups=groups,
-                                  camera_params=opts.camera_params, intrinsics=opts.intrinsics)  # fmt: skip
-        cams = dbm.camera_ids(db_tmp)
-        run.cameras = {"mode": _camera_mode(opts), "groups": [
-            {"camera_id": cams[names[0]], "model": opts.camera_model, "images": len(names), "key": key}
-            for key, names in groups]}  # fmt: skip
+    opts, groups = run.opts, run.camera_groups
+    ids = dbm.create_database(db_tmp, run.image_dir, run.images, camera_model=opts.camera_model, groups=groups,
+                              camera_params=opts.camera_params, intrinsics=opts.intrinsics)  # fmt: skip
+    cams = dbm.camera_ids(db_tmp)
+    run.cameras = {"mode": _camera_mode(opts), "groups": [
+        {"camera_id": cams[names[0]], "model": opts.camera_model, "images": len(names), "key": key}
+        for key, names in groups]}  # fmt: skip
+    return ids
 
-        def pair_iter():
-            for i, j in pair_list:
-                k0, k1, c = cache.get(images[i].name, images[j].name)
-                yield images[i].name, images[j].name, index.pair_matches(i, j, k0, k1, c)
 
-        feat_stats = dbm.write_features(db_tmp, ids, run.names, index.keypoints, pair_iter())
-        written = feat_stats.pop("written_pairs")
-    if not written:
-        os.remove(db_tmp)
-        raise CalibrationError(f"no pair of the {len(images)} images has a single match: nothing to calibrate")
-    return _Database(db_tmp, written, feat_stats)
+def _write_features(run: _Run, db_tmp: str, ids: dict, pair_list, cache: MatchCache, index: KeypointIndex):
+    from spider_jax.sfm import database as dbm
+
+    images = run.images
+
+    def pair_iter():
+        for i, j in pair_list:
+            k0, k1, c = cache.get(images[i].name, images[j].name)
+            yield images[i].name, images[j].name, index.pair_matches(i, j, k0, k1, c)
+
+    feat_stats = dbm.write_features(db_tmp, ids, run.names, index.keypoints, pair_iter())
+    return feat_stats.pop("written_pairs"), feat_stats
 
 
 def _verification(run: _Run, db: _Database) -> tuple[str, dict]:
     """Geometric verification; the database moves to its final name."""
     from spider_jax.sfm import database as dbm
 
-    with run.timed("verification"):
+    with run.timed("verification"), _removed_on_failure(db.tmp_path):
         pairs_txt = os.path.join(run.out_dir, "pairs.txt")
         ver = dbm.verify(db.tmp_path, pairs_txt, db.written, max_error=run.opts.max_error, seed=run.opts.seed)
         db_path = os.path.join(run.out_dir, "database.db")
