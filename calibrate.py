@@ -3,6 +3,7 @@
     python calibrate.py IMAGES_DIR --out OUT_DIR [--matcher spider --weights DIR | --matcher sift]
         [--pairs exhaustive | sequential:K | retrieval:K] [--mapper incremental | global]
         [--camera-model PINHOLE|SIMPLE_RADIAL|OPENCV] [--camera-mode auto|single|per-folder|per-image]
+        [--camera-params P1,P2,...]
         [--res low|high] [--gt MODEL_DIR]
 
 Writes ``OUT_DIR/database.db``, ``OUT_DIR/sparse/0`` (COLMAP model, binary and text; open it with
@@ -21,6 +22,10 @@ import os
 import sys
 
 from spider_jax import distributed
+
+# COLMAP's parameter order of each --camera-model (pycolmap's Camera.params_info; a test keeps them equal).
+CAMERA_PARAMS_ORDER = {"PINHOLE": "fx,fy,cx,cy", "SIMPLE_RADIAL": "f,cx,cy,k", "OPENCV": "fx,fy,cx,cy,k1,k2,p1,p2"}
+CAMERA_PARAMS_HELP = "\n".join(f"  {m}: {order}" for m, order in CAMERA_PARAMS_ORDER.items())
 
 
 def parse_args(argv=None):
@@ -45,7 +50,10 @@ def parse_args(argv=None):
                     help="which images share a camera: auto (EXIF make/model/focal and size; without EXIF, "
                     "folder and size), single, per-folder (folder and size), per-image")  # fmt: skip
     ap.add_argument("--single-camera", action="store_true", help="= --camera-mode single")
-    ap.add_argument("--camera-params", default="", help="known intrinsics, COLMAP's parameter list of the model")
+    ap.add_argument("--camera-params", default="", metavar="P1,P2,...",
+                    help="known intrinsics of every image: COLMAP's parameters of --camera-model, in its order\n"
+                    f"{CAMERA_PARAMS_HELP}\n(pixels; the image's corner is 0,0, so the centre of a 640x480 "
+                    "image is 320,240); checked before matching")  # fmt: skip
     ap.add_argument("--res", default="low", choices=("low", "high"), help="SPIDER: 512, or 512 + 1600 refinement")
     ap.add_argument("--num-matches", type=int, default=5000, help="SPIDER warp samples per pair")
     ap.add_argument("--coarse-size", type=int, default=512)
@@ -90,7 +98,8 @@ def main(argv=None) -> int:
         )  # fmt: skip
         options = CalibrationOptions(
             pairs=args.pairs, mapper=args.mapper, camera_model=args.camera_model, single_camera=args.single_camera,
-            camera_mode=args.camera_mode, camera_params=args.camera_params, gt_dir=args.gt, cell=args.cell,
+            camera_mode=args.camera_mode, camera_params=args.camera_params,
+            gt_dir=args.gt, cell=args.cell,
             min_conf=args.min_conf,
             batch=args.batch or n_dev, seed=args.seed, progress=not args.no_progress, config=extra,
             max_error=args.max_error, rematch=args.rematch, min_registered=args.min_registered,

@@ -47,8 +47,9 @@ class CalibrationOptions:
       camera_mode: which images share a camera: ``auto`` (EXIF make, model, focal length and image
         size; without an EXIF focal length, folder and image size), ``single``, ``per-folder``,
         ``per-image`` (:mod:`spider_jax.sfm.cameras`). single_camera: ``True`` is ``camera_mode='single'``.
-      camera_params: COLMAP parameter string of ``camera_model`` (known intrinsics for every image).
-      intrinsics: name -> OpenCV ``K`` of known per-image intrinsics.
+      camera_params: COLMAP parameter string of ``camera_model`` (known intrinsics for every image), e.g.
+        ``fx,fy,cx,cy`` of PINHOLE; checked before matching (:mod:`spider_jax.sfm.intrinsics`).
+      intrinsics: name -> OpenCV ``K`` of known per-image intrinsics (checked the same way).
       gt_dir: a COLMAP model with the true poses: adds ``scores`` to the summary.
       cell: keypoint cell in pixels (:mod:`spider_jax.sfm.features`); ``None``: :func:`default_cell`.
       min_conf: matches below this confidence are dropped before the keypoints are built.
@@ -116,6 +117,7 @@ class _Run:
     camera_groups: list = dataclasses.field(default_factory=list)  # [(key, [names])], one per camera
     cameras: dict = dataclasses.field(default_factory=dict)  # the summary's "cameras"
     retrieval: dict | None = None  # the global descriptor of --pairs retrieval:K (the summary's config)
+    camera_params: list | None = None  # the parsed --camera-params
 
     @property
     def names(self) -> list[str]:
@@ -208,10 +210,8 @@ def _images(run: _Run, main: bool) -> list[ImageInfo]:
             require_pycolmap()
         images = list_images(run.image_dir)
         run.camera_groups = camera_groups(images, _camera_mode(opts), opts.intrinsics)
-        if main:  # a bad mapper setting fails now, not after the matching
-            from spider_jax.sfm.mapping import mapper_options
-
-            mapper_options(opts.mapper, len(images), settings=opts.mapper_options)
+        if main:  # bad intrinsics or a bad mapper setting fail now, not after the matching
+            _check_options(run, images)
     if opts.gt_dir is not None and not os.path.isdir(opts.gt_dir):
         raise CalibrationError(f"--gt {opts.gt_dir}: not a directory")
     os.makedirs(out_dir, exist_ok=True)
@@ -227,6 +227,16 @@ def _images(run: _Run, main: bool) -> list[ImageInfo]:
 
         distributed.barrier()
     return images
+
+
+def _check_options(run: _Run, images: list[ImageInfo]) -> None:
+    """Known intrinsics against the camera model and the images, and the mapper's options."""
+    from spider_jax.sfm.intrinsics import check_known_intrinsics
+    from spider_jax.sfm.mapping import mapper_options
+
+    opts = run.opts
+    run.camera_params = check_known_intrinsics(opts, images, run.camera_groups)
+    mapper_options(opts.mapper, len(images), settings=opts.mapper_options)
 
 
 def _pairs(run: _Run) -> list[tuple[int, int]]:
@@ -325,8 +335,9 @@ def _create_database(run: _Run, db_tmp: str) -> dict:
     from spider_jax.sfm import database as dbm
 
     opts, groups = run.opts, run.camera_groups
+    params = ",".join(repr(p) for p in run.camera_params) if run.camera_params else opts.camera_params
     ids = dbm.create_database(db_tmp, run.image_dir, run.images, camera_model=opts.camera_model, groups=groups,
-                              camera_params=opts.camera_params, intrinsics=opts.intrinsics)  # fmt: skip
+                              camera_params=params, intrinsics=opts.intrinsics)  # fmt: skip
     cams = dbm.camera_ids(db_tmp)
     run.cameras = {"mode": _camera_mode(opts), "groups": [
         {"camera_id": cams[names[0]], "model": opts.camera_model, "images": len(names), "key": key}
@@ -443,6 +454,7 @@ def _summary(run: _Run, rec, registered: set[str], counts: dict, cells: list[flo
             "mapper_options": list(opts.mapper_options),
             "camera_model": opts.camera_model,
             "camera_mode": _camera_mode(opts),
+            "camera_params": run.camera_params if run.camera_params else ("per image" if opts.intrinsics else None),
             "cell": cells[0] if len(set(cells)) == 1 else "per image",
             "min_conf": opts.min_conf,
             "batch": opts.batch,
