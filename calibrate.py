@@ -3,7 +3,7 @@
     python calibrate.py IMAGES_DIR --out OUT_DIR [--matcher spider --weights DIR | --matcher sift]
         [--pairs exhaustive | sequential:K | retrieval:K] [--mapper incremental | global]
         [--camera-model PINHOLE|SIMPLE_RADIAL|OPENCV] [--camera-mode auto|single|per-folder|per-image]
-        [--camera-params P1,P2,...]
+        [--camera-params P1,P2,... [--refine-intrinsics]]
         [--res low|high] [--gt MODEL_DIR]
 
 Writes ``OUT_DIR/database.db``, ``OUT_DIR/sparse/0`` (COLMAP model, binary and text; open it with
@@ -53,7 +53,12 @@ def parse_args(argv=None):
     ap.add_argument("--camera-params", default="", metavar="P1,P2,...",
                     help="known intrinsics of every image: COLMAP's parameters of --camera-model, in its order\n"
                     f"{CAMERA_PARAMS_HELP}\n(pixels; the image's corner is 0,0, so the centre of a 640x480 "
-                    "image is 320,240); checked before matching")  # fmt: skip
+                    "image is 320,240);\nchecked before matching, held fixed by bundle adjustment "
+                    "(see --refine-intrinsics)")  # fmt: skip
+    ap.add_argument("--refine-intrinsics", action="store_true",
+                    help="let bundle adjustment refine the --camera-params (default: held fixed); an explicit\n"
+                    "--mapper-option ba_refine_focal_length=... (global: mapper.bundle_adjustment.refine_focal_length) "
+                    "wins")  # fmt: skip
     ap.add_argument("--res", default="low", choices=("low", "high"), help="SPIDER: 512, or 512 + 1600 refinement")
     ap.add_argument("--num-matches", type=int, default=5000, help="SPIDER warp samples per pair")
     ap.add_argument("--coarse-size", type=int, default=512)
@@ -98,7 +103,7 @@ def main(argv=None) -> int:
         )  # fmt: skip
         options = CalibrationOptions(
             pairs=args.pairs, mapper=args.mapper, camera_model=args.camera_model, single_camera=args.single_camera,
-            camera_mode=args.camera_mode, camera_params=args.camera_params,
+            camera_mode=args.camera_mode, camera_params=args.camera_params, refine_intrinsics=args.refine_intrinsics,
             gt_dir=args.gt, cell=args.cell,
             min_conf=args.min_conf,
             batch=args.batch or n_dev, seed=args.seed, progress=not args.no_progress, config=extra,

@@ -1,8 +1,10 @@
 """Known intrinsics (``calibrate.py --camera-params``, ``CalibrationOptions.intrinsics``): checked against the
-camera model before any matching; and no temporary database is left behind when a later stage fails."""
+camera model before any matching, held fixed by bundle adjustment unless ``--refine-intrinsics``, recorded in
+``summary.json``; and no temporary database is left behind when a later stage fails."""
 
 from __future__ import annotations
 
+import json
 import os
 import re
 
@@ -70,7 +72,7 @@ def test_bad_camera_params_fail_before_matching(tmp_path, model, params, message
     assert _leftovers(out) == [] and not os.path.exists(out / "database.db")
 
 
-def test_bad_per_image_intrinsics(tmp_path):
+def test_bad_per_image_intrinsics_and_refine_without_intrinsics(tmp_path):
     from spider_jax.sfm.pipeline import calibrate
 
     images, out = _noise_folder(tmp_path / "images"), tmp_path / "out"
@@ -83,6 +85,8 @@ def test_bad_per_image_intrinsics(tmp_path):
     for message, intrinsics in cases.items():
         with pytest.raises(CalibrationError, match=re.escape(message)):
             calibrate(images, out, NoMatching(), camera_model="PINHOLE", intrinsics=intrinsics, progress=False)
+    with pytest.raises(CalibrationError, match="--refine-intrinsics refines given intrinsics"):
+        calibrate(images, out, NoMatching(), refine_intrinsics=True, progress=False)
     assert _leftovers(out) == []
 
 
@@ -106,6 +110,26 @@ def test_cli_refuses_bad_params_and_help_gives_the_order(tmp_path, monkeypatch, 
     help_text = capsys.readouterr().out
     for model, order in cli.CAMERA_PARAMS_ORDER.items():
         assert f"{model}: {order}" in help_text
+    assert "--refine-intrinsics" in help_text
+
+
+def test_mapper_options_hold_known_intrinsics_fixed():
+    """Both mappers' bundle adjustments hold known intrinsics fixed; an explicit ``--mapper-option`` wins."""
+    from spider_jax.sfm.intrinsics import intrinsics_mode, refine_flags
+    from spider_jax.sfm.mapping import mapper_options
+    from spider_jax.sfm.pipeline import CalibrationOptions
+
+    off = dict.fromkeys(("focal_length", "principal_point", "extra_params"), False)
+    known = CalibrationOptions(camera_params="1,1,1,1")
+    for mapper, flag in (("incremental", "ba_refine_focal_length"),
+                         ("global", "mapper.bundle_adjustment.refine_focal_length")):  # fmt: skip
+        fixed = mapper_options(mapper, 10, fixed_intrinsics=True)
+        assert refine_flags(fixed) == off and intrinsics_mode(known, fixed) == "fixed"
+        free = mapper_options(mapper, 10)
+        assert refine_flags(free)["focal_length"] and intrinsics_mode(known, free) == "refined"
+        assert intrinsics_mode(CalibrationOptions(), free) == "self-calibrated"
+        user = mapper_options(mapper, 10, settings=(f"{flag}=true",), fixed_intrinsics=True)
+        assert refine_flags(user) == off | {"focal_length": True} and intrinsics_mode(known, user) == "refined"
 
 
 @pytest.fixture(scope="module")
@@ -116,6 +140,42 @@ def scene12(tmp_path_factory):
     s = make_multiview_scene(12, H=96, W=128, seed=0)
     write_scene(s, root / "images", root / "gt")
     return s, root
+
+
+def _calibrate_known_K(scene12, out, **kw):
+    from spider_jax.sfm.pipeline import calibrate
+    from spider_jax.testing.scenes import OracleMatcher, colmap_params
+
+    s, root = scene12
+    params = colmap_params(s.K)
+    matcher = OracleMatcher(s, noise_px=0.5, keep=0.04)  # SPIDER-like: sampled, noisy
+    summary = calibrate(root / "images", out, matcher, camera_model="PINHOLE", single_camera=True, cell=2.0,
+                        camera_params=",".join(repr(p) for p in params), progress=False, **kw)  # fmt: skip
+    (cam,) = pycolmap.Reconstruction(str(out / "sparse" / "0")).cameras.values()
+    return summary, np.asarray(params), np.asarray(cam.params)
+
+
+@pytest.mark.parametrize("mapper", ["incremental", "global"])
+def test_known_K_is_held_fixed(scene12, tmp_path, mapper):
+    """The true pinhole K as ``camera_params``: the written model has exactly those parameters (today's
+    bundle adjustment moved fx 115.2 -> 117.3 on this scene), every view registers, the summary says so."""
+    summary, want, got = _calibrate_known_K(scene12, tmp_path / "out", mapper=mapper)
+    assert summary["registered"] >= 11, summary
+    np.testing.assert_array_equal(got, want)
+    assert summary["config"]["intrinsics"] == "fixed" and summary["config"]["camera_params"] == want.tolist()
+    with open(tmp_path / "out" / "summary.json") as f:
+        assert json.load(f)["config"]["intrinsics"] == "fixed"
+    db = pycolmap.Database.open(str(tmp_path / "out" / "database.db"))
+    try:  # a prior focal length: verification estimates essential matrices with the known K
+        assert [c.has_prior_focal_length for c in db.read_all_cameras()] == [True]
+    finally:
+        db.close()
+
+
+def test_refine_intrinsics_lets_them_move(scene12, tmp_path):
+    summary, want, got = _calibrate_known_K(scene12, tmp_path / "out", refine_intrinsics=True)
+    assert summary["registered"] >= 11 and summary["config"]["intrinsics"] == "refined"
+    assert not np.array_equal(got, want) and np.allclose(got, want, rtol=0.05)
 
 
 def test_failing_later_stage_leaves_no_temporary_database(scene12, tmp_path, monkeypatch):

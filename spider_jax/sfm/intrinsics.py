@@ -3,6 +3,9 @@ matching against the camera model's parameters as pycolmap 4.2.1 lists them (``C
 ``focal_length_idxs``, ``principal_point_idxs``): their count, that they are finite numbers, focal lengths
 above zero and a principal point inside every image of the camera (COLMAP's pixel convention: the image
 spans ``[0, W] x [0, H]``, pixel centres at ``+0.5``).
+
+Known intrinsics are held fixed by the mapper's bundle adjustment unless ``refine_intrinsics``
+(:func:`spider_jax.sfm.mapping.mapper_options`); :func:`intrinsics_mode` says which the options gave.
 """
 
 from __future__ import annotations
@@ -95,3 +98,32 @@ def check_known_intrinsics(opts, images, groups) -> list[float] | None:
                 raise CalibrationError(f"{where}: K needs finite values and focal lengths > 0, got {p}")
             check_principal_point(model, p, [sizes[name]], where)
     return params
+
+
+def intrinsics_mode(opts, mapper_opts) -> str:
+    """``fixed``, ``refined`` (known intrinsics that the mapper's options let bundle adjustment move) or
+    ``self-calibrated`` (none given), read from the final mapper options (``--mapper-option`` included)."""
+    if not (opts.camera_params or opts.intrinsics):
+        return "self-calibrated"
+    return "refined" if any(refine_flags(mapper_opts).values()) else "fixed"
+
+
+def refine_flags(mapper_opts) -> dict:
+    """``{focal_length, principal_point, extra_params: bool}``: what bundle adjustment refines under these
+    pycolmap options (incremental: ``ba_refine_*``; global: ``mapper.bundle_adjustment.refine_*``)."""
+    keys = ("focal_length", "principal_point", "extra_params")
+    if hasattr(mapper_opts, "ba_refine_focal_length"):
+        return {k: bool(getattr(mapper_opts, f"ba_refine_{k}")) for k in keys}
+    ba = mapper_opts.mapper.bundle_adjustment
+    return {k: bool(getattr(ba, f"refine_{k}")) for k in keys}
+
+
+def hold_fixed(mapper_opts) -> None:
+    """Bundle adjustment leaves the intrinsics as they are (both mappers' options, in place)."""
+    keys = ("focal_length", "principal_point", "extra_params")
+    if hasattr(mapper_opts, "ba_refine_focal_length"):
+        for k in keys:
+            setattr(mapper_opts, f"ba_refine_{k}", False)
+    else:
+        for k in keys:
+            setattr(mapper_opts.mapper.bundle_adjustment, f"refine_{k}", False)

@@ -18,16 +18,18 @@ from spider_jax.sfm.database import require_pycolmap
 MAPPERS = ("incremental", "global")
 
 
-def mapper_options(mapper: str, n_images: int, seed: int = 0, settings: Sequence[str] = ()):
+def mapper_options(mapper: str, n_images: int, seed: int = 0, settings: Sequence[str] = (), fixed_intrinsics=False):
     """pycolmap's options of ``mapper`` (``IncrementalPipelineOptions`` / ``GlobalPipelineOptions``): COLMAP's
     defaults and ours (a fixed principal point for the incremental mapper's bundle adjustment, ``min_model_size``
-    at most half the images, ``random_seed``), then ``settings``, ``NAME=VALUE`` strings that COLMAP's command
-    line would take as ``--Mapper.NAME``.
+    at most half the images, ``random_seed``; with ``fixed_intrinsics``, known intrinsics, no refinement of
+    focal length, principal point or extra parameters by either mapper's bundle adjustment:
+    :func:`spider_jax.sfm.intrinsics.hold_fixed`), then ``settings``, ``NAME=VALUE`` strings that COLMAP's
+    command line would take as ``--Mapper.NAME``.
 
     ``NAME`` is an attribute of the pipeline options or of one of its nested option groups (``mapper``,
     ``triangulation``, ...), found in that order; a dotted ``group.NAME`` picks the group. ``VALUE`` is parsed
     as the option's type: bool (true/false/1/0), int, float, string or path. Settings win over ours
-    (``min_model_size``, ``random_seed``, ...).
+    (``min_model_size``, ``random_seed``, ``ba_refine_focal_length`` of known intrinsics, ...).
 
     Raises:
       CalibrationError: an unknown mapper or option name (with the closest names), a plain name in several
@@ -43,6 +45,10 @@ def mapper_options(mapper: str, n_images: int, seed: int = 0, settings: Sequence
         options = pycolmap.GlobalPipelineOptions()
     options.min_model_size = min(options.min_model_size, max(2, n_images // 2))
     options.random_seed = seed
+    if fixed_intrinsics:
+        from spider_jax.sfm.intrinsics import hold_fixed
+
+        hold_fixed(options)
     for setting in settings:
         _set_option(options, mapper, setting)
     return options
@@ -116,15 +122,15 @@ def _option_names(options, prefix: str = "") -> list[str]:
 
 
 def run_mapper(db_path, image_dir, work_dir, *, mapper="incremental", n_images: int, seed: int = 0,
-               settings: Sequence[str] = ()):  # fmt: skip
+               settings: Sequence[str] = (), fixed_intrinsics: bool = False):  # fmt: skip
     """Run the mapper into ``work_dir`` (deleted first); returns the reconstruction with most images.
-    ``settings``: :func:`mapper_options`.
+    ``settings``, ``fixed_intrinsics``: :func:`mapper_options`.
 
     Raises:
       CalibrationError: a bad setting, no model, or the largest registers fewer than two images.
     """
     pycolmap = require_pycolmap()
-    options = mapper_options(mapper, n_images, seed, settings=settings)
+    options = mapper_options(mapper, n_images, seed, settings=settings, fixed_intrinsics=fixed_intrinsics)
     fn = pycolmap.incremental_mapping if mapper == "incremental" else pycolmap.global_mapping
     shutil.rmtree(work_dir, ignore_errors=True)
     os.makedirs(work_dir)

@@ -50,6 +50,8 @@ class CalibrationOptions:
       camera_params: COLMAP parameter string of ``camera_model`` (known intrinsics for every image), e.g.
         ``fx,fy,cx,cy`` of PINHOLE; checked before matching (:mod:`spider_jax.sfm.intrinsics`).
       intrinsics: name -> OpenCV ``K`` of known per-image intrinsics (checked the same way).
+      refine_intrinsics: let bundle adjustment refine known intrinsics (``camera_params``, ``intrinsics``);
+        by default they are held fixed. A ``mapper_options`` setting of a refinement flag wins over both.
       gt_dir: a COLMAP model with the true poses: adds ``scores`` to the summary.
       cell: keypoint cell in pixels (:mod:`spider_jax.sfm.features`); ``None``: :func:`default_cell`.
       min_conf: matches below this confidence are dropped before the keypoints are built.
@@ -71,6 +73,7 @@ class CalibrationOptions:
     single_camera: bool = False
     camera_params: str = ""
     intrinsics: Mapping[str, Any] | None = None
+    refine_intrinsics: bool = False
     gt_dir: str | None = None
     cell: float | None = None
     min_conf: float = 0.0
@@ -118,6 +121,7 @@ class _Run:
     cameras: dict = dataclasses.field(default_factory=dict)  # the summary's "cameras"
     retrieval: dict | None = None  # the global descriptor of --pairs retrieval:K (the summary's config)
     camera_params: list | None = None  # the parsed --camera-params
+    intrinsics: str = "self-calibrated"  # fixed | refined | self-calibrated (intrinsics_mode)
 
     @property
     def names(self) -> list[str]:
@@ -229,14 +233,27 @@ def _images(run: _Run, main: bool) -> list[ImageInfo]:
     return images
 
 
+def _known_intrinsics(opts: CalibrationOptions) -> bool:
+    return bool(opts.camera_params or opts.intrinsics)
+
+
+def _fixed_intrinsics(opts: CalibrationOptions) -> bool:
+    return _known_intrinsics(opts) and not opts.refine_intrinsics
+
+
 def _check_options(run: _Run, images: list[ImageInfo]) -> None:
     """Known intrinsics against the camera model and the images, and the mapper's options."""
-    from spider_jax.sfm.intrinsics import check_known_intrinsics
+    from spider_jax.sfm.intrinsics import check_known_intrinsics, intrinsics_mode
     from spider_jax.sfm.mapping import mapper_options
 
     opts = run.opts
+    if opts.refine_intrinsics and not _known_intrinsics(opts):
+        raise CalibrationError("--refine-intrinsics refines given intrinsics (--camera-params); without them "
+                               "bundle adjustment self-calibrates them already")  # fmt: skip
     run.camera_params = check_known_intrinsics(opts, images, run.camera_groups)
-    mapper_options(opts.mapper, len(images), settings=opts.mapper_options)
+    options = mapper_options(opts.mapper, len(images), settings=opts.mapper_options,
+                             fixed_intrinsics=_fixed_intrinsics(opts))  # fmt: skip
+    run.intrinsics = intrinsics_mode(opts, options)
 
 
 def _pairs(run: _Run) -> list[tuple[int, int]]:
@@ -391,6 +408,7 @@ def _mapping(run: _Run, db_path: str, ver: dict, db: _Database):
                 n_images=len(run.images),
                 seed=run.opts.seed,
                 settings=run.opts.mapper_options,
+                fixed_intrinsics=_fixed_intrinsics(run.opts),
             )
         except CalibrationError as e:
             shutil.rmtree(work, ignore_errors=True)
@@ -455,6 +473,7 @@ def _summary(run: _Run, rec, registered: set[str], counts: dict, cells: list[flo
             "camera_model": opts.camera_model,
             "camera_mode": _camera_mode(opts),
             "camera_params": run.camera_params if run.camera_params else ("per image" if opts.intrinsics else None),
+            "intrinsics": run.intrinsics,
             "cell": cells[0] if len(set(cells)) == 1 else "per image",
             "min_conf": opts.min_conf,
             "batch": opts.batch,
