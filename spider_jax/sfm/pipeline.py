@@ -47,8 +47,11 @@ class CalibrationOptions:
       camera_mode: which images share a camera: ``auto`` (EXIF make, model, focal length and image
         size; without an EXIF focal length, folder and image size), ``single``, ``per-folder``,
         ``per-image`` (:mod:`spider_jax.sfm.cameras`). single_camera: ``True`` is ``camera_mode='single'``.
-      camera_params: COLMAP parameter string of ``camera_model`` (known intrinsics for every image).
-      intrinsics: name -> OpenCV ``K`` of known per-image intrinsics.
+      camera_params: COLMAP parameter string of ``camera_model`` (known intrinsics for every image), e.g.
+        ``fx,fy,cx,cy`` of PINHOLE; checked before matching (:mod:`spider_jax.sfm.intrinsics`).
+      intrinsics: name -> OpenCV ``K`` of known per-image intrinsics (checked the same way).
+      refine_intrinsics: let bundle adjustment refine known intrinsics (``camera_params``, ``intrinsics``);
+        by default they are held fixed. A ``mapper_options`` setting of a refinement flag wins over both.
       gt_dir: a COLMAP model with the true poses: adds ``scores`` to the summary.
       cell: keypoint cell in pixels (:mod:`spider_jax.sfm.features`); ``None``: :func:`default_cell`.
       min_conf: matches below this confidence are dropped before the keypoints are built.
@@ -70,6 +73,7 @@ class CalibrationOptions:
     single_camera: bool = False
     camera_params: str = ""
     intrinsics: Mapping[str, Any] | None = None
+    refine_intrinsics: bool = False
     gt_dir: str | None = None
     cell: float | None = None
     min_conf: float = 0.0
@@ -116,6 +120,8 @@ class _Run:
     camera_groups: list = dataclasses.field(default_factory=list)  # [(key, [names])], one per camera
     cameras: dict = dataclasses.field(default_factory=dict)  # the summary's "cameras"
     retrieval: dict | None = None  # the global descriptor of --pairs retrieval:K (the summary's config)
+    camera_params: list | None = None  # the parsed --camera-params
+    intrinsics: str = "self-calibrated"  # fixed | refined | self-calibrated (intrinsics_mode)
 
     @property
     def names(self) -> list[str]:
@@ -208,10 +214,8 @@ def _images(run: _Run, main: bool) -> list[ImageInfo]:
             require_pycolmap()
         images = list_images(run.image_dir)
         run.camera_groups = camera_groups(images, _camera_mode(opts), opts.intrinsics)
-        if main:  # a bad mapper setting fails now, not after the matching
-            from spider_jax.sfm.mapping import mapper_options
-
-            mapper_options(opts.mapper, len(images), settings=opts.mapper_options)
+        if main:  # bad intrinsics or a bad mapper setting fail now, not after the matching
+            _check_options(run, images)
     if opts.gt_dir is not None and not os.path.isdir(opts.gt_dir):
         raise CalibrationError(f"--gt {opts.gt_dir}: not a directory")
     os.makedirs(out_dir, exist_ok=True)
@@ -227,6 +231,29 @@ def _images(run: _Run, main: bool) -> list[ImageInfo]:
 
         distributed.barrier()
     return images
+
+
+def _known_intrinsics(opts: CalibrationOptions) -> bool:
+    return bool(opts.camera_params or opts.intrinsics)
+
+
+def _fixed_intrinsics(opts: CalibrationOptions) -> bool:
+    return _known_intrinsics(opts) and not opts.refine_intrinsics
+
+
+def _check_options(run: _Run, images: list[ImageInfo]) -> None:
+    """Known intrinsics against the camera model and the images, and the mapper's options."""
+    from spider_jax.sfm.intrinsics import check_known_intrinsics, intrinsics_mode
+    from spider_jax.sfm.mapping import mapper_options
+
+    opts = run.opts
+    if opts.refine_intrinsics and not _known_intrinsics(opts):
+        raise CalibrationError("--refine-intrinsics refines given intrinsics (--camera-params); without them "
+                               "bundle adjustment self-calibrates them already")  # fmt: skip
+    run.camera_params = check_known_intrinsics(opts, images, run.camera_groups)
+    options = mapper_options(opts.mapper, len(images), settings=opts.mapper_options,
+                             fixed_intrinsics=_fixed_intrinsics(opts))  # fmt: skip
+    run.intrinsics = intrinsics_mode(opts, options)
 
 
 def _pairs(run: _Run) -> list[tuple[int, int]]:
@@ -298,38 +325,62 @@ class _Database(NamedTuple):
 
 
 def _database(run: _Run, pair_list, cache: MatchCache, index: KeypointIndex) -> _Database:
-    """Cameras, images, keypoints and matches (the second pass over the cache) into a temporary database."""
+    """Cameras, images, keypoints and matches (the second pass over the cache) into a temporary database,
+    removed when this stage fails."""
+    db_tmp = os.path.join(run.out_dir, f"database.db.tmp{os.getpid()}")
+    with _removed_on_failure(db_tmp):
+        with run.timed("database"):
+            ids = _create_database(run, db_tmp)
+            written, feat_stats = _write_features(run, db_tmp, ids, pair_list, cache, index)
+        if not written:
+            raise CalibrationError(f"no pair of the {len(run.images)} images has a single match: nothing to calibrate")
+    return _Database(db_tmp, written, feat_stats)
+
+
+@contextlib.contextmanager
+def _removed_on_failure(path: str):
+    """``path`` (a temporary file) is deleted when the block raises, interrupts included."""
+    try:
+        yield
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.remove(path)
+        raise
+
+
+def _create_database(run: _Run, db_tmp: str) -> dict:
     from spider_jax.sfm import database as dbm
 
-    images, opts = run.images, run.opts
-    with run.timed("database"):
-        db_tmp = os.path.join(run.out_dir, f"database.db.tmp{os.getpid()}")
-        groups = run.camera_groups
-        ids = dbm.create_database(db_tmp, run.image_dir, images, camera_model=opts.camera_model, groups=groups,
-                                  camera_params=opts.camera_params, intrinsics=opts.intrinsics)  # fmt: skip
-        cams = dbm.camera_ids(db_tmp)
-        run.cameras = {"mode": _camera_mode(opts), "groups": [
-            {"camera_id": cams[names[0]], "model": opts.camera_model, "images": len(names), "key": key}
-            for key, names in groups]}  # fmt: skip
+    opts, groups = run.opts, run.camera_groups
+    params = ",".join(repr(p) for p in run.camera_params) if run.camera_params else opts.camera_params
+    ids = dbm.create_database(db_tmp, run.image_dir, run.images, camera_model=opts.camera_model, groups=groups,
+                              camera_params=params, intrinsics=opts.intrinsics)  # fmt: skip
+    cams = dbm.camera_ids(db_tmp)
+    run.cameras = {"mode": _camera_mode(opts), "groups": [
+        {"camera_id": cams[names[0]], "model": opts.camera_model, "images": len(names), "key": key}
+        for key, names in groups]}  # fmt: skip
+    return ids
 
-        def pair_iter():
-            for i, j in pair_list:
-                k0, k1, c = cache.get(images[i].name, images[j].name)
-                yield images[i].name, images[j].name, index.pair_matches(i, j, k0, k1, c)
 
-        feat_stats = dbm.write_features(db_tmp, ids, run.names, index.keypoints, pair_iter())
-        written = feat_stats.pop("written_pairs")
-    if not written:
-        os.remove(db_tmp)
-        raise CalibrationError(f"no pair of the {len(images)} images has a single match: nothing to calibrate")
-    return _Database(db_tmp, written, feat_stats)
+def _write_features(run: _Run, db_tmp: str, ids: dict, pair_list, cache: MatchCache, index: KeypointIndex):
+    from spider_jax.sfm import database as dbm
+
+    images = run.images
+
+    def pair_iter():
+        for i, j in pair_list:
+            k0, k1, c = cache.get(images[i].name, images[j].name)
+            yield images[i].name, images[j].name, index.pair_matches(i, j, k0, k1, c)
+
+    feat_stats = dbm.write_features(db_tmp, ids, run.names, index.keypoints, pair_iter())
+    return feat_stats.pop("written_pairs"), feat_stats
 
 
 def _verification(run: _Run, db: _Database) -> tuple[str, dict]:
     """Geometric verification; the database moves to its final name."""
     from spider_jax.sfm import database as dbm
 
-    with run.timed("verification"):
+    with run.timed("verification"), _removed_on_failure(db.tmp_path):
         pairs_txt = os.path.join(run.out_dir, "pairs.txt")
         ver = dbm.verify(db.tmp_path, pairs_txt, db.written, max_error=run.opts.max_error, seed=run.opts.seed)
         db_path = os.path.join(run.out_dir, "database.db")
@@ -357,6 +408,7 @@ def _mapping(run: _Run, db_path: str, ver: dict, db: _Database):
                 n_images=len(run.images),
                 seed=run.opts.seed,
                 settings=run.opts.mapper_options,
+                fixed_intrinsics=_fixed_intrinsics(run.opts),
             )
         except CalibrationError as e:
             shutil.rmtree(work, ignore_errors=True)
@@ -420,6 +472,8 @@ def _summary(run: _Run, rec, registered: set[str], counts: dict, cells: list[flo
             "mapper_options": list(opts.mapper_options),
             "camera_model": opts.camera_model,
             "camera_mode": _camera_mode(opts),
+            "camera_params": run.camera_params if run.camera_params else ("per image" if opts.intrinsics else None),
+            "intrinsics": run.intrinsics,
             "cell": cells[0] if len(set(cells)) == 1 else "per image",
             "min_conf": opts.min_conf,
             "batch": opts.batch,
