@@ -111,7 +111,8 @@ class SiftPairMatcher:
 class PairProgress:
     """A dependency-free progress bar on stderr (one redrawn line on a terminal, ~20 lines otherwise)."""
 
-    def __init__(self, total: int, label: str, stream=sys.stderr):
+    def __init__(self, total: int, label: str, stream=None):
+        stream = sys.stderr if stream is None else stream  # the one of now (a test's capture replaces it)
         self.total, self.label, self.stream, self.done = total, label, stream, 0
         self.start = time.perf_counter()
         self.tty = hasattr(stream, "isatty") and stream.isatty()
