@@ -7,11 +7,16 @@ that is cut short anyway (a file system that lost unflushed data in a crash) is 
 :meth:`MatchCache.has` reports it missing, so the pair is matched again and the entry replaced.
 
 The cache is bound to the matcher's configuration (``OUT/matches/config.json``): a run with another
-matcher or other settings refuses to mix its matches with the cached ones.
+matcher or other settings refuses to mix its matches with the cached ones. An entry is bound to the
+contents of its two images: ``digests`` (the BLAKE2b of each file, :func:`spider_jax.sfm.images.file_digest`)
+are stored in it, and an entry whose digests differ from the images' now (an image replaced under the same
+name) is missing to :meth:`MatchCache.has`, so exactly the pairs of a changed image are matched again.
+Entries written without digests (older caches) are missing to a caller that passes them.
 """
 
 from __future__ import annotations
 
+import contextlib
 import glob
 import hashlib
 import json
@@ -48,6 +53,20 @@ class MatchCache:
             atomic_write_json(cfg_path, self.config)
         self._remove_stale_temporaries()
 
+    @staticmethod
+    def clear(out_dir) -> int:
+        """Delete the cache of ``out_dir`` (``--rematch``): its entries, temporaries and ``config.json``; any
+        other file in ``matches/`` is left. Returns the number of files deleted."""
+        folder = os.path.join(out_dir, "matches")
+        mine = [os.path.join(folder, "config.json"), *glob.glob(os.path.join(folder, "*.npz"))]
+        mine += glob.glob(os.path.join(folder, "*.tmp*"))
+        n = 0
+        for path in mine:
+            with contextlib.suppress(FileNotFoundError):
+                os.remove(path)
+                n += 1
+        return n
+
     def _remove_stale_temporaries(self) -> None:
         now = time.time()
         for tmp in glob.glob(os.path.join(self.dir, "*.tmp*")):
@@ -61,17 +80,22 @@ class MatchCache:
         key = hashlib.sha1(f"{name0}\0{name1}".encode()).hexdigest()[:20]
         return os.path.join(self.dir, f"{key}.npz")
 
-    def has(self, name0: str, name1: str) -> bool:
+    def has(self, name0: str, name1: str, digests: tuple[str, str] | None = None) -> bool:
         """Whether the pair has a complete entry (a zip with every field: one cut short has no central
-        directory, so this reads only the end of the file)."""
+        directory, so this reads only the end of the file) made from images with these ``digests``
+        (``None``: any)."""
         try:
             with zipfile.ZipFile(self.path(name0, name1)) as z:
-                return _FIELDS <= set(z.namelist())
-        except (OSError, zipfile.BadZipFile, ValueError):
+                if not _FIELDS <= set(z.namelist()):
+                    return False
+            return digests is None or _stored_digests(self.path(name0, name1)) == tuple(digests)
+        except (OSError, zipfile.BadZipFile, ValueError, KeyError, EOFError):
             return False
 
-    def put(self, name0: str, name1: str, kpts0, kpts1, conf) -> None:
+    def put(self, name0: str, name1: str, kpts0, kpts1, conf, digests: tuple[str, str] | None = None) -> None:
+        """Write the pair's entry; ``digests``: the two images' (stored, checked by :meth:`has`)."""
         path = self.path(name0, name1)
+        extra = {"digest0": np.array(digests[0]), "digest1": np.array(digests[1])} if digests else {}
         with atomic_writer(path) as f:
             np.savez(
                 f,
@@ -80,15 +104,28 @@ class MatchCache:
                 kpts0=np.asarray(kpts0, np.float32).reshape(-1, 2),
                 kpts1=np.asarray(kpts1, np.float32).reshape(-1, 2),
                 conf=np.asarray(conf, np.float32).reshape(-1),
+                **extra,
             )
 
-    def get(self, name0: str, name1: str):
-        """``(kpts0 [n, 2], kpts1 [n, 2], conf [n])`` of a cached pair."""
+    def get(self, name0: str, name1: str, digests: tuple[str, str] | None = None):
+        """``(kpts0 [n, 2], kpts1 [n, 2], conf [n])`` of a cached pair (made from images with these
+        ``digests``, when given: another entry is an error, as the stage before checked :meth:`has`)."""
         path = self.path(name0, name1)
         try:
             with np.load(path) as f:
                 if str(f["name0"]) != name0 or str(f["name1"]) != name1:
                     raise CalibrationError(f"{path}: holds the pair {f['name0']} / {f['name1']}, not {name0} / {name1}")
+                if digests is not None and _stored_digests(path) != tuple(digests):
+                    raise CalibrationError(f"{path}: made from other contents of {name0} / {name1} (an image changed "
+                                           "during the run?); run again to re-match the pair")  # fmt: skip
                 return f["kpts0"], f["kpts1"], f["conf"]
         except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
             raise CalibrationError(f"{path}: unreadable cached matches ({e}); delete it to re-match the pair") from e
+
+
+def _stored_digests(path) -> tuple[str, str] | None:
+    """The image digests stored in an entry (``None``: an entry written without them)."""
+    with np.load(path) as f:
+        if "digest0" not in f.files:
+            return None
+        return str(f["digest0"]), str(f["digest1"])

@@ -14,12 +14,24 @@ IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", "
 
 
 class ImageInfo(NamedTuple):
-    """One input image: ``name`` (path relative to the folder, COLMAP's image name), ``path``, size."""
+    """One input image: ``name`` (path relative to the folder, COLMAP's image name), ``path``, size, and
+    ``digest``, the BLAKE2b of the file's bytes (:func:`file_digest`; ``""``: not known), which keys the
+    match cache's entries by contents."""
 
     name: str
     path: str
     width: int
     height: int
+    digest: str = ""
+
+
+def file_digest(path, chunk: int = 1 << 20) -> str:
+    """The BLAKE2b (128-bit, hex) of a file's bytes, read in ``chunk``-byte blocks."""
+    h = hashlib.blake2b(digest_size=16)
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
 
 
 def list_images(image_dir) -> list[ImageInfo]:
@@ -56,12 +68,11 @@ def list_images(image_dir) -> list[ImageInfo]:
             continue
         if orientation not in (1, None):
             problems.append(f"{name}: EXIF orientation {orientation}; save it upright (e.g. exiftran -ai) first")
-        with open(path, "rb") as f:
-            digest = hashlib.sha1(f.read()).hexdigest()
+        digest = file_digest(path)  # once per run: the duplicate check and the match cache's key
         if digest in digests:
             problems.append(f"{name}: identical to {digests[digest]} (remove one of the duplicates)")
         digests.setdefault(digest, name)
-        infos.append(ImageInfo(name, path, width, height))
+        infos.append(ImageInfo(name, path, width, height, digest))
     if problems:
         more = f" (and {len(problems) - 10} more)" if len(problems) > 10 else ""
         raise CalibrationError(f"{image_dir}: bad input images:\n  " + "\n  ".join(problems[:10]) + more)

@@ -25,34 +25,48 @@ import numpy as np
 from spider_jax.inference import DEFAULT_CACHE_BYTES
 from spider_jax.matchers import SiftPairMatcher, make_matcher
 from spider_jax.sfm import CalibrationError
+from spider_jax.sfm.images import file_digest
 
 
 class PairJob(NamedTuple):
-    """What a pair matcher reads: ``image0``/``image1`` paths, optional ``K0``/``K1``, and a ``name``."""
+    """What a pair matcher reads: ``image0``/``image1`` paths, optional ``K0``/``K1``, and a ``name``;
+    ``digest0``/``digest1``: the files' content digests (``""``: not known)."""
 
     name: str
     image0: str
     image1: str
     K0: np.ndarray | None = None
     K1: np.ndarray | None = None
+    digest0: str = ""
+    digest1: str = ""
 
 
 class CachedSiftMatcher(SiftPairMatcher):
     """:class:`~spider_jax.matchers.SiftPairMatcher` (OpenCV SIFT + ratio test) with each image's
     features computed once and kept in a small LRU cache, instead of once per pair. Keypoints are
-    identical across pairs, so the keypoint index merges them exactly (``cell = 0``)."""
+    identical across pairs, so the keypoint index merges them exactly (``cell = 0``). The cache is keyed
+    by the file's contents: the jobs' digests (:class:`PairJob`, hashed once per run), else
+    :func:`~spider_jax.sfm.images.file_digest` of the file, so a file replaced under the same path is never
+    served stale features."""
 
     def __init__(self, ratio: float = 0.8, max_features: int = 8192, cache_size: int = 64):
         super().__init__(ratio=ratio, max_features=max_features)
         self._lru: collections.OrderedDict = collections.OrderedDict()
         self.cache_size = cache_size
+        self._digests: dict = {}  # path -> the digest of the latest jobs that named it
+
+    def match_pairs(self, pairs, keys) -> list:
+        for p in pairs:
+            self._digests.update({p.image0: getattr(p, "digest0", ""), p.image1: getattr(p, "digest1", "")})
+        return super().match_pairs(pairs, keys)
 
     def _features(self, path):
-        if path in self._lru:
-            self._lru.move_to_end(path)
-            return self._lru[path]
+        key = self._digests.get(path) or file_digest(path)
+        if key in self._lru:
+            self._lru.move_to_end(key)
+            return self._lru[key]
         feats = super()._features(path)
-        self._lru[path] = feats
+        self._lru[key] = feats
         if len(self._lru) > self.cache_size:
             self._lru.popitem(last=False)
         return feats
@@ -135,15 +149,35 @@ def _schedule(images, todo, matcher, batch: int) -> list:
     return out
 
 
-def match_pairs_to_cache(images, pairs, matcher, cache, *, batch: int = 1, seed: int = 0, progress=None) -> dict:
-    """Match every pair ``(i, j)`` of ``pairs`` missing from ``cache``. Returns counts (``matched_now``: by
-    all processes; ``matched_here``: by this one) and timings."""
+def _digests(images, i: int, j: int) -> tuple[str, str] | None:
+    """The two images' content digests (:class:`~spider_jax.sfm.images.ImageInfo`), ``None`` if unknown."""
+    d = (getattr(images[i], "digest", ""), getattr(images[j], "digest", ""))
+    return d if all(d) else None
+
+
+def cached(cache, images, i: int, j: int) -> bool:
+    """Whether ``cache`` holds the pair's matches, made from the images' present contents."""
+    return cache.has(images[i].name, images[j].name, _digests(images, i, j))
+
+
+def cached_matches(cache, images, i: int, j: int):
+    """``(kpts0, kpts1, conf)`` of the pair from ``cache`` (checked against the images' contents)."""
+    return cache.get(images[i].name, images[j].name, _digests(images, i, j))
+
+
+def match_pairs_to_cache(images, pairs, matcher, cache, *, batch: int = 1, seed: int = 0, progress=None,
+                         announce=None) -> dict:  # fmt: skip
+    """Match every pair ``(i, j)`` of ``pairs`` missing from ``cache`` (or cached from other contents of
+    one of its images). ``announce(n_cached, n_to_match)``, if given, is called once the cache is read.
+    Returns counts (``matched_now``: by all processes; ``matched_here``: by this one) and timings."""
     import jax
 
     from spider_jax import distributed
 
     rank, count = jax.process_index(), jax.process_count()
-    todo = [(k, i, j) for k, (i, j) in enumerate(pairs) if not cache.has(images[i].name, images[j].name)]
+    todo = [(k, i, j) for k, (i, j) in enumerate(pairs) if not cached(cache, images, i, j)]
+    if announce:
+        announce(len(pairs) - len(todo), len(todo))
     distributed.barrier()  # every process lists the missing pairs before any writes one: one list, split once
     todo = _schedule(images, todo, matcher, max(batch, 1))
     mine = todo[rank * len(todo) // count : (rank + 1) * len(todo) // count]
@@ -153,20 +187,22 @@ def match_pairs_to_cache(images, pairs, matcher, cache, *, batch: int = 1, seed:
     n_matches = 0
     for start in range(0, len(mine), max(batch, 1)):
         chunk = mine[start : start + max(batch, 1)]
-        jobs = [PairJob(f"{images[i].name} {images[j].name}", images[i].path, images[j].path) for _, i, j in chunk]
+        jobs = [PairJob(f"{images[i].name} {images[j].name}", images[i].path, images[j].path,
+                        digest0=getattr(images[i], "digest", ""), digest1=getattr(images[j], "digest", ""))
+                for _, i, j in chunk]  # fmt: skip
         try:
             results = matcher.match_pairs(jobs, [jax.random.fold_in(key, k) for k, _, _ in chunk])
         except ValueError as e:  # an image that the matcher cannot read
             raise CalibrationError(f"matching {jobs[0].name}: {e}") from e
         for (_, i, j), m in zip(chunk, results):
-            cache.put(images[i].name, images[j].name, m.kpts0, m.kpts1, m.conf)
+            cache.put(images[i].name, images[j].name, m.kpts0, m.kpts1, m.conf, _digests(images, i, j))
             n_matches += len(m.conf)
         if bar:
             bar.update(len(chunk))
     seconds = time.perf_counter() - t0
     if count > 1:
         distributed.barrier()
-        missing = [(i, j) for i, j in pairs if not cache.has(images[i].name, images[j].name)]
+        missing = [(i, j) for i, j in pairs if not cached(cache, images, i, j)]
         if missing:
             raise CalibrationError(
                 f"{len(missing)} pairs are missing from {cache.dir} after matching on {count} processes: "
