@@ -3,12 +3,14 @@
     python calibrate.py IMAGES_DIR --out OUT_DIR [--matcher spider --weights DIR | --matcher sift]
         [--pairs exhaustive | sequential:K | retrieval:K] [--mapper incremental | global]
         [--camera-model PINHOLE|SIMPLE_RADIAL|OPENCV] [--camera-mode auto|single|per-folder|per-image]
-        [--res low|high] [--gt MODEL_DIR]
+        [--res low|high] [--gt MODEL_DIR] [--overwrite] [--rematch] [--quiet]
 
 Writes ``OUT_DIR/database.db``, ``OUT_DIR/sparse/0`` (COLMAP model, binary and text; open it with
 ``pycolmap.Reconstruction`` or the COLMAP GUI: File > Import model) and ``OUT_DIR/summary.json``. Matches
-are cached per pair in ``OUT_DIR/matches``: an interrupted run resumes, a re-run re-maps without
-re-matching. Needs pycolmap (``pip install -e '.[sfm]'``). Stages: :mod:`spider_jax.sfm.pipeline`.
+are cached per pair in ``OUT_DIR/matches``, each entry bound to its two images' contents: an interrupted run
+resumes (and says so), a re-run re-maps without re-matching, a changed image re-matches only its pairs. An
+``OUT_DIR`` with a finished model is refused unless ``--overwrite``, which keeps the earlier model until the
+new one is complete. Needs pycolmap (``pip install -e '.[sfm]'``). Stages: :mod:`spider_jax.sfm.pipeline`.
 SPIDER's batches are split over all local devices and, under ``jax.distributed``
 (``--coordinator/--num-processes/--process-id``, SLURM, MPI), over hosts sharing ``OUT_DIR``.
 """
@@ -63,8 +65,12 @@ def parse_args(argv=None):
     ap.add_argument("--batch", type=int, help="pairs per forward pass per process (default: local devices)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--min-registered", type=int, default=3, help="fewer registered images is a failure")
-    ap.add_argument("--rematch", action="store_true", help="delete the match cache first")
-    ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--rematch", action="store_true", help="delete the match cache first (a finished --out "
+                    "also needs --overwrite)")  # fmt: skip
+    ap.add_argument("--overwrite", action="store_true", help="replace the finished model in --out (kept until the "
+                    "new one is complete; the match cache is reused)")  # fmt: skip
+    ap.add_argument("--no-progress", action="store_true", help="no progress bars and no COLMAP logging")
+    ap.add_argument("--quiet", action="store_true", help="--no-progress, and no notes: only errors and warnings")
     distributed.add_arguments(ap)
     return ap.parse_args(argv)
 
@@ -95,6 +101,7 @@ def main(argv=None) -> int:
             batch=args.batch or n_dev, seed=args.seed, progress=not args.no_progress, config=extra,
             max_error=args.max_error, rematch=args.rematch, min_registered=args.min_registered,
             mapper_options=tuple(args.mapper_option),
+            overwrite=args.overwrite, quiet=args.quiet,
         )  # fmt: skip
         summary = calibrate(args.images, args.out, matcher, options)
     except (CalibrationError, ValueError, OSError, ImportError) as e:
@@ -106,6 +113,7 @@ def main(argv=None) -> int:
     line["mean_reprojection_error"] = round(summary["mean_reprojection_error"], 3)
     if "scores" in summary:
         line |= {k: round(v, 1) for k, v in summary["scores"].items() if k.startswith(("rra", "rta", "auc"))}
+        line["gt_images_left_out"] = summary["scores"]["gt_images_left_out"]  # not in the input: not scored
     print(json.dumps(line))
     if summary["unregistered"]:
         print(

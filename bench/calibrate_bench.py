@@ -119,6 +119,7 @@ def run_one(args) -> dict:
         s = calibrate(
             os.path.join(root, "images"), out, matcher, pairs=args.pairs, camera_model="PINHOLE", single_camera=True,
             gt_dir=os.path.join(root, "gt"), batch=args.batch, progress=False, config=extra, rematch=True,
+            overwrite=True,
         )  # fmt: skip
         row |= {"registered": s["registered"], "pairs": s["n_pairs"], "seconds": s["seconds"]}
         row |= {"points3d": s["points3d"], "auc30": s["scores"]["auc30"], "rra5": s["scores"]["rra5"]}

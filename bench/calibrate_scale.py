@@ -161,7 +161,7 @@ def run_one(args) -> dict:
     try:
         s = pipeline.calibrate(
             img_dir, out, matcher, pairs=args.pairs, mapper=args.mapper, camera_model="PINHOLE", single_camera=True,
-            gt_dir=gt, batch=args.batch, progress=False, config=extra, rematch=True, cell=cell,
+            gt_dir=gt, batch=args.batch, progress=False, config=extra, rematch=True, overwrite=True, cell=cell,
             mapper_options=tuple(args.mapper_option),
         )  # fmt: skip
         sc = s["scores"]

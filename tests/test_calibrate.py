@@ -231,6 +231,7 @@ def test_oracle_global_mapper_and_resume(scene, tmp_path, mapper):
     summary = calibrate(root / "images", out, OracleMatcher(s, stride=2), mapper=mapper, **kw)
     assert summary["pairs_from_cache"] == 12 and summary["pairs_matched_now"] == 16
     assert summary["registered"] == 8 and summary["scores"]["max_rotation_error_deg"] < 1.5
+    kw["overwrite"] = True  # out holds a finished model now: replacing it needs overwrite
 
     class NeverCalled(OracleMatcher):
         def match_pairs(self, pairs, keys=None):
@@ -444,10 +445,12 @@ def test_scene_that_does_not_register_leaves_no_model(tmp_path):
         _write_png(tmp_path / "noise" / f"{k}.png", rng.integers(0, 255, (96, 128, 3), dtype=np.uint8))
     out = tmp_path / "out"
     out.mkdir()
-    (out / "summary.json").write_text("{}")  # a stale summary of an earlier run must not survive
+    (out / "summary.json").write_text("{}")  # an earlier run's results: refused, then kept by a failed --overwrite
     argv = [str(tmp_path / "noise"), "--out", str(out), "--matcher", "sift", "--no-progress"]
-    assert cli.main(argv) == 2
-    assert not (out / "summary.json").exists() and not (out / "sparse" / "0").exists()
+    assert cli.main(argv) == 2 and not (out / "matches").exists()
+    assert cli.main([*argv, "--overwrite"]) == 2
+    assert (out / "summary.json").read_text() == "{}" and not (out / "sparse" / "0").exists()
+    os.remove(out / "summary.json")
     from spider_jax.sfm.matching import CachedSiftMatcher
     from spider_jax.sfm.pipeline import calibrate
 

@@ -5,6 +5,7 @@ adjustment), the largest model kept and written atomically as ``sparse/0`` in bi
 
 from __future__ import annotations
 
+import contextlib
 import difflib
 import os
 import pathlib
@@ -16,6 +17,26 @@ from spider_jax.sfm import CalibrationError
 from spider_jax.sfm.database import require_pycolmap
 
 MAPPERS = ("incremental", "global")
+
+
+@contextlib.contextmanager
+def colmap_logging(quiet: bool):
+    """While active, with ``quiet``: COLMAP's (glog) messages below errors are dropped (``minloglevel``:
+    ERROR), so the mapper's and the verification's INFO and WARNING lines leave stderr; errors still print.
+    The level is restored on exit. Without pycolmap, or without ``quiet``, nothing changes."""
+    try:
+        import pycolmap
+    except ImportError:
+        pycolmap = None
+    if not quiet or pycolmap is None:
+        yield
+        return
+    before = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = int(pycolmap.logging.Level.ERROR.value)
+    try:
+        yield
+    finally:
+        pycolmap.logging.minloglevel = before
 
 
 def mapper_options(mapper: str, n_images: int, seed: int = 0, settings: Sequence[str] = ()):

@@ -1,16 +1,22 @@
 """``calibrate``: a folder of images to a COLMAP model (the stages of ``calibrate.py``).
 
-Stages, one function each, in order (each timed, each with a progress bar where it loops): images (list
-and check, clear the outputs of an earlier run), pairs, matching (into the per-pair cache: an interrupted
+Stages, one function each, in order (each timed, each with a progress bar where it loops): images (list,
+check and hash the images, check ``out_dir``), pairs, matching (into the per-pair cache: an interrupted
 run resumes, a re-run with other mapping options re-maps without re-matching), keypoints (dense to
 sparse, two streaming passes over the cache), database (cameras, images, keypoints, matches),
 verification, mapping, scores (``gt_dir``), then the model and ``summary.json``. Every stage reads the
 run's :class:`CalibrationOptions`.
 
 Outputs in ``out_dir``: ``database.db``, ``sparse/0`` (binary and text), ``pairs.txt``, ``matches/``
-and ``summary.json``. ``summary.json`` and ``sparse/0`` of an earlier run are removed when a run starts
-and written atomically (temporary name, then ``os.replace``) only when it succeeds, so an interrupted
-or failed run never leaves a model that looks complete.
+and ``summary.json``. ``sparse/0`` and ``summary.json`` (the last file written) are written atomically
+(temporary name, then ``os.replace``) only when a run succeeds, so an interrupted or failed run never leaves
+a model that looks complete. Finished results are kept: a run into an ``out_dir`` that holds ``summary.json``
+or ``sparse/0`` is refused before anything changes, unless ``overwrite``; then the earlier model, its
+``database.db`` and ``pairs.txt`` stay until the new ones are complete (the new database and pairs list are
+written as ``database.db.new`` / ``pairs.txt.new`` and moved in at the end), so a failed ``overwrite`` run
+leaves the earlier model intact. A run into an ``out_dir`` with a match cache and no model (an interrupted
+run) resumes: it says so on stderr and matches only the pairs that the cache does not hold for the images'
+present contents. Nothing in ``out_dir`` that the tool does not write is removed.
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ import dataclasses
 import functools
 import os
 import shutil
+import sys
 import time
 from collections.abc import Mapping
 from typing import Any, NamedTuple
@@ -32,10 +39,11 @@ from spider_jax.sfm.cache import MatchCache
 from spider_jax.sfm.cameras import camera_groups
 from spider_jax.sfm.features import KeypointIndex
 from spider_jax.sfm.images import ImageInfo, list_images
-from spider_jax.sfm.matching import match_pairs_to_cache
+from spider_jax.sfm.matching import cached_matches, match_pairs_to_cache
 from spider_jax.sfm.pairs import SiftVladDescriptor, SpiderGlobalDescriptor, make_pairs, parse_pairs_spec
 
-STALE_OUTPUTS = ("summary.json", "database.db", "pairs.txt")
+RESULTS = ("summary.json", "sparse/0")  # a finished run's; an earlier run's are kept unless overwrite
+STAGED = ("database.db", "pairs.txt")  # written as NAME.new while an earlier model stays (overwrite)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,6 +69,10 @@ class CalibrationOptions:
         two-view model is what spurious matches that pass verification typically give.
       mapper_options: ``NAME=VALUE`` settings of pycolmap's mapper options
         (:func:`spider_jax.sfm.mapping.mapper_options`), checked before matching.
+      overwrite: replace the results of an earlier run in ``out_dir`` (kept until the new ones are complete;
+        without it such a run is refused and changes nothing). The match cache is reused (``rematch``: not).
+      quiet: no progress bars, no notes (resuming, ...) and no COLMAP logging below errors on stderr;
+        ``progress=False`` also silences COLMAP's logging.
     """
 
     pairs: str = "exhaustive"
@@ -81,6 +93,8 @@ class CalibrationOptions:
     rematch: bool = False
     min_registered: int = 3
     mapper_options: tuple[str, ...] = ()
+    overwrite: bool = False
+    quiet: bool = False
 
 
 def default_cell(matcher_name: str, width: int, height: int) -> float:
@@ -116,6 +130,8 @@ class _Run:
     camera_groups: list = dataclasses.field(default_factory=list)  # [(key, [names])], one per camera
     cameras: dict = dataclasses.field(default_factory=dict)  # the summary's "cameras"
     retrieval: dict | None = None  # the global descriptor of --pairs retrieval:K (the summary's config)
+    main: bool = True  # process 0
+    staged: bool = False  # an earlier model stays until this run's is complete (overwrite)
 
     @property
     def names(self) -> list[str]:
@@ -150,18 +166,24 @@ def calibrate(image_dir, out_dir, matcher, options: CalibrationOptions | None = 
     """
     opts = dataclasses.replace(options or CalibrationOptions(), **overrides)
     seconds: dict = {}
+    run = _Run(image_dir, out_dir, matcher, opts, seconds)
+    from spider_jax.sfm.mapping import colmap_logging
+
     try:
-        return _run_stages(_Run(image_dir, out_dir, matcher, opts, seconds))
+        with colmap_logging(quiet=opts.quiet or not opts.progress):
+            return _run_stages(run)
     except CalibrationError as e:
         e.seconds = {k: round(v, 3) for k, v in seconds.items()}
+        if run.staged:
+            e.args = (f"{e} [the earlier model in {out_dir} is unchanged]",)
         raise
 
 
 def _run_stages(run: _Run) -> dict:
     import jax
 
-    main = jax.process_index() == 0
-    run.progress = _progress(run.opts.progress and main)
+    main = run.main = jax.process_index() == 0
+    run.progress = _progress(run.opts.progress and not run.opts.quiet and main)
     t_all = time.perf_counter()
     run.images = _images(run, main)
     pair_list = _pairs(run)
@@ -186,7 +208,10 @@ def _run_stages(run: _Run) -> dict:
     summary = _summary(run, rec, registered, counts, keypoints.cells)
     if scores is not None:
         summary["scores"] = scores
-    atomic_write_json(os.path.join(run.out_dir, "summary.json"), summary)
+    for name in STAGED if run.staged else ():  # this run's database and pairs replace the earlier ones
+        if os.path.exists(_out_path(run, name)):
+            os.replace(_out_path(run, name), os.path.join(run.out_dir, name))
+    atomic_write_json(os.path.join(run.out_dir, "summary.json"), summary)  # last: the run is finished
     return summary
 
 
@@ -196,11 +221,12 @@ def _camera_mode(opts: CalibrationOptions) -> str:
 
 
 def _images(run: _Run, main: bool) -> list[ImageInfo]:
-    """Check the options and the folder before hours of matching; clear an earlier run's outputs."""
+    """Check the options, the folder and ``out_dir`` before hours of matching."""
     import jax
 
     opts, out_dir = run.opts, run.out_dir
     with run.timed("images"):
+        _check_out_dir(run)
         parse_pairs_spec(opts.pairs)
         if main:
             from spider_jax.sfm.database import require_pycolmap
@@ -215,18 +241,35 @@ def _images(run: _Run, main: bool) -> list[ImageInfo]:
     if opts.gt_dir is not None and not os.path.isdir(opts.gt_dir):
         raise CalibrationError(f"--gt {opts.gt_dir}: not a directory")
     os.makedirs(out_dir, exist_ok=True)
-    if main:  # a run that fails or is interrupted leaves no model of an earlier run that looks like its own
-        for stale in STALE_OUTPUTS:
-            if os.path.exists(os.path.join(out_dir, stale)):
-                os.remove(os.path.join(out_dir, stale))
-        shutil.rmtree(os.path.join(out_dir, "sparse", "0"), ignore_errors=True)
-        if opts.rematch:
-            shutil.rmtree(os.path.join(out_dir, "matches"), ignore_errors=True)
+    if main and opts.rematch:
+        MatchCache.clear(out_dir)
     if jax.process_count() > 1:  # the other hosts write into matches/ only after process 0 cleaned up
         from spider_jax import distributed
 
         distributed.barrier()
     return images
+
+
+def _check_out_dir(run: _Run) -> None:
+    """``out_dir`` is a folder (or not there yet) without finished results, or ``overwrite``: then this run's
+    database and pairs list are staged (:data:`STAGED`) until its model is complete. Changes nothing."""
+    out_dir = run.out_dir
+    if os.path.exists(out_dir) and not os.path.isdir(out_dir):
+        raise CalibrationError(f"--out {out_dir}: is a file; the output must be a folder (a new one, or one that "
+                               "an earlier run wrote)")  # fmt: skip
+    earlier = [name for name in RESULTS if os.path.exists(os.path.join(out_dir, name))]
+    if earlier and not run.opts.overwrite:
+        raise CalibrationError(
+            f"--out {out_dir}: holds the results of an earlier run ({', '.join(earlier)}); nothing was changed. "
+            "Add --overwrite to replace them once the new model is complete (the match cache is reused; "
+            "--rematch as well matches every pair again), or choose another --out folder"
+        )
+    run.staged = bool(earlier)
+
+
+def _out_path(run: _Run, name: str) -> str:
+    """Where this run writes ``name`` of :data:`STAGED` (``NAME.new`` while an earlier model stays)."""
+    return os.path.join(run.out_dir, name + (".new" if run.staged else ""))
 
 
 def _pairs(run: _Run) -> list[tuple[int, int]]:
@@ -257,10 +300,16 @@ def _pairs(run: _Run) -> list[tuple[int, int]]:
 
 def _matching(run: _Run, pair_list) -> tuple[MatchCache, dict]:
     cache = MatchCache(run.out_dir, run.cache_config)
+
+    def announce(n_cached: int, n_todo: int) -> None:  # process 0: the cache serves an earlier run's matches
+        if n_cached and run.main and not run.opts.quiet:
+            what = "replacing the earlier model (--overwrite)" if run.staged else "resuming"
+            print(f"{what}: {n_cached} of {len(pair_list)} pairs from the match cache {cache.dir}, {n_todo} to "
+                  "match", file=sys.stderr, flush=True)  # fmt: skip
+
     with run.timed("matching"):
-        stats = match_pairs_to_cache(
-            run.images, pair_list, run.matcher, cache, batch=run.opts.batch, seed=run.opts.seed, progress=run.progress
-        )
+        stats = match_pairs_to_cache(run.images, pair_list, run.matcher, cache, batch=run.opts.batch,
+                                     seed=run.opts.seed, progress=run.progress, announce=announce)  # fmt: skip
     return cache, stats
 
 
@@ -282,7 +331,7 @@ def _keypoints(run: _Run, pair_list, cache: MatchCache) -> _Keypoints:
         bar = run.bar(len(pair_list), "keypoints")
         raw = 0
         for i, j in pair_list:
-            k0, k1, c = cache.get(images[i].name, images[j].name)
+            k0, k1, c = cached_matches(cache, images, i, j)
             raw += len(c)
             index.add(i, j, k0, k1, c)
             if bar:
@@ -314,7 +363,7 @@ def _database(run: _Run, pair_list, cache: MatchCache, index: KeypointIndex) -> 
 
         def pair_iter():
             for i, j in pair_list:
-                k0, k1, c = cache.get(images[i].name, images[j].name)
+                k0, k1, c = cached_matches(cache, images, i, j)
                 yield images[i].name, images[j].name, index.pair_matches(i, j, k0, k1, c)
 
         feat_stats = dbm.write_features(db_tmp, ids, run.names, index.keypoints, pair_iter())
@@ -330,9 +379,9 @@ def _verification(run: _Run, db: _Database) -> tuple[str, dict]:
     from spider_jax.sfm import database as dbm
 
     with run.timed("verification"):
-        pairs_txt = os.path.join(run.out_dir, "pairs.txt")
+        pairs_txt = _out_path(run, "pairs.txt")
         ver = dbm.verify(db.tmp_path, pairs_txt, db.written, max_error=run.opts.max_error, seed=run.opts.seed)
-        db_path = os.path.join(run.out_dir, "database.db")
+        db_path = _out_path(run, "database.db")
         os.replace(db.tmp_path, db_path)
     if ver["verified_pairs"] == 0:
         raise CalibrationError(
@@ -368,16 +417,19 @@ def _mapping(run: _Run, db_path: str, ver: dict, db: _Database):
 
 
 def _scores(run: _Run, rec) -> dict:
-    """Rotation/translation errors against the true poses of ``gt_dir``."""
+    """Rotation/translation errors against the true poses of ``gt_dir``, over the pairs of its images that are
+    in the input (``gt_images_left_out``: how many of its images are not, ``gt_images_not_in_input``: which)."""
     from spider_jax.sfm.scores import poses_of, read_model, score_poses
 
     gt_dir = run.opts.gt_dir
     with run.timed("scores"):
         gt = poses_of(read_model(gt_dir))
-        unknown = sorted(set(gt) - set(run.names))
+        names = set(run.names)
+        unknown = sorted(set(gt) - names)
         if len(unknown) == len(gt):
             raise CalibrationError(f"--gt {gt_dir}: none of its {len(gt)} image names is in {run.image_dir}")
-        scores = score_poses(gt, poses_of(rec))
+        scores = score_poses({n: p for n, p in gt.items() if n in names}, poses_of(rec))
+        scores["gt_images_left_out"] = len(unknown)
         scores["gt_images_not_in_input"] = unknown
     return scores
 

@@ -4,7 +4,9 @@ Over all pairs of ground-truth images: the relative rotation error (RRA@t: % of 
 the angle between the true and estimated relative translation directions (RTA@t; no sign folding, the
 reconstruction fixes the direction) and AUC@30 = mean over thresholds 1..30 degrees of the fraction of
 pairs whose ``max(rotation error, translation angle)`` is below it, in percent. A ground-truth image that
-the reconstruction did not register fails all its pairs (errors of 180 degrees).
+the reconstruction did not register fails all its pairs (errors of 180 degrees). ``calibrate`` passes only the
+ground-truth images that are in its input (one that is not could not have been registered; its pairs are
+left out of the scores, not counted as failures).
 """
 
 from __future__ import annotations
