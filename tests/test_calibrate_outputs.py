@@ -283,3 +283,21 @@ def test_quiet_silences_colmap_logging(scene12, tmp_path, monkeypatch, capfd):
     argv = _argv(root / "images", out, "--overwrite", "--no-progress")
     assert _oracle_cli(monkeypatch, OracleMatcher(s, stride=4), argv) == 0
     assert not GLOG_LINE.findall(capfd.readouterr().err)
+
+
+def test_spider_compile_is_announced(scene12, tmp_path, monkeypatch, capsys):
+    """The first SPIDER batch compiles for tens of seconds: a note says so first, and not with ``--quiet``."""
+    from spider_jax.testing.scenes import OracleMatcher
+
+    s, root = scene12
+
+    class LooksLikeSpider(OracleMatcher):
+        name = "spider"
+
+    note = "the first batch compiles SPIDER's pass first"
+    assert _oracle_cli(monkeypatch, LooksLikeSpider(s, stride=4), _argv(root / "images", tmp_path / "a",
+                                                                        "--no-progress")) == 0  # fmt: skip
+    assert note in capsys.readouterr().err
+    assert _oracle_cli(monkeypatch, LooksLikeSpider(s, stride=4), _argv(root / "images", tmp_path / "b",
+                                                                        "--quiet")) == 0  # fmt: skip
+    assert note not in capsys.readouterr().err

@@ -329,11 +329,16 @@ def _pairs(run: _Run) -> list[tuple[int, int]]:
 def _matching(run: _Run, pair_list) -> tuple[MatchCache, dict]:
     cache = MatchCache(run.out_dir, run.cache_config)
 
-    def announce(n_cached: int, n_todo: int) -> None:  # process 0: the cache serves an earlier run's matches
-        if n_cached and run.main and not run.opts.quiet:
+    def announce(n_cached: int, n_todo: int) -> None:  # process 0: cached pairs, and the first compile
+        if not run.main or run.opts.quiet:
+            return
+        if n_cached:
             what = "replacing the earlier model (--overwrite)" if run.staged else "resuming"
             print(f"{what}: {n_cached} of {len(pair_list)} pairs from the match cache {cache.dir}, {n_todo} to "
                   "match", file=sys.stderr, flush=True)  # fmt: skip
+        if n_todo and getattr(run.matcher, "name", "") == "spider":
+            print("matching: the first batch compiles SPIDER's pass first (XLA); later batches reuse it",
+                  file=sys.stderr, flush=True)  # fmt: skip
 
     with run.timed("matching"):
         stats = match_pairs_to_cache(run.images, pair_list, run.matcher, cache, batch=run.opts.batch,
