@@ -1,7 +1,7 @@
 """Two-view benchmarks (``spider/benchmarks.py``, ``eval_relpose.py``): one module per benchmark
 (``megadepth``, ``scannet``, ``aerial``, ``zeb``, ``homography``) with its file ``LAYOUT`` and ``load_pairs``;
-the shared pose loop and outputs in ``common``; safe readers of the distributed file formats in
-``files``; the paper's results table in ``report``. The matchers are :mod:`spider_jax.matchers`, the robust
+the shared pose loop and outputs in ``common`` (its files read with the safe readers of :mod:`spider_jax.io`);
+the paper's results table in ``report``. The matchers are :mod:`spider_jax.matchers`, the robust
 estimators :mod:`spider_jax.geometry.estimators`. The command line is ``eval.py`` at the repository root."""
 
 from __future__ import annotations
