@@ -28,10 +28,11 @@ from PIL import Image
 
 from spider_jax.geometry.coords import normalized_grid
 from spider_jax.train import step as S
+from spider_jax.train.checkpoints import checkpoint_manager, restore_state
 from spider_jax.train.config import TrainConfig, from_json
 from spider_jax.train.metrics import warp_metrics
 from spider_jax.train.optim import make_optimizer
-from spider_jax.train.trainer import build_model, checkpoint_manager, restore_state
+from spider_jax.train.trainer import build_model
 
 
 def find_motorcycle() -> Path:

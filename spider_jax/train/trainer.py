@@ -5,7 +5,7 @@ initialisation, update step, checkpoint load (automatic resume), train loop with
 and checkpoints. Everything a run needs is written to the workdir: ``config.json``, ``versions.json``,
 ``metrics.jsonl`` (one JSON object per logged step: ``step``, ``split`` = train/eval, ``loss``, ...) and
 ``checkpoints/<step>/`` (orbax: the train state without the frozen backbone, plus the data-iterator
-state). A resumed run continues exactly where the last checkpoint left it, data included; the log
+state; ``train/checkpoints.py`` writes and reads them, ``train/resume.py`` picks the step). A resumed run continues exactly where the last checkpoint left it, data included; the log
 rows written after that checkpoint are dropped.
 """
 
@@ -20,7 +20,6 @@ from typing import Any, NamedTuple
 
 import jax
 import numpy as np
-import orbax.checkpoint as ocp
 from flax import nnx
 
 from spider_jax import checkpoint
@@ -28,11 +27,12 @@ from spider_jax import mesh as meshes
 from spider_jax.data.pipeline import describe, describe_before_hw, fixed_batches, make_dataset, put_batch
 from spider_jax.models.spider import SPIDER
 from spider_jax.train import sharding as sh
+from spider_jax.train.checkpoints import checkpoint_manager, save_train_state
 from spider_jax.train.config import TrainConfig, to_json
 from spider_jax.train.metrics import MetricsLog, Progress, mean_metrics
 from spider_jax.train.optim import make_optimizer
 from spider_jax.train.resume import restore_latest_intact
-from spider_jax.train.step import CHECKPOINTED, init_state, make_eval_step, make_train_step, step_fields
+from spider_jax.train.step import init_state, make_eval_step, make_train_step, step_fields
 
 log = logging.getLogger(__name__)
 
@@ -190,57 +190,8 @@ _STEPS: dict = {}
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Checkpoints
+# Metrics log on resume
 # ----------------------------------------------------------------------------------------------------------
-
-
-def checkpoint_manager(workdir: str, keep: int) -> ocp.CheckpointManager:
-    """Atomic, keep-``keep`` checkpoints under ``workdir/checkpoints`` (synchronous: the next step donates
-    the state's buffers)."""
-    options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True, enable_async_checkpointing=False)
-    return ocp.CheckpointManager(
-        os.path.join(os.path.abspath(workdir), "checkpoints"), options=options, item_names=("state", "data")
-    )
-
-
-def save_train_state(mgr: ocp.CheckpointManager, state: dict, data_state: dict) -> None:
-    tree = {k: state[k] for k in CHECKPOINTED}
-    args = ocp.args.Composite(state=ocp.args.StandardSave(tree), data=ocp.args.JsonSave(data_state))
-    mgr.save(int(state["step"]), args=args, force=True)
-
-
-def restore_state(mgr: ocp.CheckpointManager, state: dict, step: int, *, with_data: bool = False):
-    """The train state of checkpoint ``step`` in the live ``state``'s exact pytree types (``nnx.State``,
-    optax tuples: the jitted step then hits its cache), ``frozen`` taken from ``state``. With ``with_data``:
-    ``(state, data)``, the saved input-pipeline record too."""
-    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, {k: state[k] for k in CHECKPOINTED})
-    items = {"state": ocp.args.StandardRestore(abstract)}
-    if with_data:
-        items["data"] = ocp.args.JsonRestore()
-    restored = mgr.restore(step, args=ocp.args.Composite(**items))
-    leaves = jax.tree.leaves(restored.state)
-    if [np.shape(x) for x in leaves] != [x.shape for x in jax.tree.leaves(abstract)]:
-        raise ValueError(f"checkpoint {step} does not match this config's train state")
-    out = {**jax.tree.unflatten(jax.tree.structure(abstract), leaves), "frozen": state["frozen"]}
-    return (out, restored.data) if with_data else out
-
-
-def restore_latest(mgr: ocp.CheckpointManager, state: dict, pipeline: str, same: tuple[str, ...] = ()):
-    """``(state, iterator_state)`` of the latest checkpoint, or ``(state, None)`` when there is none.
-
-    The checkpoint's pipeline description must be ``pipeline`` or one of ``same`` (other descriptions of
-    the same pipeline: :func:`~spider_jax.data.pipeline.describe_before_hw`)."""
-    step = mgr.latest_step()
-    if step is None:
-        return state, None
-    state, data = restore_state(mgr, state, step, with_data=True)
-    if data["pipeline"] != pipeline and data["pipeline"] not in same:
-        raise ValueError(
-            f"checkpoint {step} was written by a different input pipeline; resuming would change the data.\n"
-            f"  saved:   {data['pipeline']}\n  current: {pipeline}"
-        )
-    log.info("resumed from checkpoint %d", step)
-    return state, data["iterator"]
 
 
 def _truncate_log(workdir: str, step: int) -> None:

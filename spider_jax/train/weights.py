@@ -23,10 +23,11 @@ import orbax.checkpoint as ocp
 from flax import nnx
 
 from spider_jax import checkpoint
+from spider_jax.train.checkpoints import restore_state
 from spider_jax.train.config import TrainConfig, apply_overrides, from_json
 from spider_jax.train.optim import make_optimizer
 from spider_jax.train.step import init_state
-from spider_jax.train.trainer import build_model, restore_state
+from spider_jax.train.trainer import build_model
 
 log = logging.getLogger(__name__)
 
