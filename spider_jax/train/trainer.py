@@ -5,8 +5,9 @@ initialisation, update step, checkpoint load (automatic resume), train loop with
 and checkpoints. Everything a run needs is written to the workdir: ``config.json``, ``versions.json``,
 ``metrics.jsonl`` (one JSON object per logged step: ``step``, ``split`` = train/eval, ``loss``, ...) and
 ``checkpoints/<step>/`` (orbax: the train state without the frozen backbone, plus the data-iterator
-state; ``train/checkpoints.py`` writes and reads them, ``train/resume.py`` picks the step). A resumed run continues exactly where the last checkpoint left it, data included; the log
-rows written after that checkpoint are dropped.
+state; ``train/checkpoints.py`` writes and reads them, ``train/resume.py`` picks the step). A resumed run
+continues exactly where the last checkpoint left it, data included; the log rows written after that
+checkpoint are dropped.
 """
 
 from __future__ import annotations
