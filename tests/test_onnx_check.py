@@ -1,20 +1,17 @@
-"""``bench/onnx/check.py``'s pass runs once for all outputs (#22: one call per output traced the whole pass
-``len(OUTPUTS)`` times into the ONNX graph, 8 copies, which ONNX Runtime could not run in 19 GiB)."""
+""":mod:`spider_jax.export.onnx`: the exported pass runs once for all outputs (one call per output would
+trace the whole pass ``len(OUTPUTS)`` times into the ONNX graph), the module imports without the ``[onnx]``
+extra and says which extra a missing package belongs to, and the command line parses both commands."""
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
+import pytest
 
+from spider_jax.cli import onnx as cli
 from spider_jax.export import OUTPUTS
-
-CHECK = Path(__file__).resolve().parents[1] / "bench" / "onnx" / "check.py"
+from spider_jax.export import onnx as check
 
 
 def test_jax_pass_calls_the_pass_once_for_all_outputs(monkeypatch):
-    spec = importlib.util.spec_from_file_location("bench_onnx_check", CHECK)
-    check = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(check)
     calls = []
 
     def pass_function(graphdef, treedef, names):
@@ -29,3 +26,33 @@ def test_jax_pass_calls_the_pass_once_for_all_outputs(monkeypatch):
     monkeypatch.setattr(check, "pass_function", pass_function)
     assert check.jax_pass(object(), "cg", 4)("a", "b") == tuple(range(len(OUTPUTS)))
     assert calls == [("a", "b")]
+
+
+def test_a_missing_package_names_the_onnx_extra():
+    with pytest.raises(ImportError, match=r"\[onnx\] extra"):
+        check.require("spider_jax_no_such_package")
+
+
+def test_the_command_line_parses_both_commands():
+    args = cli.build_parser().parse_args(["check", "--size", "48x64", "--cg", "12", "--sweep", "8,16"])
+    fields = {k: v for k, v in vars(args).items() if k != "command"}
+    opts = check.CheckOptions(**fields)
+    assert (opts.size, opts.cg, opts.sweep, opts.gp_sweep) == ((48, 64), 12, (8, 16), ())
+    args = cli.build_parser().parse_args(["time", "g.onnx", "--threads", "2", "--opt-level", "basic"])
+    assert (args.model, args.threads, args.opt_level, args.runs) == ("g.onnx", 2, "basic", 3)
+    assert set(cli.LEVELS) == set(check.LEVELS)
+    with pytest.raises(SystemExit):
+        cli.build_parser().parse_args(["check", "--size", "48"])
+
+
+def test_every_option_has_a_help_string():
+    parser = cli.build_parser()
+    subs = next(a for a in parser._actions if a.dest == "command").choices
+    for name, sub in subs.items():
+        missing = [a.dest for a in sub._actions if a.dest != "help" and not a.help]
+        assert not missing, (name, missing)
+
+
+def test_a_graph_that_is_not_there_is_a_clean_error(tmp_path, capsys):
+    assert cli.main(["time", str(tmp_path / "none.onnx")]) == 2
+    assert "no ONNX file" in capsys.readouterr().err

@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
-# The ONNX export environment (#22 part 3): jax2onnx 0.17.1 requires orbax-checkpoint<0.11.37, which conflicts
+# The ONNX export environment: jax2onnx 0.17.1 requires orbax-checkpoint<0.11.37, which conflicts
 # with the project's orbax-checkpoint==0.12.13, so it lives in a venv of its own, .cache/venv_onnx.
 # spider_jax goes in with --no-deps (the ONNX path never loads an orbax checkpoint: --fixture or random
 # weights, or a checkpoint read beforehand in the main venv); jax, jaxlib, flax at the main venv's pins.
-#   bash bench/onnx/setup.sh        # then: .cache/venv_onnx/bin/python bench/onnx/check.py ...
+#   bash bench/onnx/setup.sh        # then: .cache/venv_onnx/bin/python -m spider_jax.cli.onnx check ...
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 PY=${PYTHON:-python3.11}

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Same-run CPU timings (#22), in this order: ONNX Runtime on the graph bench/onnx/check.py wrote
-# (bench/onnx/run_ort.py), spider_jax (python -m spider_jax.bench, float32) and the official PyTorch SPIDER
+# Same-run CPU timings, in this order: ONNX Runtime on the graph `python -m spider_jax.cli.onnx check` wrote
+# (`python -m spider_jax.cli.onnx time`), spider_jax (python -m spider_jax.bench, float32) and the official PyTorch SPIDER
 # (bench/official/run_official.py, built by bench/official/setup.sh), ROUNDS rounds, one process at a
 # time, each pinned to the same THREADS cores (taskset) with OMP/MKL/OPENBLAS_NUM_THREADS=THREADS, as
 # bench/official/side_by_side.sh does.
@@ -23,7 +23,7 @@ RESULTS=${RESULTS:-$DEST/results_onnx.jsonl}
 OFFICIAL_PY=$DEST/venv/bin/python
 OURS_PY=${OURS_PY:-$MAIN/.venv/bin/python}
 ORT_PY=${ORT_PY:-$MAIN/.cache/venv_onnx/bin/python}
-ONNX=${ONNX:?set ONNX=path/to/spider.onnx (bench/onnx/check.py --size $SIZE --out DIR writes DIR/spider.onnx)}
+ONNX=${ONNX:?set ONNX=path/to/spider.onnx (python -m spider_jax.cli.onnx check --size $SIZE --out DIR writes DIR/spider.onnx)}
 for f in "$OFFICIAL_PY" "$OURS_PY" "$ORT_PY"; do
   [[ -x $f ]] || { echo "missing $f (bench/official/setup.sh, bench/onnx/setup.sh, or set OURS_PY/ORT_PY)" >&2; exit 2; }
 done
@@ -55,7 +55,7 @@ one() {  # one ROUND IMPL CMD...: run, then append its result rows with the load
 echo "batch $BATCH: $ROUNDS round(s), size $SIZE, runs $RUNS, threads $THREADS (cpus $CPUS) -> $RESULTS"
 for ((r = 1; r <= ROUNDS; r++)); do
   echo "round $r"
-  one "$r" onnxruntime "$ORT_PY" "$HERE/run_ort.py" "$ONNX" --runs "$RUNS" --threads "$THREADS"
+  one "$r" onnxruntime "$ORT_PY" -m spider_jax.cli.onnx time "$ONNX" --runs "$RUNS" --threads "$THREADS"
   one "$r" spider_jax env JAX_PLATFORMS=cpu "$OURS_PY" -m spider_jax.bench --size "$SIZE" --runs "$RUNS" \
     --precision float32
   one "$r" official "$OFFICIAL_PY" "$MAIN/bench/official/run_official.py" --size "$SIZE" --runs "$RUNS" \

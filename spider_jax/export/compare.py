@@ -1,5 +1,5 @@
 """Deviation of one run of the pass from another (numpy only): the export's and the ONNX path's checks
-against ``SpiderMatcher`` (``bench/export_bench.py``, ``bench/onnx/check.py``)."""
+against ``SpiderMatcher`` (``bench/export_bench.py``, ``spider_jax.export.onnx``)."""
 
 from __future__ import annotations
 
