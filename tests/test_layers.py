@@ -1,7 +1,9 @@
 """The package's floors (docs/ARCHITECTURE.md), checked from the source: every import in ``spider_jax/``
 (function-level ones included) runs downward, no product module imports ``spider_jax.testing``, the longest
-chain of package imports stays within 9 floors, and no function grows past ~8 parameters or ~80 lines
-without a reason written beside it (a ``# size: ...`` comment on the line above its ``def``)."""
+chain of package imports stays within 9 floors, no two modules import each other (directly or round a longer
+circle, inside a unit too), and no function grows past ~8 parameters or ~80 lines without a reason written
+beside it (a ``# size: ...`` comment on the line above its ``def``). The tooling folder ``bench/`` gets the
+same size gate and circle check, and no module of ``spider_jax/`` imports it."""
 
 from __future__ import annotations
 
@@ -12,6 +14,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1] / "spider_jax"
+BENCH = ROOT.parent / "bench"
 
 # docs/ARCHITECTURE.md's table: the unit (a top-level module or subpackage of spider_jax) -> its floor.
 FLOORS = {
@@ -29,10 +32,10 @@ MAX_FLOORS = 9
 MAX_PARAMS, MAX_LINES = 8, 80
 
 
-def _modules() -> dict[str, Path]:
+def _modules(root: Path = ROOT) -> dict[str, Path]:
     out = {}
-    for path in ROOT.rglob("*.py"):
-        parts = path.relative_to(ROOT.parent).with_suffix("").parts
+    for path in root.rglob("*.py"):
+        parts = path.relative_to(root.parent).with_suffix("").parts
         out[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
     return out
 
@@ -45,9 +48,9 @@ def _unit(module: str) -> str:
     return parts[1] if len(parts) > 1 else ""
 
 
-def _imports(module: str, path: Path) -> set[str]:
-    """The spider_jax modules that ``module`` imports (a ``from pkg import name`` of a submodule counts as
-    that submodule)."""
+def _imports(module: str, path: Path, modules: dict[str, Path] = MODULES) -> set[str]:
+    """The spider_jax modules (of ``modules``) that ``module`` imports (a ``from pkg import name`` of a
+    submodule counts as that submodule)."""
     package = module if path.name == "__init__.py" else module.rpartition(".")[0]
     found = set()
     for node in ast.walk(ast.parse(path.read_text())):
@@ -58,11 +61,11 @@ def _imports(module: str, path: Path) -> set[str]:
             if node.level:
                 anchor = package.split(".")[: len(package.split(".")) - node.level + 1]
                 base = ".".join(anchor + ([base] if base else []))
-            names = [f"{base}.{a.name}" if f"{base}.{a.name}" in MODULES else base for a in node.names]
+            names = [f"{base}.{a.name}" if f"{base}.{a.name}" in modules else base for a in node.names]
         else:
             continue
         for name in names:
-            while name and name not in MODULES:
+            while name and name not in modules:
                 name = name.rpartition(".")[0]
             if name.startswith("spider_jax") and name != module:
                 found.add(name)
@@ -116,9 +119,10 @@ def _size_comment(lines: list[str], node: ast.AST) -> bool:
     return "# size:" in lines[first - 2] if first >= 2 else False
 
 
-def test_no_unit_too_big_to_hold_in_mind():
+def _too_big(modules: dict[str, Path]) -> list[str]:
+    """Functions of ``modules`` past ``MAX_PARAMS`` parameters or ``MAX_LINES`` lines with no ``# size:`` reason."""
     big = []
-    for module, path in MODULES.items():
+    for module, path in modules.items():
         text = path.read_text()
         lines = text.splitlines()
         for node in ast.walk(ast.parse(text)):
@@ -129,6 +133,11 @@ def test_no_unit_too_big_to_hold_in_mind():
             length = node.end_lineno - node.lineno + 1
             if (len(params) > MAX_PARAMS or length > MAX_LINES) and not _size_comment(lines, node):
                 big.append(f"{module}.{node.name}: {len(params)} parameters, {length} lines")
+    return big
+
+
+def test_no_unit_too_big_to_hold_in_mind():
+    big = _too_big(MODULES)
     assert not big, "add a '# size: <reason>' comment above the def, or split:\n" + "\n".join(big)
 
 
@@ -136,3 +145,139 @@ def test_no_unit_too_big_to_hold_in_mind():
 def test_the_checker_sees_imports(module):
     # the checker can fail: these modules import other floors
     assert IMPORTS[module], module
+
+
+# ---- Circles: no module imports another that (through any chain) imports it back
+
+
+def find_cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """One circle ``[a, b, ..., a]`` per strongly connected group of more than one module of ``graph``
+    (module -> the modules it imports), Tarjan's algorithm; ``[]`` when the imports run one way."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    groups: list[list[str]] = []
+
+    def visit(node: str) -> None:
+        index[node] = low[node] = len(index)
+        stack.append(node)
+        on_stack.add(node)
+        for nxt in sorted(graph.get(node, ())):
+            if nxt not in index:
+                visit(nxt)
+                low[node] = min(low[node], low[nxt])
+            elif nxt in on_stack:
+                low[node] = min(low[node], index[nxt])
+        if low[node] == index[node]:
+            group = []
+            while True:
+                member = stack.pop()
+                on_stack.discard(member)
+                group.append(member)
+                if member == node:
+                    break
+            if len(group) > 1:
+                groups.append(sorted(group))
+
+    for node in sorted(graph):
+        if node not in index:
+            visit(node)
+    return [_circle_through(graph, group) for group in sorted(groups)]
+
+
+def _circle_through(graph: dict[str, set[str]], group: list[str]) -> list[str]:
+    """A shortest circle from ``group[0]`` back to it, inside ``group`` (breadth first)."""
+    start, members = group[0], set(group)
+    paths = {start: [start]}
+    queue = [start]
+    while queue:
+        node = queue.pop(0)
+        for nxt in sorted(graph.get(node, ())):
+            if nxt == start:
+                return paths[node] + [start]
+            if nxt in members and nxt not in paths:
+                paths[nxt] = paths[node] + [nxt]
+                queue.append(nxt)
+    raise AssertionError(f"no circle through {group}")  # a strongly connected group always has one
+
+
+def _report(cycles: list[list[str]]) -> str:
+    return "import circles:\n" + "\n".join(" -> ".join(c) for c in cycles)
+
+
+def test_no_import_circles_in_the_package():
+    """Function-level imports included: a circle closed inside a function still ties the two modules."""
+    cycles = find_cycles(IMPORTS)
+    assert not cycles, _report(cycles)
+
+
+def test_the_circle_finder_finds_planted_circles():
+    # two modules of one unit importing each other, and a longer circle beside a one-way chain
+    graph = {"p.train.trainer": {"p.train.resume"}, "p.train.resume": {"p.train.trainer", "p.io"}, "p.io": set()}
+    assert find_cycles(graph) == [["p.train.resume", "p.train.trainer", "p.train.resume"]]
+    graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}, "e": {"f"}, "f": set()}
+    assert find_cycles(graph) == [["a", "b", "c", "a"]]
+    assert find_cycles({"a": {"b"}, "b": {"c"}, "c": set()}) == []
+    assert len(find_cycles({"a": {"b"}, "b": {"a"}, "c": {"d"}, "d": {"c"}})) == 2
+
+
+def test_the_import_reader_sees_a_function_level_circle(tmp_path):
+    pkg = tmp_path / "spider_jax" / "train"
+    pkg.mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "trainer.py").write_text("from spider_jax.train.resume import restore\n")
+    (pkg / "resume.py").write_text("def restore():\n    from spider_jax.train import trainer\n")
+    modules = _modules(tmp_path / "spider_jax")
+    graph = {m: _imports(m, p, modules) for m, p in modules.items()}
+    assert find_cycles(graph) == [["spider_jax.train.resume", "spider_jax.train.trainer", "spider_jax.train.resume"]]
+
+
+# ---- bench/: tooling beside the package, held to the same size and circle rules
+
+
+BENCH_MODULES = _modules(BENCH)
+# bench scripts import each other by the plain name of a file they put on sys.path (``import official_shims``)
+BENCH_STEMS = {p.stem: m for m, p in BENCH_MODULES.items() if list(BENCH.rglob(p.name)) == [p]}
+
+
+def _bench_imports(path: Path) -> set[str]:
+    """The bench modules that the bench file ``path`` imports: by dotted name (``bench.record_rows``) or by
+    the plain name of a bench file that is the only one of its name."""
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and not node.level:
+            names = [node.module or ""] + [f"{node.module}.{a.name}" for a in node.names]
+        else:
+            continue
+        for name in names:
+            if name in BENCH_MODULES:
+                found.add(name)
+            elif name in BENCH_STEMS:
+                found.add(BENCH_STEMS[name])
+    return found
+
+
+def test_bench_functions_are_not_too_big():
+    big = _too_big(BENCH_MODULES)
+    assert not big, "add a '# size: <reason>' comment above the def, or split:\n" + "\n".join(big)
+
+
+def test_no_package_module_imports_bench():
+    bad = []
+    for module, path in MODULES.items():
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else []
+            if isinstance(node, ast.ImportFrom) and not node.level:
+                names = [node.module or ""]
+            bad += [f"{module} -> {n}" for n in names if n == "bench" or n.startswith("bench.")]
+    assert not bad, bad
+
+
+def test_no_import_circles_among_bench_modules():
+    graph = {m: _bench_imports(p) - {m} for m, p in BENCH_MODULES.items()}
+    assert any(graph.values()), "the bench import reader sees no import at all"  # it can fail
+    cycles = find_cycles(graph)
+    assert not cycles, _report(cycles)

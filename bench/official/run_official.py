@@ -55,7 +55,7 @@ def peak_rss_gb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
 
 
-def main(argv=None) -> int:
+def parse_args(argv=None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--size", default="384x512", help="HxW of both images (multiples of 16)")
     ap.add_argument("--runs", type=int, default=3)
@@ -83,89 +83,81 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--tf32", action="store_true", help="CUDA: allow TF32 matmuls (torch's default is off)")
     ap.add_argument("--out", help="also append the JSON line to this file")
-    args = ap.parse_args(argv)
-    h, w = (int(v) for v in args.size.lower().split("x"))
-    assert h % 16 == 0 and w % 16 == 0, "size must be multiples of 16"
+    return ap.parse_args(argv)
 
-    import warnings
 
-    warnings.filterwarnings("ignore", category=UserWarning)
-    warnings.filterwarnings("ignore", category=FutureWarning)
+def set_cuda_options(torch, args) -> None:
+    """``--tf32``, and ``--autocast off``: the official inference opens torch.cuda.amp.autocast(enabled=True,
+    bf16), which this turns into a disabled autocast."""
+    torch.backends.cuda.matmul.allow_tf32 = args.tf32
+    if args.autocast == "off":
+        _autocast = torch.cuda.amp.autocast
 
+        def _no_autocast(*a, **k):
+            return _autocast(*a, **{**k, "enabled": False})
+
+        torch.cuda.amp.autocast = _no_autocast
+
+
+def manifest_fields(model, manifest_path: str) -> dict:
+    """The report's manifest fields: whether the state_dict's keys and shapes equal the manifest's (with
+    both element counts), or ``None`` and a note saying why it was not checked."""
     import numpy as np
-    import official_shims  # noqa: F401  (sys.path + import stubs; see README.md)
+
+    if not manifest_path:
+        return {"manifest_keys_shapes_equal": None, "manifest_note": "skipped (--manifest '')"}
+    if not os.path.exists(manifest_path):
+        return {"manifest_keys_shapes_equal": None, "manifest_note": f"skipped: {manifest_path} not found"}
+    with open(manifest_path) as f:
+        manifest = json.load(f)
+    got = {k: list(v.shape) for k, v in model.state_dict().items()}
+    want = {k: list(v[0]) for k, v in manifest.items()}
+    manifest_ok = got == want
+    if not manifest_ok:
+        missing = sorted(set(want) - set(got))[:5]
+        extra = sorted(set(got) - set(want))[:5]
+        bad = [k for k in set(got) & set(want) if got[k] != want[k]][:5]
+        print(f"manifest mismatch: missing {missing} extra {extra} shape {bad}", file=sys.stderr)
+    n_params = sum(p.numel() for p in model.parameters())
+    n_buffers = sum(b.numel() for b in model.buffers())
+    return {
+        "manifest_keys_shapes_equal": manifest_ok,
+        "manifest_numel": sum(int(np.prod(want[k])) for k in want),
+        "params_plus_buffers": n_params + n_buffers,
+    }
+
+
+def random_views(h: int, w: int, seed: int, img_norm, collate_with_cat):
+    """One random image pair, prepared exactly like resize_image_with_intrinsics + collate_with_cat."""
+    import numpy as np
     import PIL.Image
     import torch
 
-    torch.set_num_threads(args.threads)
-    cuda = args.device == "cuda"
-    if cuda:
-        torch.backends.cuda.matmul.allow_tf32 = args.tf32
-        if args.autocast == "off":  # the official inference opens torch.cuda.amp.autocast(enabled=True, bf16)
-            _autocast = torch.cuda.amp.autocast
-
-            def _no_autocast(*a, **k):
-                return _autocast(*a, **{**k, "enabled": False})
-
-            torch.cuda.amp.autocast = _no_autocast
-
-    # spider.inference first: it puts the vendored dust3r on sys.path (path_to_dust3r)
-    from spider.inference import two_symmetric_inference
-
-    # isort: split
-    from dust3r.utils.device import collate_with_cat
-    from spider.model import SPIDER_two, inf  # noqa: F401  (inf is used by eval(CONFIG))
-    from spider.utils.image import ImgNorm
-
-    # ---- model: deterministic random init (torch default initialisers under a fixed seed) ----
-    t0 = time.perf_counter()
-    torch.manual_seed(args.seed)
-    model = eval(CONFIG)
-    model = model.to(args.device)  # float32 (the default dtype), as load_model(...).to(device)
-    if args.bn == "eval":
-        model.eval()
-    init_s = time.perf_counter() - t0
-    sd = model.state_dict()
-    n_params = sum(p.numel() for p in model.parameters())
-    manifest_ok = None
-    manifest_note = None
-    if not args.manifest:
-        manifest_note = "skipped (--manifest '')"
-    elif not os.path.exists(args.manifest):
-        manifest_note = f"skipped: {args.manifest} not found"
-    else:
-        with open(args.manifest) as f:
-            manifest = json.load(f)
-        got = {k: list(v.shape) for k, v in sd.items()}
-        want = {k: list(v[0]) for k, v in manifest.items()}
-        manifest_ok = got == want
-        if not manifest_ok:
-            missing = sorted(set(want) - set(got))[:5]
-            extra = sorted(set(got) - set(want))[:5]
-            bad = [k for k in set(got) & set(want) if got[k] != want[k]][:5]
-            print(f"manifest mismatch: missing {missing} extra {extra} shape {bad}", file=sys.stderr)
-        n_manifest = sum(int(np.prod(want[k])) for k in want)
-        n_buffers = sum(b.numel() for b in model.buffers())
-
-    # ---- one random image pair, prepared exactly like resize_image_with_intrinsics + collate_with_cat ----
-    rng = np.random.default_rng(args.seed)
+    rng = np.random.default_rng(seed)
     views = []
     for i in range(2):
         img = PIL.Image.fromarray(rng.integers(0, 256, (h, w, 3), dtype=np.uint8))
         views.append(
             dict(
-                img=ImgNorm(img)[None], true_shape=torch.from_numpy(np.int32([img.size[::-1]])), idx=i, instance=str(i)
+                img=img_norm(img)[None], true_shape=torch.from_numpy(np.int32([img.size[::-1]])), idx=i, instance=str(i)
             )
         )
-    view1, view2 = collate_with_cat([(views[0], views[1])])
+    return collate_with_cat([(views[0], views[1])])
 
+
+def time_runs(infer, runs: int, cuda: bool, whole_bf16: bool):
+    """``(first_s, times, finite, shapes)``: the warm-up call of ``infer()`` (its outputs checked for
+    finiteness and their shapes recorded), then ``runs`` timed calls; ``whole_bf16`` wraps each call in a
+    CUDA bfloat16 autocast."""
     import contextlib
 
+    import torch
+
     def run():
-        whole = torch.autocast("cuda", dtype=torch.bfloat16) if cuda and args.autocast == "bf16" else None
+        whole = torch.autocast("cuda", dtype=torch.bfloat16) if whole_bf16 else None
         t = time.perf_counter()
         with whole or contextlib.nullcontext():
-            out = two_symmetric_inference(model, view1, view2, args.device)
+            out = infer()
         if cuda:
             torch.cuda.synchronize()
         dt = time.perf_counter() - t
@@ -179,7 +171,51 @@ def main(argv=None) -> int:
     )
     shapes = {"flow12_s1": list(c12[1]["flow"].shape), "desc11": list(res[0]["desc"].shape)}
     del out, c12, c21, res
-    times = [run()[0] for _ in range(args.runs)]
+    times = [run()[0] for _ in range(runs)]
+    return first_s, times, finite, shapes
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    h, w = (int(v) for v in args.size.lower().split("x"))
+    assert h % 16 == 0 and w % 16 == 0, "size must be multiples of 16"
+
+    import warnings
+
+    warnings.filterwarnings("ignore", category=UserWarning)
+    warnings.filterwarnings("ignore", category=FutureWarning)
+
+    import numpy as np
+    import official_shims  # noqa: F401  (sys.path + import stubs; see README.md)
+    import torch
+
+    torch.set_num_threads(args.threads)
+    cuda = args.device == "cuda"
+    if cuda:
+        set_cuda_options(torch, args)
+
+    # spider.inference first: it puts the vendored dust3r on sys.path (path_to_dust3r)
+    from spider.inference import two_symmetric_inference
+
+    # isort: split
+    from dust3r.utils.device import collate_with_cat
+    from spider.model import SPIDER_two, inf  # noqa: F401  (both are used by eval(CONFIG))
+    from spider.utils.image import ImgNorm
+
+    # ---- model: deterministic random init (torch default initialisers under a fixed seed) ----
+    t0 = time.perf_counter()
+    torch.manual_seed(args.seed)
+    model = eval(CONFIG)
+    model = model.to(args.device)  # float32 (the default dtype), as load_model(...).to(device)
+    if args.bn == "eval":
+        model.eval()
+    init_s = time.perf_counter() - t0
+    n_params = sum(p.numel() for p in model.parameters())
+    manifest = manifest_fields(model, args.manifest)
+
+    view1, view2 = random_views(h, w, args.seed, ImgNorm, collate_with_cat)
+    infer = lambda: two_symmetric_inference(model, view1, view2, args.device)  # noqa: E731
+    first_s, times, finite, shapes = time_runs(infer, args.runs, cuda, cuda and args.autocast == "bf16")
 
     report = {
         "impl": "official",
@@ -208,11 +244,7 @@ def main(argv=None) -> int:
             peak_device_bytes=torch.cuda.max_memory_allocated(),
             pairs_per_s=round(1 / statistics.median(times), 3) if times else None,
         )
-    report["manifest_keys_shapes_equal"] = manifest_ok
-    if manifest_ok is not None:
-        report.update(manifest_numel=n_manifest, params_plus_buffers=n_params + n_buffers)
-    else:
-        report["manifest_note"] = manifest_note
+    report.update(manifest)
     print(json.dumps(report), flush=True)
     if args.out:
         with open(args.out, "a") as f:
