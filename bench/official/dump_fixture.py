@@ -37,6 +37,7 @@ import math
 import os
 import sys
 import time
+import types
 import zlib
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -198,7 +199,7 @@ def make_image(np, h, w, seed):
     return (255 * x).round().astype(np.uint8)
 
 
-def main(argv=None) -> int:
+def parse_args(argv=None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("out", help="OUT.npz (OUT.json is written beside it)")
     ap.add_argument("--size1", default="64x96", help="HxW of image 1 (multiples of 16)")
@@ -212,40 +213,22 @@ def main(argv=None) -> int:
                     help="min: only inputs, encoder/decoder out, feat16, vgg scales, sym/* and post/* (a small file; "
                     "warp/out and desc_head*/out equal sym/corresps12 and sym/res11|res21, checked)")  # fmt: skip
     ap.add_argument("--micro-manifest", default=os.path.join(REPO, "tests", "data", "micro.json"))
-    args = ap.parse_args(argv)
+    return ap.parse_args(argv)
 
-    import warnings
 
-    warnings.filterwarnings("ignore")
-    import numpy as np
-    import official_shims  # noqa: F401  (sys.path + import stubs; see README.md)
-    import PIL.Image
-    import torch
-    import torch.nn as nn
+def npy(t):
+    return t.detach().float().numpy().copy() if t.is_floating_point() else t.detach().numpy().copy()
 
-    torch.set_num_threads(args.threads)
-    from spider.inference import two_symmetric_inference
 
-    # isort: split
-    from dust3r.utils.device import collate_with_cat
-    from mast3r.cloud_opt.sparse_ga import extract_correspondences
-    from mast3r.fast_nn import fast_reciprocal_NNs
-    from spider.utils.image import ImgNorm
-
-    try:
-        import kornia  # noqa: F401
-    except ImportError:  # spider.utils.utils imports it at module level; only a pose helper uses it
-        import types
-
-        sys.modules["kornia"] = types.ModuleType("kornia")
-    from spider.utils.utils import match
-
+def build_model(args, torch, nn, np):
+    """``(model, config, manifest, kinds, weights)``: the official model of ``--model`` (the micro widths
+    installed first), its key/shape/dtype manifest and weight kinds (for micro checked against
+    ``--micro-manifest`` when it exists), and the weights of the fixture weight rule."""
     if args.model == "micro":
         build_micro_parts(torch, nn, MICRO_OVERRIDES)
     import spider.model as smodel
 
     config = MICRO if args.model == "micro" else TINY
-    t0 = time.perf_counter()
     model = eval(config, {"SPIDER_two": smodel.SPIDER_two, "inf": float("inf")})
     sd0 = model.state_dict()
     manifest = {k: [list(v.shape), str(v.dtype).replace("torch.", "")] for k, v in sd0.items()}
@@ -259,9 +242,16 @@ def main(argv=None) -> int:
         bad = [k for k in kinds if kinds[k] != ref["kinds"][k]]
         assert not bad, bad[:5]
     weights = {k: torch.from_numpy(v) for k, v in rule_state_dict(manifest, kinds, np).items()}
+    return model, config, manifest, kinds, weights
 
-    # ---- images ----
-    arrays: dict = {}
+
+def load_views(args, official, arrays: dict):
+    """``(view1, view2, imgs, seeds)``: the image pair (``--images-from``, else made from the seeds),
+    normalised and collated as the official code does; the inputs go to ``arrays``."""
+    import numpy as np
+    import PIL.Image
+    import torch
+
     sizes = [tuple(int(v) for v in s.lower().split("x")) for s in (args.size1, args.size2)]
     if args.images_from:
         src = np.load(args.images_from)
@@ -273,137 +263,177 @@ def main(argv=None) -> int:
     views = []
     for i, im in enumerate(imgs):
         pil = PIL.Image.fromarray(im)
-        views.append(dict(img=ImgNorm(pil)[None], true_shape=torch.from_numpy(np.int32([pil.size[::-1]])), idx=i,
-                          instance=str(i)))  # fmt: skip
+        views.append(dict(img=official.ImgNorm(pil)[None], true_shape=torch.from_numpy(np.int32([pil.size[::-1]])),
+                          idx=i, instance=str(i)))  # fmt: skip
         arrays[f"input/img{i + 1}_uint8"] = im
         arrays[f"input/img{i + 1}"] = views[-1]["img"].numpy()
         arrays[f"input/true_shape{i + 1}"] = views[-1]["true_shape"].numpy()
-    view1, view2 = collate_with_cat([(views[0], views[1])])
+    view1, view2 = official.collate_with_cat([(views[0], views[1])])
+    return view1, view2, imgs, seeds
 
-    def npy(t):
-        return t.detach().float().numpy().copy() if t.is_floating_point() else t.detach().numpy().copy()
 
-    checks: dict = {}
-    for mode in ("eval", "official"):
-        P = mode + "/"
-        model.load_state_dict(weights)
-        model.eval() if mode == "eval" else model.train()
-        rec: dict = {}
-        hooks = []
+def hooked_forward(model, view1, view2):
+    """``model(view1, view2)`` with forward hooks on every part the fixture records: ``(rec, corresps,
+    res1, res2)``, ``rec`` the hooked outputs (inputs, for the pre-hooks) by name, one entry per call."""
+    import torch
 
-        def grab(name, pre=False, rec=rec):
-            def hook(_m, inp, out=None):
-                rec.setdefault(name, []).append(inp if pre else out)
+    rec: dict = {}
+    hooks = []
 
-            return hook
+    def grab(name, pre=False):
+        def hook(_m, inp, out=None):
+            rec.setdefault(name, []).append(inp if pre else out)
 
-        hooks.append(model.patch_embed.register_forward_hook(grab("patch_embed")))
-        for i, b in enumerate(model.enc_blocks):
-            hooks.append(b.register_forward_hook(grab(f"enc{i}")))
-        hooks.append(model.enc_norm.register_forward_hook(grab("enc_norm")))
-        hooks.append(model.cnn1.register_forward_hook(grab("cnn1")))
-        hooks.append(model.cnn2.register_forward_hook(grab("cnn2")))
-        hooks.append(model.decoder_embed.register_forward_hook(grab("dec_embed")))
-        for i, (b1, b2) in enumerate(zip(model.dec_blocks, model.dec_blocks2)):
-            hooks.append(b1.register_forward_hook(grab(f"dec1_{i}")))
-            hooks.append(b2.register_forward_hook(grab(f"dec2_{i}")))
-        hooks.append(model.dec_norm.register_forward_hook(grab("dec_norm")))
-        wd = model.downstream_headwarp.decoder
-        for s, p in wd.proj.items():
-            hooks.append(p.register_forward_hook(grab(f"proj{s}")))
-        hooks.append(wd.gps["16"].register_forward_hook(grab("gp16")))
-        hooks.append(wd.embedding_decoder.register_forward_hook(grab("emb")))
-        for s, r in wd.conv_refiner.items():
-            hooks.append(r.block1.register_forward_pre_hook(grab(f"ref{s}_in", pre=True)))
-            hooks.append(r.register_forward_hook(grab(f"ref{s}")))
-        with torch.no_grad():
-            corresps, res1, res2 = model(view1, view2)
-        for h in hooks:
-            h.remove()
+        return hook
 
-        def split(t, k, rec=rec):  # image k (0/1) of a possibly [img1; img2]-batched call
-            return t[k : k + 1] if len(rec["patch_embed"]) == 1 else t
+    hooks.append(model.patch_embed.register_forward_hook(grab("patch_embed")))
+    for i, b in enumerate(model.enc_blocks):
+        hooks.append(b.register_forward_hook(grab(f"enc{i}")))
+    hooks.append(model.enc_norm.register_forward_hook(grab("enc_norm")))
+    hooks.append(model.cnn1.register_forward_hook(grab("cnn1")))
+    hooks.append(model.cnn2.register_forward_hook(grab("cnn2")))
+    hooks.append(model.decoder_embed.register_forward_hook(grab("dec_embed")))
+    for i, (b1, b2) in enumerate(zip(model.dec_blocks, model.dec_blocks2)):
+        hooks.append(b1.register_forward_hook(grab(f"dec1_{i}")))
+        hooks.append(b2.register_forward_hook(grab(f"dec2_{i}")))
+    hooks.append(model.dec_norm.register_forward_hook(grab("dec_norm")))
+    wd = model.downstream_headwarp.decoder
+    for s, p in wd.proj.items():
+        hooks.append(p.register_forward_hook(grab(f"proj{s}")))
+    hooks.append(wd.gps["16"].register_forward_hook(grab("gp16")))
+    hooks.append(wd.embedding_decoder.register_forward_hook(grab("emb")))
+    for s, r in wd.conv_refiner.items():
+        hooks.append(r.block1.register_forward_pre_hook(grab(f"ref{s}_in", pre=True)))
+        hooks.append(r.register_forward_hook(grab(f"ref{s}")))
+    with torch.no_grad():
+        corresps, res1, res2 = model(view1, view2)
+    for h in hooks:
+        h.remove()
+    return rec, corresps, res1, res2
 
-        def call(name, k, rec=rec):  # the k-th call when images were encoded separately, else the one call
-            c = rec[name]
-            return c[0] if len(c) == 1 else c[k]
 
-        for k in (0, 1):
-            x, pos = call("patch_embed", k)
-            arrays[P + f"patch_embed/img{k + 1}/tokens"] = npy(split(x, k))
-            arrays[P + f"patch_embed/img{k + 1}/pos"] = npy(split(pos, k)).astype(np.int64)
-            for i in range(len(model.enc_blocks)):
-                arrays[P + f"encoder/img{k + 1}/block{i:02d}"] = npy(split(call(f"enc{i}", k), k))
-            arrays[P + f"encoder/img{k + 1}/out"] = npy(split(call("enc_norm", k), k))
-            for tag, cnn in (("vgg_warp", "cnn1"), ("vgg_desc", "cnn2")):
-                for s, f in zip((1, 2, 4, 8), call(cnn, k)):
-                    arrays[P + f"{tag}/img{k + 1}/s{s}"] = npy(split(f, k))
-            arrays[P + f"decoder/embed/img{k + 1}"] = npy(rec["dec_embed"][k])
-            for i in range(len(model.dec_blocks)):
-                arrays[P + f"decoder/img{k + 1}/block{i:02d}"] = npy(rec[f"dec{k + 1}_{i}"][0][0])
-            arrays[P + f"decoder/img{k + 1}/out"] = npy(rec["dec_norm"][k])
-            arrays[P + f"feat16/img{k + 1}"] = np.concatenate(
-                [arrays[P + f"encoder/img{k + 1}/out"], arrays[P + f"decoder/img{k + 1}/out"]], -1
-            )
-            for s in wd.proj:
-                arrays[P + f"warp/proj{s}/img{k + 1}"] = npy(rec[f"proj{s}"][k])
-        arrays[P + "warp/gp16_posterior"] = npy(rec["gp16"][0])
-        gm_cls, gm_cert = rec["emb"][0][:2]
-        arrays[P + "warp/embedding_decoder/gm_cls"] = npy(gm_cls)
-        arrays[P + "warp/embedding_decoder/gm_certainty"] = npy(gm_cert)
-        for s in wd.conv_refiner:
-            arrays[P + f"warp/refiner{s}/input"] = npy(rec[f"ref{s}_in"][0][0])
-            dflow, dcert = rec[f"ref{s}"][0]
-            arrays[P + f"warp/refiner{s}/delta_flow"] = npy(dflow)
-            arrays[P + f"warp/refiner{s}/delta_certainty"] = npy(dcert)
+def record_hooked(model, rec: dict, P: str, arrays: dict) -> None:
+    """The hooked parts' arrays of one mode (key prefix ``P``): patch embedding, encoder blocks and out,
+    VGG scales, decoder embed / blocks / out, feat16, the warp head's projections, GP, embedding decoder
+    and refiners."""
+    import numpy as np
 
-        def put_corresps(prefix, c, P=P):
-            for s, r in c.items():
-                for key in ("flow", "certainty", "gm_cls", "gm_certainty"):
-                    if key in r:
-                        arrays[P + f"{prefix}/s{s}/{key}"] = npy(r[key])
+    def split(t, k):  # image k (0/1) of a possibly [img1; img2]-batched call
+        return t[k : k + 1] if len(rec["patch_embed"]) == 1 else t
 
-        put_corresps("warp/out", corresps)
-        for h, r in (("desc_head1", res1), ("desc_head2", res2)):
-            arrays[P + f"{h}/out/desc"] = npy(r["desc"])
-            arrays[P + f"{h}/out/desc_conf"] = npy(r["desc_conf"])
-        cls = arrays[P + "warp/out/s16/gm_cls"]
-        top = np.sort(cls, axis=1)
-        checks[P + "gm_cls_min_top1_minus_top2_logit"] = float((top[:, -1] - top[:, -2]).min())
+    def call(name, k):  # the k-th call when images were encoded separately, else the one call
+        c = rec[name]
+        return c[0] if len(c) == 1 else c[k]
 
-        # the symmetric inference, from freshly loaded weights (train-mode BN updated the running stats)
-        model.load_state_dict(weights)
-        model.eval() if mode == "eval" else model.train()
-        (c12, c21), res = two_symmetric_inference(model, view1, view2, "cpu")
-        put_corresps("sym/corresps12", c12)
-        put_corresps("sym/corresps21", c21)
-        for name, r in zip(("res11", "res21", "res22", "res12"), res):
-            arrays[P + f"sym/{name}/desc"] = npy(r["desc"])
-            arrays[P + f"sym/{name}/desc_conf"] = npy(r["desc_conf"])
-        diff = max(float(np.abs(arrays[P + f"sym/corresps12/{k}"] - arrays[P + f"warp/out/{k}"]).max())
-                   for k in ("s1/flow", "s1/certainty", "s16/certainty"))  # fmt: skip
-        for a, b in (("sym/res11", "desc_head1/out"), ("sym/res21", "desc_head2/out")):
-            diff = max(diff, float(np.abs(arrays[P + a + "/desc"] - arrays[P + b + "/desc"]).max()))
-        checks[P + "forward_vs_sym_maxabs"] = diff
+    wd = model.downstream_headwarp.decoder
+    for k in (0, 1):
+        x, pos = call("patch_embed", k)
+        arrays[P + f"patch_embed/img{k + 1}/tokens"] = npy(split(x, k))
+        arrays[P + f"patch_embed/img{k + 1}/pos"] = npy(split(pos, k)).astype(np.int64)
+        for i in range(len(model.enc_blocks)):
+            arrays[P + f"encoder/img{k + 1}/block{i:02d}"] = npy(split(call(f"enc{i}", k), k))
+        arrays[P + f"encoder/img{k + 1}/out"] = npy(split(call("enc_norm", k), k))
+        for tag, cnn in (("vgg_warp", "cnn1"), ("vgg_desc", "cnn2")):
+            for s, f in zip((1, 2, 4, 8), call(cnn, k)):
+                arrays[P + f"{tag}/img{k + 1}/s{s}"] = npy(split(f, k))
+        arrays[P + f"decoder/embed/img{k + 1}"] = npy(rec["dec_embed"][k])
+        for i in range(len(model.dec_blocks)):
+            arrays[P + f"decoder/img{k + 1}/block{i:02d}"] = npy(rec[f"dec{k + 1}_{i}"][0][0])
+        arrays[P + f"decoder/img{k + 1}/out"] = npy(rec["dec_norm"][k])
+        arrays[P + f"feat16/img{k + 1}"] = np.concatenate(
+            [arrays[P + f"encoder/img{k + 1}/out"], arrays[P + f"decoder/img{k + 1}/out"]], -1
+        )
+        for s in wd.proj:
+            arrays[P + f"warp/proj{s}/img{k + 1}"] = npy(rec[f"proj{s}"][k])
+    arrays[P + "warp/gp16_posterior"] = npy(rec["gp16"][0])
+    gm_cls, gm_cert = rec["emb"][0][:2]
+    arrays[P + "warp/embedding_decoder/gm_cls"] = npy(gm_cls)
+    arrays[P + "warp/embedding_decoder/gm_certainty"] = npy(gm_cert)
+    for s in wd.conv_refiner:
+        arrays[P + f"warp/refiner{s}/input"] = npy(rec[f"ref{s}_in"][0][0])
+        dflow, dcert = rec[f"ref{s}"][0]
+        arrays[P + f"warp/refiner{s}/delta_flow"] = npy(dflow)
+        arrays[P + f"warp/refiner{s}/delta_certainty"] = npy(dcert)
 
-        # post-processing, as spider.benchmarks calls it (device cpu)
-        warp0, cert0 = match(c12)
-        warp1, cert1 = match(c21, inverse=True)
-        arrays[P + "post/match12/warp"], arrays[P + "post/match12/certainty"] = npy(warp0), npy(cert0)
-        arrays[P + "post/match21_inverse/warp"], arrays[P + "post/match21_inverse/certainty"] = npy(warp1), npy(cert1)
-        descs = [r["desc"][0] for r in res]
-        qonfs = [r["desc_conf"][0] for r in res]
-        for s in (8, 16):
-            xy1, xy2, conf = extract_correspondences(descs, qonfs, device="cpu", subsample=s)
-            p = P + f"post/extract_correspondences_sub{s}/"
-            arrays[p + "xy1"], arrays[p + "xy2"] = npy(xy1).astype(np.int64), npy(xy2).astype(np.int64)
-            arrays[p + "conf"] = npy(conf)
-        for s in (8, 4):
-            xy1, xy2 = fast_reciprocal_NNs(descs[0], descs[1], subsample_or_initxy1=s, ret_xy=True, device="cpu",
-                                           dist="dot", block_size=2**13)  # fmt: skip
-            p = P + f"post/fast_reciprocal_NNs_sub{s}/"
-            arrays[p + "xy1"], arrays[p + "xy2"] = np.asarray(xy1).astype(np.int64), np.asarray(xy2).astype(np.int64)
 
+def put_corresps(arrays: dict, prefix: str, c) -> None:
+    for s, r in c.items():
+        for key in ("flow", "certainty", "gm_cls", "gm_certainty"):
+            if key in r:
+                arrays[prefix + f"/s{s}/{key}"] = npy(r[key])
+
+
+def record_sym(P: str, c12, c21, res, arrays: dict, checks: dict) -> None:
+    """The symmetric inference's arrays of one mode, and its largest difference from the forward pass's."""
+    import numpy as np
+
+    put_corresps(arrays, P + "sym/corresps12", c12)
+    put_corresps(arrays, P + "sym/corresps21", c21)
+    for name, r in zip(("res11", "res21", "res22", "res12"), res):
+        arrays[P + f"sym/{name}/desc"] = npy(r["desc"])
+        arrays[P + f"sym/{name}/desc_conf"] = npy(r["desc_conf"])
+    diff = max(float(np.abs(arrays[P + f"sym/corresps12/{k}"] - arrays[P + f"warp/out/{k}"]).max())
+               for k in ("s1/flow", "s1/certainty", "s16/certainty"))  # fmt: skip
+    for a, b in (("sym/res11", "desc_head1/out"), ("sym/res21", "desc_head2/out")):
+        diff = max(diff, float(np.abs(arrays[P + a + "/desc"] - arrays[P + b + "/desc"]).max()))
+    checks[P + "forward_vs_sym_maxabs"] = diff
+
+
+def record_post(P: str, c12, c21, res, official, arrays: dict) -> None:
+    """Post-processing of one mode's symmetric outputs, as spider.benchmarks calls it (device cpu)."""
+    import numpy as np
+
+    warp0, cert0 = official.match(c12)
+    warp1, cert1 = official.match(c21, inverse=True)
+    arrays[P + "post/match12/warp"], arrays[P + "post/match12/certainty"] = npy(warp0), npy(cert0)
+    arrays[P + "post/match21_inverse/warp"], arrays[P + "post/match21_inverse/certainty"] = npy(warp1), npy(cert1)
+    descs = [r["desc"][0] for r in res]
+    qonfs = [r["desc_conf"][0] for r in res]
+    for s in (8, 16):
+        xy1, xy2, conf = official.extract_correspondences(descs, qonfs, device="cpu", subsample=s)
+        p = P + f"post/extract_correspondences_sub{s}/"
+        arrays[p + "xy1"], arrays[p + "xy2"] = npy(xy1).astype(np.int64), npy(xy2).astype(np.int64)
+        arrays[p + "conf"] = npy(conf)
+    for s in (8, 4):
+        xy1, xy2 = official.fast_reciprocal_NNs(descs[0], descs[1], subsample_or_initxy1=s, ret_xy=True, device="cpu",
+                                                dist="dot", block_size=2**13)  # fmt: skip
+        p = P + f"post/fast_reciprocal_NNs_sub{s}/"
+        arrays[p + "xy1"], arrays[p + "xy2"] = np.asarray(xy1).astype(np.int64), np.asarray(xy2).astype(np.int64)
+
+
+def dump_mode(mode: str, model, weights: dict, views: tuple, official, arrays: dict, checks: dict) -> None:
+    """Every array of one BatchNorm mode (``eval``: ``model.eval()``; ``official``: ``model.train()``), each
+    run from freshly loaded weights (train-mode BN updates the running stats)."""
+    import numpy as np
+
+    P = mode + "/"
+    model.load_state_dict(weights)
+    model.eval() if mode == "eval" else model.train()
+    rec, corresps, res1, res2 = hooked_forward(model, *views)
+    record_hooked(model, rec, P, arrays)
+    put_corresps(arrays, P + "warp/out", corresps)
+    for h, r in (("desc_head1", res1), ("desc_head2", res2)):
+        arrays[P + f"{h}/out/desc"] = npy(r["desc"])
+        arrays[P + f"{h}/out/desc_conf"] = npy(r["desc_conf"])
+    cls = arrays[P + "warp/out/s16/gm_cls"]
+    top = np.sort(cls, axis=1)
+    checks[P + "gm_cls_min_top1_minus_top2_logit"] = float((top[:, -1] - top[:, -2]).min())
+
+    # the symmetric inference, from freshly loaded weights (train-mode BN updated the running stats)
+    model.load_state_dict(weights)
+    model.eval() if mode == "eval" else model.train()
+    (c12, c21), res = official.two_symmetric_inference(model, *views, "cpu")
+    record_sym(P, c12, c21, res, arrays, checks)
+    record_post(P, c12, c21, res, official, arrays)
+
+
+def write_fixture(args, arrays: dict, checks: dict, info: dict) -> None:
+    """``OUT.npz`` (``--detail min``: the small set) and ``OUT.json`` beside it: provenance, images, modes,
+    the weight rule, checks, a summary of every array, manifest and kinds. ``info``: ``config``, ``imgs``,
+    ``seeds``, ``t0``, ``manifest``, ``kinds``, ``torch_version``."""
+    import numpy as np
+
+    imgs, seeds = info["imgs"], info["seeds"]
     if args.detail == "min":
         drop = ("/patch_embed/", "/block", "/warp/", "/desc_head", "/decoder/embed/")
         arrays = {k: v for k, v in arrays.items() if k.startswith("input/") or not any(d in k for d in drop)}
@@ -421,8 +451,8 @@ def main(argv=None) -> int:
     meta = {
         "fixture": os.path.basename(out)[:-4],
         "producer": "bench/official/dump_fixture.py (spider_jax repo) running Zhimin00/spider@504bd3c, "
-        f"naver/mast3r@f5209af, torch {torch.__version__}, CPU float32",
-        "config": config,
+        f"naver/mast3r@f5209af, torch {info['torch_version']}, CPU float32",
+        "config": info["config"],
         "config_kind": args.model,
         "images": {
             "img1": {"H": int(imgs[0].shape[0]), "W": int(imgs[0].shape[1]), "seed": seeds[0]},
@@ -434,16 +464,57 @@ def main(argv=None) -> int:
         "weight_rule": WEIGHT_RULE,
         "detail_levels": {"eval": args.detail, "official": args.detail},
         "checks": checks,
-        "total_s": time.perf_counter() - t0,
+        "total_s": time.perf_counter() - info["t0"],
         "array_summary": summary,
-        "manifest": manifest,
-        "kinds": kinds,
+        "manifest": info["manifest"],
+        "kinds": info["kinds"],
     }
     if args.model == "micro":
         meta["micro_overrides"] = MICRO_OVERRIDES
     with open(out[:-4] + ".json", "w") as f:
         json.dump(meta, f, indent=0)
     print(f"wrote {out} ({len(arrays)} arrays, {os.path.getsize(out) / 1e6:.2f} MB); checks {checks}")
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+
+    import warnings
+
+    warnings.filterwarnings("ignore")
+    import numpy as np
+    import official_shims  # noqa: F401  (sys.path + import stubs; see README.md)
+    import torch
+    import torch.nn as nn
+
+    torch.set_num_threads(args.threads)
+    from spider.inference import two_symmetric_inference
+
+    # isort: split
+    from dust3r.utils.device import collate_with_cat
+    from mast3r.cloud_opt.sparse_ga import extract_correspondences
+    from mast3r.fast_nn import fast_reciprocal_NNs
+    from spider.utils.image import ImgNorm
+
+    try:
+        import kornia  # noqa: F401
+    except ImportError:  # spider.utils.utils imports it at module level; only a pose helper uses it
+        sys.modules["kornia"] = types.ModuleType("kornia")
+    from spider.utils.utils import match
+
+    official = types.SimpleNamespace(
+        two_symmetric_inference=two_symmetric_inference, collate_with_cat=collate_with_cat, ImgNorm=ImgNorm,
+        extract_correspondences=extract_correspondences, fast_reciprocal_NNs=fast_reciprocal_NNs, match=match,
+    )  # fmt: skip
+    t0 = time.perf_counter()
+    model, config, manifest, kinds, weights = build_model(args, torch, nn, np)
+    arrays: dict = {}
+    view1, view2, imgs, seeds = load_views(args, official, arrays)
+    checks: dict = {}
+    for mode in ("eval", "official"):
+        dump_mode(mode, model, weights, (view1, view2), official, arrays, checks)
+    info = dict(config=config, imgs=imgs, seeds=seeds, t0=t0, manifest=manifest, kinds=kinds)
+    write_fixture(args, arrays, checks, info | {"torch_version": torch.__version__})
     return 0
 
 
