@@ -272,7 +272,7 @@ def _desc_arrays(prefix: str, res: dict, out: dict) -> None:
 # (``sym/<name>/...``): the one place they appear. The official images are 1 and 2 (ours 0 and 1);
 # ``corresps12`` is the warp 1 -> 2 and ``resXY`` the descriptors of image ``X`` from pass ``Y`` (pass 1:
 # the order (1, 2), pass 2: (2, 1)). Head 1 describes the first image of an order, head 2 the second.
-SYMMETRIC_FIXTURE_NAMES = {
+BOTH_ORDERS_FIXTURE_NAMES = {
     "warp_0to1": "corresps12",
     "warp_1to0": "corresps21",
     "desc0_0to1": "res11",
@@ -284,10 +284,10 @@ WARP_FIELDS = ("warp_0to1", "warp_1to0")
 DESC_FIELDS = ("desc0_0to1", "desc1_0to1", "desc1_1to0", "desc0_1to0")
 
 
-def ours_by_fixture_name(fwd: dict, sym: BothOrders) -> dict:
+def ours_by_fixture_name(fwd: dict, both: BothOrders) -> dict:
     """Our outputs under the fixture's array names (fixture layouts: NCHW maps, tokens [B, N, C]).
 
-    ``fwd`` is the order (0, 1) (:func:`first_order`), ``sym`` the both-orders pass. The fixtures number
+    ``fwd`` is the order (0, 1) (:func:`first_order`), ``both`` the both-orders pass. The fixtures number
     images from 1: our image ``k`` is their ``img{k + 1}``."""
     o: dict = {}
     for k, e in enumerate(fwd["encodings"], start=1):
@@ -323,13 +323,13 @@ def ours_by_fixture_name(fwd: dict, sym: BothOrders) -> dict:
                 v if name in ("desc", "desc_conf") else (_nchw(v) if v.ndim == 4 else v[:, None])
             )
     for field in WARP_FIELDS:
-        _warp_arrays(f"sym/{SYMMETRIC_FIXTURE_NAMES[field]}", getattr(sym, field), o)
+        _warp_arrays(f"sym/{BOTH_ORDERS_FIXTURE_NAMES[field]}", getattr(both, field), o)
     for field in DESC_FIELDS:
-        _desc_arrays(f"sym/{SYMMETRIC_FIXTURE_NAMES[field]}", getattr(sym, field), o)
+        _desc_arrays(f"sym/{BOTH_ORDERS_FIXTURE_NAMES[field]}", getattr(both, field), o)
     return o
 
 
-def post_arrays(sym: BothOrders) -> dict:
+def post_arrays(both: BothOrders) -> dict:
     """The official post-processing of a both-orders pass, under the fixtures' ``post/*`` names (batch item 0).
 
     ``match12`` / ``match21_inverse``: ``match_single`` of ``warp_0to1`` / ``warp_1to0`` (scale-1 flow and
@@ -338,10 +338,10 @@ def post_arrays(sym: BothOrders) -> dict:
     ``xy1`` / ``xy2`` are pixel indices of our image 0 / image 1, int64 as the reference's.
     """
     o: dict = {}
-    for name, c, inverse in (("match12", sym.warp_0to1, False), ("match21_inverse", sym.warp_1to0, True)):
+    for name, c, inverse in (("match12", both.warp_0to1, False), ("match21_inverse", both.warp_1to0, True)):
         warp, cert = match_single(c[1]["flow"], c[1]["certainty"], c[16]["certainty"], inverse=inverse)
         o[f"post/{name}/warp"], o[f"post/{name}/certainty"] = np.asarray(warp[0]), np.asarray(cert[0])
-    orders = (sym.desc0_0to1, sym.desc1_0to1, sym.desc0_1to0, sym.desc1_1to0)
+    orders = (both.desc0_0to1, both.desc1_0to1, both.desc0_1to0, both.desc1_1to0)
     desc = [np.asarray(r["desc"][0]) for r in orders]
     conf = [np.asarray(r["desc_conf"][0]) for r in orders]
     for s in (8, 16):
@@ -369,17 +369,17 @@ def run_mode(model, arrays: dict, mode: str, dtype=np.float32):
     model.set_bn_mode(mode)
     img0 = np.transpose(arrays["input/img1"], (0, 2, 3, 1)).astype(dtype)
     img1 = np.transpose(arrays["input/img2"], (0, 2, 3, 1)).astype(dtype)
-    sym = jax.device_get(nnx.jit(lambda m, a, b: m.both_orders(a, b, collect=True))(model, img0, img1))
-    return {**ours_by_fixture_name(first_order(sym), sym), **post_arrays(sym)}
+    both = jax.device_get(nnx.jit(lambda m, a, b: m.both_orders(a, b, collect=True))(model, img0, img1))
+    return {**ours_by_fixture_name(first_order(both), both), **post_arrays(both)}
 
 
-def first_order(sym: BothOrders) -> dict:
+def first_order(both: BothOrders) -> dict:
     """The order (0, 1) as ``model(img0, img1)`` returns it, read off the both-orders pass (one compile
     instead of two; ``tests/test_model.py`` checks that both are equal). With same-size images both
     orders ran as one batch ``[order (0, 1); order (1, 0)]``, so order (0, 1) is the first half."""
-    (o, *rest) = sym.orders
+    (o, *rest) = both.orders
     if rest:
-        return {**o, "encodings": sym.encodings}
+        return {**o, "encodings": both.encodings}
 
     def half(tree, axis=0):
         return jax.tree.map(lambda v: np.split(np.asarray(v), 2, axis=axis)[0], tree)
@@ -387,7 +387,7 @@ def first_order(sym: BothOrders) -> dict:
     dec = o["decoder"]
     fwd = {k: half(o[k]) for k in ("corresps", "desc_view0", "desc_view1", "feat16", "warp_proj")}
     fwd["decoder"] = {"embed": half(dec["embed"]), "out": half(dec["out"]), "blocks": half(dec["blocks"], 1)}
-    return {**fwd, "encodings": sym.encodings}
+    return {**fwd, "encodings": both.encodings}
 
 
 def _rel_errors(reference: dict, ours: dict) -> dict:

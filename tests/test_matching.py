@@ -14,7 +14,7 @@ import pytest
 from spider_jax.api import SpiderMatcher
 from spider_jax.matching.dense import kde, match_single, sample_threshold_balanced
 from spider_jax.matching.reciprocal import extract_correspondences, fast_reciprocal_nns, grid_seeds
-from spider_jax.parity import SYMMETRIC_FIXTURE_NAMES
+from spider_jax.parity import BOTH_ORDERS_FIXTURE_NAMES
 
 DATA = pathlib.Path(__file__).parent / "data"
 
@@ -42,13 +42,13 @@ def _nhwc(a):
 
 def _micro_match(micro, field, inverse):
     """``match_single`` of the fixture's symmetric warp ``field`` (``'warp_0to1'`` or ``'warp_1to0'``)."""
-    g = lambda k: _nhwc(micro[f"eval/sym/{SYMMETRIC_FIXTURE_NAMES[field]}/{k}"])  # noqa: E731
+    g = lambda k: _nhwc(micro[f"eval/sym/{BOTH_ORDERS_FIXTURE_NAMES[field]}/{k}"])  # noqa: E731
     return match_single(g("s1/flow"), g("s1/certainty"), g("s16/certainty"), inverse=inverse)
 
 
 def _micro_res(micro, field):
     """``(desc, desc_conf)`` of batch item 0 of the fixture's symmetric descriptor result ``field``."""
-    name = SYMMETRIC_FIXTURE_NAMES[field]
+    name = BOTH_ORDERS_FIXTURE_NAMES[field]
     return micro[f"eval/sym/{name}/desc"][0], micro[f"eval/sym/{name}/desc_conf"][0]
 
 

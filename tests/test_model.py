@@ -162,14 +162,14 @@ def _images(b, h, w, seed):
 
 
 @pytest.fixture(scope="module")
-def sym_fn():
+def both_fn():
     return nnx.jit(lambda m, a, b: m.both_orders(a, b))
 
 
 @pytest.mark.xla_level0
-def test_both_orders_shapes_mixed_sizes(micro_model, sym_fn):
+def test_both_orders_shapes_mixed_sizes(micro_model, both_fn):
     micro_model.set_bn_mode("eval")
-    out = sym_fn(micro_model, _images(2, 48, 64, 0), _images(2, 64, 32, 1))
+    out = both_fn(micro_model, _images(2, 48, 64, 0), _images(2, 64, 32, 1))
     cfg = micro_model.cfg
     chex.assert_shape(out.warp_0to1[1]["flow"], (2, 48, 64, 2))
     chex.assert_shape(out.warp_1to0[1]["flow"], (2, 64, 32, 2))
@@ -192,13 +192,13 @@ def _assert_close_to_scale(got, want, tol: float):
 
 @pytest.mark.xla_level0
 @pytest.mark.parametrize("mode", ["eval", "official"])
-def test_batched_pairs_equal_single_pairs(micro_model, sym_fn, mode):
+def test_batched_pairs_equal_single_pairs(micro_model, both_fn, mode):
     """Every pair of a batch gets what it gets alone, in both BatchNorm modes (official: per-pair stats),
     up to float rounding: measured at most 1.7e-5 x max|x| per array (the refiners' deltas), 1e-4 allowed."""
     micro_model.set_bn_mode(mode)
     a, b = _images(3, 48, 64, 2), _images(3, 48, 64, 3)
-    batched = sym_fn(micro_model, a, b)
-    single = sym_fn(micro_model, a[1:2], b[1:2])
+    batched = both_fn(micro_model, a, b)
+    single = both_fn(micro_model, a[1:2], b[1:2])
     pick = lambda t: jax.tree.map(lambda x: x[1:2], t)  # noqa: E731
     for key in ("warp_0to1", "warp_1to0", "desc1_1to0"):
         out, alone = getattr(batched, key), getattr(single, key)
@@ -208,7 +208,7 @@ def test_batched_pairs_equal_single_pairs(micro_model, sym_fn, mode):
 
 @pytest.mark.xla_level0
 @pytest.mark.parametrize("group", [1, pytest.param(2, marks=pytest.mark.slow)])  # 2: extra compiles
-def test_heads_image_by_image_equal_the_batched_heads(micro_model, sym_fn, group):
+def test_heads_image_by_image_equal_the_batched_heads(micro_model, both_fn, group):
     """Outside training the descriptor heads run ``head_group`` images at a time (``lax.map``, to hold
     few full-resolution maps; 2 = one image per device of a 2-device mesh): the same descriptors, in the
     same rows, as the batched heads the parity tool runs (``collect``). BatchNorm ``'official'``, whose
@@ -217,7 +217,7 @@ def test_heads_image_by_image_equal_the_batched_heads(micro_model, sym_fn, group
     micro_model.head_group = group
     try:
         a, b = _images(2, 48, 64, 8), _images(2, 48, 64, 9)
-        mapped = sym_fn(micro_model, a, b)
+        mapped = both_fn(micro_model, a, b)
         batched = nnx.jit(lambda m, x, y: m.both_orders(x, y, collect=True))(micro_model, a, b)
     finally:
         micro_model.head_group = 1
@@ -229,20 +229,20 @@ def test_heads_image_by_image_equal_the_batched_heads(micro_model, sym_fn, group
 
 
 @pytest.mark.xla_level0
-def test_forward_equals_first_order_of_both_orders(micro_model, sym_fn):
+def test_forward_equals_first_order_of_both_orders(micro_model, both_fn):
     micro_model.set_bn_mode("official")
     a, b = _images(1, 48, 64, 4), _images(1, 48, 64, 5)
     fwd = nnx.jit(lambda m, x, y: m(x, y))(micro_model, a, b)
-    sym = sym_fn(micro_model, a, b)
+    sym = both_fn(micro_model, a, b)
     chex.assert_trees_all_close(fwd["corresps"][1]["flow"], sym.warp_0to1[1]["flow"], atol=1e-5)
     chex.assert_trees_all_close(fwd["desc_view1"]["desc"], sym.desc1_0to1["desc"], atol=1e-5)
 
 
 @pytest.mark.xla_level0
-def test_highres_refinement_shapes(micro_model, sym_fn):
+def test_highres_refinement_shapes(micro_model, both_fn):
     micro_model.set_bn_mode("eval")
     lo0, lo1 = _images(1, 48, 64, 6), _images(1, 48, 64, 7)
-    low = sym_fn(micro_model, lo0, lo1)
+    low = both_fn(micro_model, lo0, lo1)
     hi0, hi1 = _images(1, 96, 128, 8), _images(1, 96, 128, 9)
     c01, c10 = nnx.jit(lambda m, a, b, l01, l10: m.refine_highres(a, b, l01, l10))(
         micro_model, hi0, hi1, low.warp_0to1[1], low.warp_1to0[1]

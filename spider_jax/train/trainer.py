@@ -140,23 +140,23 @@ def compile_steps(
     cfg: TrainConfig,
     tx,
     state: dict,
-    grid=None,
+    mesh=None,
     shard_backbone=False,
     min_shard_bytes: int = sh.MIN_SHARD_BYTES,
 ) -> Steps:
     """The train and eval steps of ``cfg`` under ``jax.jit`` (train step donated), on the first device
-    (``grid=None``) or with their shardings fixed at the boundary of ``grid`` (a ``('data', 'fsdp')`` mesh,
+    (``mesh=None``) or with their shardings fixed at the boundary of ``mesh`` (a ``('data', 'fsdp')`` mesh,
     ``state`` sharded by :func:`~spider_jax.train.sharding.state_shardings`). ``tx`` is the optimizer of
     ``state``'s ``opt_state``. Compiled steps are shared by every run in this process with the same model, step
     settings and mesh (tests, sweeps, resumes compile once). ``min_shard_bytes``: leaves under it stay replicated
     (default :data:`~spider_jax.train.sharding.MIN_SHARD_BYTES`)."""
-    if grid is None:
+    if mesh is None:
         # Commit every leaf to the device, as a restored checkpoint is: fresh and resumed runs then share
         # one compiled step (jit keys on committedness).
         state, shardings, batch_sharding = jax.device_put(state, jax.devices()[0]), None, None
         to_device, n_local = put_batch, 1
     else:
-        n_local = len(grid.local_devices)
+        n_local = len(mesh.local_devices)
         per_device = cfg.data.batch_size / (cfg.grad_accum * n_local)
         if per_device != int(per_device):
             raise ValueError(
@@ -165,20 +165,20 @@ def compile_steps(
                 f"of {cfg.grad_accum * n_local}"
             )
         shardings = sh.state_shardings(
-            jax.eval_shape(lambda: state), grid, shard_frozen=shard_backbone, min_bytes=min_shard_bytes
+            jax.eval_shape(lambda: state), mesh, shard_frozen=shard_backbone, min_bytes=min_shard_bytes
         )
         state = sh.shard_state(state, shardings)  # restore reads these shardings from the live state
-        batch_sharding = meshes.batch_sharding(grid)
+        batch_sharding = meshes.batch_sharding(mesh)
 
         def to_device(batch):
-            return sh.global_batch(batch, grid)
+            return sh.global_batch(batch, mesh)
 
-    key = (graphdef, eval_graphdef, *step_fields(cfg), grid, shard_backbone, min_shard_bytes)
+    key = (graphdef, eval_graphdef, *step_fields(cfg), mesh, shard_backbone, min_shard_bytes)
     if key not in _STEPS:
         if len(_STEPS) >= 4:
             _STEPS.pop(next(iter(_STEPS)))
         train_fn, eval_fn = make_train_step(graphdef, tx, cfg), make_eval_step(eval_graphdef, cfg)
-        if grid is None:
+        if mesh is None:
             _STEPS[key] = jax.jit(train_fn, donate_argnums=0), jax.jit(eval_fn)
         else:
             eval_step = jax.jit(eval_fn, in_shardings=(shardings, batch_sharding))
@@ -333,8 +333,8 @@ def train(
     # ---- Model, initialisation, mesh and update step
     tx = make_optimizer(cfg.optim, cfg.steps)
     graphdef, eval_graphdef, state = init_state(build_model(cfg), cfg, tx)
-    grid = None if mesh is None else meshes.make_mesh(mesh)
-    steps = compile_steps(graphdef, eval_graphdef, cfg, tx, state, grid, shard_backbone, min_shard_bytes)
+    device_mesh = None if mesh is None else meshes.make_mesh(mesh)
+    steps = compile_steps(graphdef, eval_graphdef, cfg, tx, state, device_mesh, shard_backbone, min_shard_bytes)
     train_step, eval_step, to_device, state = steps.train_step, steps.eval_step, steps.to_device, steps.state
     eval_sets = held_out_batches(cfg, steps.n_local_devices) if cfg.eval_pairs else []
 
