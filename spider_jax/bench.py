@@ -36,7 +36,7 @@ import numpy as np
 from flax import nnx
 
 from spider_jax import inference
-from spider_jax.config import SpiderConfig
+from spider_jax.config import SpiderConfig, config_from_name
 from spider_jax.models.params import inference_dtypes, random_model
 from spider_jax.models.policy import PRECISIONS, apply_policy
 from spider_jax.models.spider import BothOrders
@@ -142,13 +142,13 @@ def peak_tflops(device_kind: str, precision: str, float32_matmul: str) -> tuple[
     return table.get(basis), basis
 
 
-def _outputs(sym: BothOrders) -> dict:
+def _outputs(both: BothOrders) -> dict:
     """What a user keeps: finest warps/certainties of both directions, coarse certainty, descriptors."""
-    warps = {"warp_0to1": sym.warp_0to1, "warp_1to0": sym.warp_1to0}
+    warps = {"warp_0to1": both.warp_0to1, "warp_1to0": both.warp_1to0}
     keep = {k: {f: c[1][f] for f in ("flow", "certainty")} for k, c in warps.items()}
-    keep["cert16"] = (sym.warp_0to1[16]["certainty"], sym.warp_1to0[16]["certainty"])
+    keep["cert16"] = (both.warp_0to1[16]["certainty"], both.warp_1to0[16]["certainty"])
     for r in ("desc0_0to1", "desc1_0to1", "desc1_1to0", "desc0_1to0"):
-        keep[r] = (getattr(sym, r)["desc"], getattr(sym, r)["desc_conf"])
+        keep[r] = (getattr(both, r)["desc"], getattr(both, r)["desc_conf"])
     return keep
 
 
@@ -202,14 +202,6 @@ def stage_fns(graphdef):
 
 def _swap_batch(x):
     return jnp.concatenate(jnp.split(x, 2)[::-1])
-
-
-def _model_config(name: str) -> SpiderConfig:
-    if name == "full":
-        return SpiderConfig()
-    from spider_jax.config import TINY_MODEL  # the micro fixture's widths
-
-    return TINY_MODEL
 
 
 def _max_batch(mem1: dict, cap: int) -> int:
@@ -333,7 +325,7 @@ def main(argv=None) -> int:
                 f.write(line + "\n")
 
     t0 = time.perf_counter()
-    graphdef, state = make_model(args.precision, _model_config(args.model), compact_weights=not args.float32_weights)
+    graphdef, state = make_model(args.precision, config_from_name(args.model), compact_weights=not args.float32_weights)
     init_s, build_rss = time.perf_counter() - t0, peak_rss_gb()
     rng = np.random.default_rng(0)
     fns = stage_fns(graphdef)

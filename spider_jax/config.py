@@ -75,7 +75,7 @@ class SpiderConfig:
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
 
 
-TINY_MODEL = SpiderConfig(
+MICRO_MODEL = SpiderConfig(
     enc_dim=64, enc_depth=2, enc_heads=4, dec_dim=48, dec_depth=2, dec_heads=4,
     vgg_widths=(8, 16, 32, 64), gp_dim=32, tf_depth=2, cls_res=8,
     proj_dims=(32, 32, 16, 8, 3), disp_dims=(16, 8, 4, 2, 2), hidden_blocks=1,
@@ -96,6 +96,31 @@ def config_from_meta(meta: Mapping) -> SpiderConfig:
 def load_model_config(path) -> SpiderConfig:
     """:func:`config_from_meta` of a JSON file (``--config`` of ``eval.py``, ``calibrate.py``, the demo)."""
     return config_from_meta(json.loads(Path(path).read_text()))
+
+
+MODEL_NAMES = {"released": SpiderConfig(), "micro": MICRO_MODEL}
+"""The architectures a name gives (:func:`config_from_name`): the released model and the micro fixture's."""
+NAME_ALIASES = {"full": "released", "tiny": "micro"}
+"""Other spellings :func:`config_from_name` accepts (``bench --model full``, ``--config tiny``)."""
+
+
+def config_from_name(name) -> SpiderConfig:
+    """The :class:`SpiderConfig` that ``name`` gives: one already; ``None`` or ``"released"`` (alias
+    ``"full"``) the released architecture; ``"micro"`` (alias ``"tiny"``: the micro fixture's widths, not the
+    tiny fixture's) :data:`MICRO_MODEL`; else a ``SpiderConfig``/fixture JSON path (:func:`load_model_config`).
+    Raises ``ValueError`` listing the valid names when ``name`` is none of these."""
+    if name is None or isinstance(name, SpiderConfig):
+        return name or SpiderConfig()
+    key = NAME_ALIASES.get(str(name), str(name))
+    if key in MODEL_NAMES:
+        return MODEL_NAMES[key]
+    if Path(name).is_file():
+        return load_model_config(name)
+    aliases = ", ".join(f"{a} = {n}" for a, n in NAME_ALIASES.items())
+    raise ValueError(
+        f"unknown model {str(name)!r}: use one of {', '.join(MODEL_NAMES)} ({aliases}) "
+        "or the path of a SpiderConfig/fixture JSON file"
+    )
 
 
 def _count(shapes: Mapping[str, Sequence[int]], pattern: str) -> int:

@@ -18,7 +18,7 @@ import numpy as np
 
 from spider_jax import inference
 from spider_jax.api import Matches, SpiderMatcher
-from spider_jax.config import TINY_MODEL, SpiderConfig, load_model_config
+from spider_jax.config import config_from_name
 from spider_jax.preprocess import load_image, resized_shape
 
 
@@ -132,18 +132,10 @@ class PairProgress:
         self.stream.flush()
 
 
-def model_config(config) -> SpiderConfig | None:
-    """``config`` as a :class:`SpiderConfig`: one already, ``"tiny"`` (:data:`~spider_jax.config.TINY_MODEL`),
-    a JSON path (:func:`~spider_jax.config.load_model_config`), or ``None`` (the released architecture)."""
-    if not config or isinstance(config, SpiderConfig):
-        return config or None
-    return TINY_MODEL if config == "tiny" else load_model_config(config)
-
-
 def make_matcher(name="spider", weights=None, random_weights=False, config=None, res="low", **spider_kw):
     """The pair matcher of ``eval.py``, ``calibrate.py`` and the demo. SPIDER needs ``weights`` (a converted
     checkpoint) unless ``random_weights`` is set explicitly (smoke tests only; ``config`` then picks the
-    architecture, see :func:`model_config`; default the released one).
+    architecture, a name or JSON path of :func:`~spider_jax.config.config_from_name`; default the released one).
 
     Args:
       spider_kw: ``bn_mode``, ``coarse_size``, ``fine_size``, ``mesh``, ``crops``, ``precision``
@@ -170,5 +162,5 @@ def make_matcher(name="spider", weights=None, random_weights=False, config=None,
     if weights:
         matcher = SpiderMatcher.from_pretrained(weights, **spider_kw)
     else:
-        matcher = SpiderMatcher.from_config(model_config(config), seed=0, **spider_kw)
+        matcher = SpiderMatcher.from_config(config_from_name(config), seed=0, **spider_kw)
     return SpiderPairMatcher(matcher, res=res, num=num, ensemble=ensemble, **once)

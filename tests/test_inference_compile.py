@@ -59,9 +59,9 @@ def test_the_matcher_picks_its_compile(precision, unhoisted):
     """``SpiderMatcher``'s passes (``inference.*_jit``) take the unhoisted compile exactly for ``bfloat16``
     (``official`` keeps the encoder and decoders, the scanned stacks, in float32)."""
     from spider_jax.api import SpiderMatcher
-    from spider_jax.config import TINY_MODEL
+    from spider_jax.config import MICRO_MODEL
 
-    model = SpiderMatcher.from_config(TINY_MODEL, seed=0, precision=precision).model
+    model = SpiderMatcher.from_config(MICRO_MODEL, seed=0, precision=precision).model
     assert (inference.compiler_options(model) == inference.NO_LOOP_HOISTING) is unhoisted
     assert all(isinstance(f, inference.Pass) for f in (inference.low_pass_jit, inference.image_pass_jit))
 

@@ -34,10 +34,10 @@ def test_max_pool_values_are_the_block_max():
 _TRUNK_GRADIENT = """
 import jax, jax.numpy as jnp, numpy as np
 from flax import nnx
-from spider_jax.config import TINY_MODEL
+from spider_jax.config import MICRO_MODEL
 from spider_jax.models.vgg import VGG19BN
 
-model = VGG19BN(TINY_MODEL.vgg_widths, rngs=nnx.Rngs(0))
+model = VGG19BN(MICRO_MODEL.vgg_widths, rngs=nnx.Rngs(0))
 graphdef, params, rest = nnx.split(model, nnx.Param, ...)
 img = jax.random.uniform(jax.random.key(1), (2, 48, 64, 3), minval=-1.0, maxval=1.0)
 

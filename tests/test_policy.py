@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from spider_jax.config import TINY_MODEL
+from spider_jax.config import MICRO_MODEL
 from spider_jax.data.pipeline import DataConfig, SourceConfig, fixed_batches, put_batch
 from spider_jax.models import params as P
 from spider_jax.models.layers import Conv2d, _einsum_attention
@@ -190,7 +190,7 @@ def test_inference_weights_are_made_in_their_storage_dtype_leaf_by_leaf(monkeypa
 
     from spider_jax.api import SpiderMatcher
 
-    cfg, dtypes = TINY_MODEL, P.inference_dtypes(TINY_MODEL, "bfloat16")
+    cfg, dtypes = MICRO_MODEL, P.inference_dtypes(MICRO_MODEL, "bfloat16")
     official = P.inference_dtypes(cfg, "official")
     table = P.shape_table(cfg)
     assert set(official) < set(dtypes) < {p for p in table if p[-1] == "kernel"}
@@ -255,7 +255,7 @@ def test_policy_names_are_checked(micro_model):
     with pytest.raises(ValueError, match="unknown remat policy"):
         validate(remat="all")
     with pytest.raises(ValueError, match="unknown precision"):
-        TrainConfig(head="warp", model=TINY_MODEL, data=DataConfig(sources=()), eval_source=None, precision="x")
+        TrainConfig(head="warp", model=MICRO_MODEL, data=DataConfig(sources=()), eval_source=None, precision="x")
 
 
 @pytest.mark.xla_level0
@@ -285,7 +285,7 @@ def test_dot_product_attention_is_the_einsum_attention():
 def _tiny_cfg(remat: str) -> tuple[TrainConfig, dict]:
     source = SourceConfig("synthetic", length=1, render_hw=(48, 64))
     data = DataConfig(sources=(source,), batch_size=1, resolutions=((48, 64),))
-    cfg = TrainConfig(head="warp", model=TINY_MODEL, data=data, eval_source=source, remat=remat)
+    cfg = TrainConfig(head="warp", model=MICRO_MODEL, data=data, eval_source=source, remat=remat)
     return cfg, put_batch(fixed_batches(source, 1, (48, 64), 1)[0])
 
 

@@ -10,7 +10,7 @@ Expected result (2000 steps): held-out matching accuracy ~0.40 (chance 1/256); t
 docs/SCALING.md, "Configs".
 """
 
-from spider_jax.config import TINY_MODEL
+from spider_jax.config import MICRO_MODEL
 from spider_jax.data.pipeline import DataConfig, SourceConfig
 from spider_jax.train.config import OptimConfig, TrainConfig
 
@@ -28,7 +28,7 @@ def get_config() -> TrainConfig:
     )
     return TrainConfig(
         head="desc",
-        model=TINY_MODEL,
+        model=MICRO_MODEL,
         data=data,
         eval_source=SourceConfig("synthetic", length=8, seed=1000, render_hw=(72, 96), cache=True),
         optim=OptimConfig(lr=1e-3, warmup_steps=10, fine_lr_mult=1.0),

@@ -10,7 +10,7 @@ Expected result (3000 steps): held-out EPE 21.8 px -> ~6 px (best at step 1000);
 pair and the 96x128 run are in docs/SCALING.md, "Configs".
 """
 
-from spider_jax.config import TINY_MODEL
+from spider_jax.config import MICRO_MODEL
 from spider_jax.data.pipeline import DataConfig, SourceConfig
 from spider_jax.train.config import OptimConfig, TrainConfig
 
@@ -27,7 +27,7 @@ def get_config() -> TrainConfig:
     )
     return TrainConfig(
         head="warp",
-        model=TINY_MODEL,
+        model=MICRO_MODEL,
         data=data,
         eval_source=SourceConfig("synthetic", length=16, seed=1000, render_hw=(72, 96), cache=True),
         optim=OptimConfig(lr=1e-3, warmup_steps=100, fine_lr_mult=1.0),

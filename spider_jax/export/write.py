@@ -26,7 +26,7 @@ import numpy as np
 from flax import nnx
 
 from spider_jax.api import SpiderMatcher
-from spider_jax.config import TINY_MODEL, SpiderConfig
+from spider_jax.config import config_from_name
 from spider_jax.export.artifact import (
     _BIT_VIEWS,
     FORMAT,
@@ -42,7 +42,6 @@ from spider_jax.io import atomic_write_json, check_output_dir, replace_own_dir
 from spider_jax.preprocess import normalize
 
 PLATFORMS = ("cpu", "cuda", "tpu")
-CONFIGS = {"tiny": TINY_MODEL, "released": SpiderConfig()}
 PREPROCESSING = (
     "uint8 RGB [B, H, W, 3] at exactly the export size HxW; resizing is the caller's job: "
     "spider_jax.preprocess.resize_image_with_intrinsics(img, max(H, W)) (Pillow bicubic, long side to "
@@ -226,6 +225,8 @@ def make_matcher(
         return SpiderMatcher.from_pretrained(weights, **kw), {"weights": str(weights)}
     if fixture is not None:
         return fixture_matcher(fixture, **kw), {"fixture": str(fixture)}
-    if config not in CONFIGS:
-        raise ExportError(f"--config must be one of {sorted(CONFIGS)}, got {config!r}")
-    return SpiderMatcher.from_config(CONFIGS[config], seed=seed, **kw), {"random_weights": config, "seed": seed}
+    try:
+        cfg = config_from_name(config)
+    except ValueError as err:
+        raise ExportError(f"--config: {err}") from None
+    return SpiderMatcher.from_config(cfg, seed=seed, **kw), {"random_weights": config, "seed": seed}

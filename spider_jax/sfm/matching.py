@@ -77,8 +77,9 @@ def make_calibration_matcher(name="spider", weights=None, random_weights=False, 
                              num=5000, coarse_size=512, n_devices=1, encode_once=True,
                              cache_bytes=DEFAULT_CACHE_BYTES, bn_mode="official"):  # fmt: skip
     """The matcher of ``calibrate.py`` and its cache-key entries: SIFT, or SPIDER with its batches split
-    over the first ``n_devices`` local devices (:func:`spider_jax.mesh.data_mesh`). ``config='tiny'`` is
-    the tiny CPU architecture (:data:`spider_jax.config.TINY_MODEL`) for ``random_weights`` runs.
+    over the first ``n_devices`` local devices (:func:`spider_jax.mesh.data_mesh`). ``config`` (a name or
+    JSON path of :func:`spider_jax.config.config_from_name`, e.g. ``'micro'``) is the architecture of
+    ``random_weights`` runs.
     ``encode_once`` (default): each image's per-image work is computed once while a cache of
     ``cache_bytes`` (default 1 GiB) holds it (:class:`~spider_jax.matchers.SpiderPairMatcher`); ``False``
     encodes both images of every pair (the pair-by-pair pass; the same matches to float32 rounding).

@@ -105,11 +105,11 @@ def standin_batch(i: int, n: int = BATCH, hw: int = HW) -> dict[str, np.ndarray]
 
 
 def build_real(batch_size: int = 8, size_hw=(64, 64), steps: int = 2):
-    """The real warp-head train step on the ``TINY_MODEL`` config at ``size_hw = (h, w)``:
+    """The real warp-head train step on the ``MICRO_MODEL`` config at ``size_hw = (h, w)``:
     ``(train_step, state, batches)``."""
     from flax import nnx
 
-    from spider_jax.config import TINY_MODEL
+    from spider_jax.config import MICRO_MODEL
     from spider_jax.data.pipeline import DataConfig, SourceConfig, fixed_batches
     from spider_jax.models.spider import SPIDER
     from spider_jax.train.config import OptimConfig, TrainConfig
@@ -118,9 +118,9 @@ def build_real(batch_size: int = 8, size_hw=(64, 64), steps: int = 2):
 
     source = SourceConfig("synthetic", length=batch_size * steps, render_hw=size_hw)
     data = DataConfig(sources=(source,), batch_size=batch_size, resolutions=(size_hw,))
-    cfg = TrainConfig(head="warp", model=TINY_MODEL, data=data, eval_source=source, steps=100,
+    cfg = TrainConfig(head="warp", model=MICRO_MODEL, data=data, eval_source=source, steps=100,
                       optim=OptimConfig(lr=1e-3, warmup_steps=1))  # fmt: skip
     tx = make_optimizer(cfg.optim, cfg.steps)
-    graphdef, _, state = init_state(SPIDER(TINY_MODEL, rngs=nnx.Rngs(0)), cfg, tx)
+    graphdef, _, state = init_state(SPIDER(MICRO_MODEL, rngs=nnx.Rngs(0)), cfg, tx)
     batches = fixed_batches(source, batch_size * steps, size_hw, batch_size)
     return make_train_step(graphdef, tx, cfg), state, batches
