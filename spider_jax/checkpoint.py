@@ -7,7 +7,7 @@ Layout of a checkpoint directory::
     DIR/metadata.json   format version, storage dtype, source checkpoint, converter report, versions
 
 :func:`save` writes everything into a hidden sibling directory and renames it into place as the last
-step, so ``DIR`` either does not exist or is complete; a crash leaves at most a ``.DIR.partial-*``
+step, so ``DIR`` either does not exist or is complete; a crash leaves at most a ``.DIR.tmp<pid>``
 directory, which :func:`load` never accepts (it needs all three entries and orbax's commit marker).
 """
 
@@ -17,10 +17,7 @@ import dataclasses
 import datetime
 import importlib.metadata
 import json
-import os
 import platform
-import shutil
-import uuid
 from pathlib import Path
 
 import jax
@@ -29,7 +26,7 @@ import orbax.checkpoint as ocp
 from flax import nnx
 
 from spider_jax.config import SpiderConfig
-from spider_jax.io import atomic_write_json, check_output_dir
+from spider_jax.io import atomic_write_json, check_output_dir, staged_dir
 from spider_jax.models.params import DTYPES, flatten, inference_dtypes, leaf_dtype, merge, nest, shape_table
 
 FORMAT = "spider_jax-checkpoint"
@@ -105,18 +102,16 @@ def save(
     check_out(path, overwrite)
     state = _pure_state(model_or_pure_dict, cfg, dtype)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.partial-{uuid.uuid4().hex[:8]}")
-    try:
-        tmp.mkdir()
+    # the rule is checked again at the swap: ``path`` may have appeared meanwhile
+    rule = {"overwrite": overwrite, "marker": METADATA, "fmt": FORMAT, "what": "spider_jax checkpoint"}
+    with staged_dir(path, **rule) as tmp:
+        tmp = Path(tmp)
         with _checkpointer() as ck:
             ck.save(tmp / STATE, args=ocp.args.PyTreeSave(state))
         (tmp / CONFIG).write_text(cfg.to_json() + "\n")
         created = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
         info = {"format": FORMAT, "format_version": FORMAT_VERSION, "dtype": dtype, "created": created}
         atomic_write_json(tmp / METADATA, {**info, "versions": versions(), **(metadata or {})}, default=str)
-        _move_into_place(tmp, path, overwrite)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)  # only left when something above failed
     return path
 
 
@@ -125,24 +120,6 @@ def check_out(path: str | Path, overwrite: bool = False) -> None:
     ``overwrite`` and it is a spider_jax checkpoint (its ``metadata.json`` says so); a file or any other folder
     is never replaced, even with ``overwrite`` (:func:`spider_jax.io.check_output_dir`)."""
     check_output_dir(path, overwrite=overwrite, marker=METADATA, fmt=FORMAT, what="spider_jax checkpoint")
-
-
-def _move_into_place(tmp: Path, path: Path, overwrite: bool) -> None:
-    """Rename the finished ``tmp`` to ``path``; an old ``path`` (checked again: a checkpoint, with ``overwrite``)
-    is moved aside first and removed after."""
-    check_out(path, overwrite)
-    old = None
-    if overwrite and path.exists():
-        old = path.with_name(f".{path.name}.old-{uuid.uuid4().hex[:8]}")
-        os.rename(path, old)
-    try:
-        os.rename(tmp, path)  # fails (rather than merging) if path reappeared meanwhile
-    except OSError:
-        if old is not None:
-            os.rename(old, path)
-        raise
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
 
 
 def read_metadata(path: str | Path) -> dict:

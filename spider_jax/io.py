@@ -36,7 +36,8 @@ the previous version or nothing.
 :func:`replace_own_dir`): a command whose output is a folder refuses an existing path unless ``--overwrite``,
 and even then replaces only a folder that holds its own marker file (an export's ``manifest.json``, a
 checkpoint's ``metadata.json``, ...); a regular file, a symlink or any other folder is never deleted. The new
-folder is written beside the old one and swapped in once complete, so the old one stays until then.
+folder is written beside the old one and swapped in once complete (:func:`staged_dir`), so the old one
+stays until then.
 """
 
 from __future__ import annotations
@@ -71,6 +72,7 @@ __all__ = [
     "check_output_dir",
     "replace_dir",
     "replace_own_dir",
+    "staged_dir",
     "safe_unpickle",
     "save_pickled_dict",
 ]
@@ -346,12 +348,18 @@ def atomic_write_json(path, obj: Any, *, default=float) -> None:
 
 
 def replace_dir(tmp_dir, final_dir) -> None:
-    """Move the finished ``tmp_dir`` to ``final_dir``, replacing what was there (never a mix of both)."""
+    """Move the finished ``tmp_dir`` to ``final_dir``, replacing what was there (never a mix of both): an old
+    ``final_dir`` is moved aside first, put back if the move fails, and removed after."""
     old = None
     if os.path.exists(final_dir):
         old = f"{final_dir}.old{os.getpid()}"
         os.replace(final_dir, old)
-    os.replace(tmp_dir, final_dir)
+    try:
+        os.replace(tmp_dir, final_dir)  # fails (rather than merging) if a non-empty final_dir reappeared meanwhile
+    except OSError:
+        if old:
+            os.replace(old, final_dir)
+        raise
     if old:
         shutil.rmtree(old, ignore_errors=True)
 
@@ -412,3 +420,24 @@ def replace_own_dir(tmp_dir, final_dir, *, overwrite: bool, marker: str, fmt: st
     complete."""
     check_output_dir(final_dir, overwrite=overwrite, marker=marker, fmt=fmt, **kw)
     replace_dir(tmp_dir, final_dir)
+
+
+@contextlib.contextmanager
+def staged_dir(final_dir, **rule):
+    """``with staged_dir(final_dir) as tmp:`` a new empty folder ``.<name>.tmp<pid>`` beside ``final_dir`` (a
+    ``str``) to write the output into. When the block completes, ``tmp`` replaces ``final_dir``: through
+    :func:`replace_own_dir` when ``rule`` (its ``overwrite``, ``marker``, ... ) is given, so only a folder we
+    wrote is replaced, else through :func:`replace_dir`. When the block or the swap raises (interrupts
+    included), ``tmp`` is removed and ``final_dir`` is left as it was."""
+    final = os.path.abspath(os.fspath(final_dir))
+    tmp = os.path.join(os.path.dirname(final), f".{os.path.basename(final)}.tmp{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    os.makedirs(tmp)
+    try:
+        yield tmp
+        if rule:
+            replace_own_dir(tmp, final, **rule)
+        else:
+            replace_dir(tmp, final)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)  # only left when something above failed

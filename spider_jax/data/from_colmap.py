@@ -40,7 +40,7 @@ from typing import NamedTuple
 import numpy as np
 
 from spider_jax.data.sources import DEPTH_EXTS, SampleError, read_depth, read_image
-from spider_jax.io import OutputExistsError, atomic_write_json, atomic_write_text, check_output_dir, replace_own_dir
+from spider_jax.io import OutputExistsError, atomic_write_json, atomic_write_text, check_output_dir, staged_dir
 
 # COLMAP camera model -> (index of fx, index of fy (= fx for one focal), cx, cy, first distortion index)
 PINHOLE_LIKE = {
@@ -366,37 +366,36 @@ def _summary(inputs, registered: int, depths: _Depths, scale: _Scale, pairs, opt
 def _write_layout(out: str, image_dir: str, depths: _Depths, scale: float, pairs, summary: dict, opts) -> None:
     """Images, cameras (poses times ``scale``), depth, ``pairs.txt`` and ``from_colmap.json`` into a temporary
     folder beside ``out``, which then replaces ``out``."""
-    parent = os.path.dirname(os.path.abspath(out))
-    os.makedirs(parent, exist_ok=True)
-    tmp = os.path.join(parent, f".{os.path.basename(os.path.abspath(out))}.tmp{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    try:
-        for v, depth_path in zip(depths.views, depths.paths):
-            src = os.path.join(image_dir, v.name)
-            image = read_image(src)  # SampleError names a missing or broken image
-            if image.shape[:2] != (v.height, v.width):
-                raise ConversionError(f"{src}: image {image.shape[1]}x{image.shape[0]}, camera {v.width}x{v.height}")
-            dst = os.path.join(tmp, "images", v.name)
-            os.makedirs(os.path.dirname(dst), exist_ok=True)
-            if opts.link == "symlink":
-                os.symlink(os.path.abspath(src), dst)
-            else:
-                shutil.copy2(src, dst)
-            T = v.cam2world.copy()
-            T[:3, 3] *= scale
-            stem = os.path.splitext(dst)[0]
-            np.savez(stem + ".npz", intrinsics=v.K, cam2world=T)
-            depth = read_depth(depth_path, opts.depth_scale)
-            np.save(stem + ".npy", np.where(depth > 0, depth, 0).astype(np.float32))
-        lines = [f"images/{depths.views[i].name} images/{depths.views[j].name}" for i, j, _, _ in pairs]
-        atomic_write_text(os.path.join(tmp, "pairs.txt"), "\n".join(lines) + "\n")
-        atomic_write_json(os.path.join(tmp, SUMMARY_FILE), summary)
-        try:  # checked again: --out may have appeared meanwhile
-            replace_own_dir(tmp, out, overwrite=opts.overwrite, marker=SUMMARY_FILE, empty_ok=True)
-        except OutputExistsError as e:
-            raise ConversionError(f"--out {e}") from None
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    try:  # the rule is checked again at the swap: --out may have appeared meanwhile
+        with staged_dir(out, overwrite=opts.overwrite, marker=SUMMARY_FILE, empty_ok=True) as tmp:
+            _write_views(tmp, image_dir, depths, scale, opts)
+            lines = [f"images/{depths.views[i].name} images/{depths.views[j].name}" for i, j, _, _ in pairs]
+            atomic_write_text(os.path.join(tmp, "pairs.txt"), "\n".join(lines) + "\n")
+            atomic_write_json(os.path.join(tmp, SUMMARY_FILE), summary)
+    except OutputExistsError as e:
+        raise ConversionError(f"--out {e}") from None
+
+
+def _write_views(tmp: str, image_dir: str, depths: _Depths, scale: float, opts) -> None:
+    """Each view's image (copy or link), its cameras (pose times ``scale``) and its depth map under ``tmp``."""
+    for v, depth_path in zip(depths.views, depths.paths):
+        src = os.path.join(image_dir, v.name)
+        image = read_image(src)  # SampleError names a missing or broken image
+        if image.shape[:2] != (v.height, v.width):
+            raise ConversionError(f"{src}: image {image.shape[1]}x{image.shape[0]}, camera {v.width}x{v.height}")
+        dst = os.path.join(tmp, "images", v.name)
+        os.makedirs(os.path.dirname(dst), exist_ok=True)
+        if opts.link == "symlink":
+            os.symlink(os.path.abspath(src), dst)
+        else:
+            shutil.copy2(src, dst)
+        T = v.cam2world.copy()
+        T[:3, 3] *= scale
+        stem = os.path.splitext(dst)[0]
+        np.savez(stem + ".npz", intrinsics=v.K, cam2world=T)
+        depth = read_depth(depth_path, opts.depth_scale)
+        np.save(stem + ".npy", np.where(depth > 0, depth, 0).astype(np.float32))
 
 
 def main(argv=None) -> int:

@@ -14,9 +14,7 @@ from __future__ import annotations
 import datetime
 import importlib.metadata
 import json
-import os
 import platform as platform_module
-import shutil
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -38,7 +36,7 @@ from spider_jax.export.artifact import (
 )
 from spider_jax.fixtures import fixture_matcher
 from spider_jax.inference import low_pass
-from spider_jax.io import atomic_write_json, check_output_dir, replace_own_dir
+from spider_jax.io import atomic_write_json, check_output_dir, staged_dir
 from spider_jax.preprocess import normalize
 
 PLATFORMS = ("cpu", "cuda", "tpu")
@@ -164,11 +162,10 @@ def write(
     earlier artefact, which is replaced only once the new one is complete (:func:`check_out`)."""
     check_out(out, overwrite)
     exported, weights = export_pass(matcher, size, batch, platforms)
-    out = Path(out)
-    tmp = out.parent / f".{out.name}.tmp{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    try:
+    # the rule is checked again at the swap: ``out`` may have appeared (or changed) while we exported
+    rule = {"overwrite": overwrite, "marker": MANIFEST_FILE, "fmt": FORMAT, "what": "export artefact"}
+    with staged_dir(out, **rule) as tmp:
+        tmp = Path(tmp)
         module = exported.serialize()
         (tmp / MODULE_FILE).write_bytes(module)
         np.savez(tmp / WEIGHTS_FILE, **{k: _storable(v) for k, v in weights.items()})
@@ -176,10 +173,6 @@ def write(
         manifest["module"] = {"file": MODULE_FILE, "bytes": len(module)}
         manifest["weights"]["bytes"] = (tmp / WEIGHTS_FILE).stat().st_size
         atomic_write_json(tmp / MANIFEST_FILE, manifest, default=str)
-        # checked again: ``out`` may have appeared (or changed) while we exported
-        replace_own_dir(tmp, out, overwrite=overwrite, marker=MANIFEST_FILE, fmt=FORMAT, what="export artefact")
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)  # only left when something above failed
     return manifest
 
 

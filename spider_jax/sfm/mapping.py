@@ -12,7 +12,7 @@ import pathlib
 import shutil
 from collections.abc import Sequence
 
-from spider_jax.io import replace_dir
+from spider_jax.io import staged_dir
 from spider_jax.sfm import CalibrationError
 from spider_jax.sfm.database import require_pycolmap
 
@@ -173,10 +173,7 @@ def write_model(reconstruction, sparse_dir) -> str:
     """``sparse_dir/0`` with the model in COLMAP's binary and text formats, replaced atomically."""
     os.makedirs(sparse_dir, exist_ok=True)
     final = os.path.join(sparse_dir, "0")
-    tmp = os.path.join(sparse_dir, f".0.tmp{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    os.makedirs(tmp)
-    reconstruction.write_binary(tmp)
-    reconstruction.write_text(tmp)
-    replace_dir(tmp, final)
+    with staged_dir(final) as tmp:
+        reconstruction.write_binary(tmp)
+        reconstruction.write_text(tmp)
     return final
