@@ -6,7 +6,7 @@
 
 ``spider`` is the released architecture with random weights, timed on the matching stage only
 (``match_pairs_to_cache``, no mapping: random matches do not register), once pair by pair and once encoding
-each image once (``--encode pairs once``, issue #21), each in its own process:
+each image once (``--encode pairs once``), each in its own process:
 
     nice -n 10 env PYTHONPATH=. python bench/calibrate_bench.py --matchers spider --views 6 \
         --size 384x512 --coarse-size 512 --pairs sequential:2 exhaustive --batch 1
@@ -145,7 +145,7 @@ def main(argv=None) -> int:
     ap.add_argument("--size", default="192x256", help="HxW of the rendered views")
     ap.add_argument("--pairs", nargs="+", default=["sequential:3"])
     ap.add_argument("--encode", nargs="+", default=["pairs", "once"], choices=("pairs", "once"),
-                    help="spider: pair by pair and/or each image once (issue #21)")  # fmt: skip
+                    help="spider: pair by pair and/or each image once")  # fmt: skip
     ap.add_argument("--coarse-size", type=int, default=256, help="spider-tiny: matcher resolution")
     ap.add_argument("--num", type=int, default=2000, help="spider-tiny: warp samples per pair")
     ap.add_argument("--batch", type=int, default=4)

@@ -10,67 +10,37 @@ arrays, gives the worst relative error and the worst ratio error / tolerance (th
 passes); the exit status is 0 only when every compared array is within its tolerance.
 
 **Tolerance, from measured noise.** Two float32 implementations of the same network differ by rounding,
-and how much depends on the array: ~1e-6 after the encoder, up to ~1e-3 after the finest refiners,
-where per-call BatchNorm statistics of a few channels amplify it. A fixed bound is either too loose
-early or a coin toss late (a 1e-4 bound below scale 2 failed on some machines). All errors below are
-relative to the array's largest magnitude; "exact" is this port run in float64 (``--x64``).
+and by how much depends on the array (~1e-6 after the encoder, up to ~1e-3 after the finest refiners,
+where per-call BatchNorm statistics of a few channels amplify it), so one fixed bound is either too loose
+early or too tight late. Each float array ``a`` therefore gets a tolerance (relative to its largest
+magnitude) built from float32 noise, where "exact" is this port run in float64 (``--x64``):
 
-*Shared fixtures* (``SHARED_FIXTURES``: ``../shared/fixtures/{micro,tiny,tiny_portrait,tiny_mixed}``)
-have an entry in ``parity_noise.json`` (keyed by the file's SHA-256) with, per float array ``a``,
-``e_ref = |reference - exact|`` (the reference's own float32 error) and ``e_ours = |ours_float32 - exact|``:
+*Shared fixtures* (``SHARED_FIXTURES``) have an entry in ``parity_noise.json`` (keyed by the file's
+SHA-256) with ``e_ref = |reference - exact|`` and ``e_ours = |ours_float32 - exact|`` per array:
 
     tol(a) = max(FLOOR, K * (e_ref(a) + e_ours(a))),    FLOOR = 1e-4, K = 3
 
-By the triangle inequality ``|ours - reference| <= e_ref + e_ours`` on the machine that measured them, so
-the worst ratio there is at most ``1 / K``; another CPU changes our rounding but not its size.
+so, by the triangle inequality, the worst ratio on the measuring machine is at most ``1 / K``.
 
-*Any other fixture* (a user's own dump of the official code: other sizes, seeds, checkpoint, machine)
-is judged without its reference outputs, which are the answer being checked (taking ``e_ref`` from them
-would let a port with a real mistake measure a large ``e_ref`` and pass itself). The tool runs a float64
-pass of the port on the fixture's inputs and takes our float32 error ``e_ours(a) = |ours_float32 -
-ours_float64| / max|ours_float64|``. The reference's error is bounded from what the shared fixtures
-taught, per array class (:func:`noise_class`: the mode prefix dropped, image / block / pass indices
-``img*``, ``block*``, ``corresps*``, ``res*``, ``desc_head*``; scales kept): ``rho(c)`` = the largest
-``e_ref / e_ours`` of class ``c`` over the four fixtures and both modes (0.7–4.2 by class; 4.15 for names
-no shared fixture has) and ``e_max(c)`` = its largest ``e_ref`` (e.g. 4.6e-4 for ``post/match12/certainty``,
-~1e-6 for the encoder):
+*Any other fixture* is judged without its reference outputs (they are the answer being checked: an
+``e_ref`` taken from them would let a port with a real mistake pass itself). A float64 pass of the port
+on its inputs gives ``e_ours(a)``; the reference's error is bounded per array class (:func:`noise_class`)
+by what the shared fixtures taught: ``rho(c)``, the largest ``e_ref / e_ours``, and ``e_max(c)``, the
+largest ``e_ref`` (:func:`learnt_bounds`):
 
     tol(a) = max(FLOOR, K * (e_ours(a) + max(rho(c) * e_ours(a), e_max(c))))
 
-``rho * e_ours`` follows this fixture's size (noise grows with the image and the depth), ``e_max`` keeps
-the bound from dropping below what the reference's noise was on the shared fixtures. Measured on
-official dumps at sizes and seeds the repository never saw (``bench/official/dump_fixture.py``): micro
-64×96 + 64×80, 80×64 + 48×96 and 32×48 + 48×32, worst error / tolerance 0.10, 0.19 and 0.11 (both
-modes); ``tiny_portrait``'s content judged by this rule instead of its stored entry: 0.21 (its match
-certainties get 2e-3-9e-3 there, set by ``rho * e_ours``). Planted errors fail at exactly the planted
-arrays: on 80×64 + 48×96, 2e-3 of a decoder output's range at three positions, 3e-2 at two match
-certainties and 1e-2 at a finest-refiner flow; in ``tests/test_parity.py``, about twice the tolerance
-(2e-4 at a decoder output, 3e-3 at a match certainty).
-For the micro model the match certainties' tolerance (~1.3e-3) is set by ``e_max`` (learnt on ``tiny``,
-whose noise there is ~5e-4) and is ~25x micro's own noise; ``rho * e_ours`` takes over on bigger models.
-With ``--weights`` or ``--x64`` there is no float64 pass, and such a fixture falls back to the stage rule
-``1e-4``, ``1e-3`` for the two finest refiners and the dense match fields (``_FINE``, searched in the
-full ``mode/...`` name).
+``rho * e_ours`` follows the fixture's size (noise grows with the image and the depth), ``e_max`` keeps the
+bound from dropping below the reference's noise on the shared fixtures; ``e_ours`` enters both rules
+because our float32 error exceeds the reference's on some arrays. With ``--weights`` or ``--x64`` there is
+no float64 pass, and such a fixture falls back to the stage rule ``FLOOR``, ``RTOL_FINE`` for the two
+finest refiners and the dense match fields (``_FINE``). Integer arrays (reciprocal nearest-neighbour pixel
+indices) must match exactly. The figures behind these choices (headroom on unseen official dumps,
+planted errors, where our extra noise comes from): docs/PARITY.md, "Measurements behind the tolerance".
 
 ``--measure-noise`` (maintainers only; it refuses files other than the shared fixtures' names) measures
-and stores a shared fixture's ``(e_ref, e_ours)``. Why ``e_ours`` enters both rules: our own float32 error
-reaches 5.5x the reference's on some arrays (``post/match*/certainty``, ``desc_conf``), so ``e_ref``
-alone under-estimates the noise. Where that comes from (measured on ``micro_32x48_48x32``, both modes):
-the post-processing of ``match_single`` (the bilinear up-sampling of the scale-16 certainty, the sigmoid,
-the out-of-image mask, the clamp) run in float32 on exact inputs is off by 8.6e-8, float32 epsilon, so no
-reformulation of it can help; the match certainty's error is the scale-1 certainty logits' error times
-``sigmoid'`` (the maxima agree to 2-3 digits), i.e. the logit noise at the few pixels whose logit is near
-0. The ratio of two such maxima over a handful of pixels scatters widely (ours 0.3x-1.7x the reference's
-there, up to 5.5x on the shared fixtures), while on the logits themselves ours is 0.7x-2.7x the
-reference's. Which operation upstream makes our logits somewhat noisier was not isolated (candidates: the
-summation order of the refiners' depthwise convolutions and local correlation, written here as shifted
-sums and gathers).
-Integer arrays (reciprocal nearest-neighbour pixel indices) must match exactly. ``tests/test_model.py``
-injects real mistakes (a BatchNorm epsilon off by 10x, a half-pixel shift in one refiner's flow,
-swapped decoder blocks) and checks that parity fails.
-
-The ``post/*`` arrays (:func:`post_arrays`) are recomputed from *our* both-orders outputs, so they test the
-whole chain; their integer pixel indices (reciprocal nearest neighbours) must match exactly.
+and stores a shared fixture's ``(e_ref, e_ours)``. The ``post/*`` arrays (:func:`post_arrays`) are
+recomputed from *our* both-orders outputs, so they test the whole chain.
 """
 
 from __future__ import annotations

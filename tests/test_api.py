@@ -210,7 +210,7 @@ def test_demo_drawings(matcher, low, pair):
     ids=["out_is_input", "warp_out_is_input", "folder", "same_file", "no_format"],
 )
 def test_demo_refuses_outputs_over_its_inputs(tmp_path, capsys, flags, message):
-    """#35: ``--out A.jpg`` overwrote the input picture after the match; now refused before the model is built."""
+    """``--out`` onto an input picture (``--out A.jpg``) is refused before the model is built."""
     from spider_jax import demo
 
     names = {"a": str(tmp_path / "a.png"), "b": str(tmp_path / "b.png"), "tmp": str(tmp_path)}

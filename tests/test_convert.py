@@ -333,7 +333,7 @@ def test_save_is_atomic_and_never_overwrites(micro, tmp_path, monkeypatch):
 
 @pytest.mark.parametrize("kind", ["file", "folder"])
 def test_overwrite_never_replaces_a_foreign_path(micro, tmp_path, capsys, kind):
-    """#35: --overwrite replaces an earlier checkpoint only; a user's file or folder stays, byte-identical."""
+    """--overwrite replaces an earlier checkpoint only; a user's file or folder stays, byte-identical."""
     cfg, _, _, rule = micro
     out = tmp_path / "out"
     if kind == "file":
@@ -354,7 +354,7 @@ def test_overwrite_never_replaces_a_foreign_path(micro, tmp_path, capsys, kind):
 
 @pytest.mark.parametrize("damage", ["member", "truncated"])
 def test_cli_refuses_a_damaged_checkpoint_and_writes_nothing(tmp_path, capsys, damage):
-    """#35: a .pth with 4 KiB zeroed inside a storage converted to wrong weights, exit 0. Refused naming the
+    """A .pth with 4 KiB zeroed inside a storage (which would convert to wrong weights) is refused naming the
     member (the zip CRC), like a truncated file; no output folder, no temporary."""
     src = tmp_path / "spider_two.pth"
     if damage == "member":

@@ -1,4 +1,4 @@
-"""Calibration encodes each image once (issue #21): the per-image cache of the 512 pass
+"""Calibration encodes each image once: the per-image cache of the 512 pass
 (:class:`spider_jax.inference.ImageCache`) and the pair schedule of :mod:`spider_jax.sfm.matching`.
 
 The micro fixture model at a 64-pixel coarse size (96x128 views -> 48x64). Tolerances come from the float32

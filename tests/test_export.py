@@ -1,4 +1,4 @@
-"""Deployment export (#22): ``python -m spider_jax.export`` of the micro fixture model, loaded back with
+"""Deployment export: ``python -m spider_jax.export`` of the micro fixture model, loaded back with
 ``spider_jax.export.load`` in a fresh process where Flax and the model code cannot be imported, against
 ``SpiderMatcher`` on the same uint8 images.
 
@@ -200,8 +200,8 @@ def _export_cli(out: Path, *extra: str) -> int:
 @pytest.mark.parametrize("overwrite", [(), ("--overwrite",)], ids=["plain", "overwrite"])
 @pytest.mark.parametrize("kind", ["folder", "file", "foreign_manifest"])
 def test_cli_never_replaces_what_it_did_not_write(tmp_path, capsys, kind, overwrite):
-    """#35: --out onto a user's folder (a finished calibration, say) or file exited 0 and deleted it. Refused
-    (before the model is built), byte-identical afterwards, with or without --overwrite."""
+    """--out onto a user's folder (a finished calibration, say) or file is refused (before the model is built)
+    and left byte-identical, with or without --overwrite."""
     out = tmp_path / "out"
     if kind == "file":
         out.write_bytes(b"someone's file\n")

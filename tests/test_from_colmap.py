@@ -221,8 +221,8 @@ def test_scaled_model_with_metric_depth_recovers_the_scale(scene, inputs, tmp_pa
 @needs_pycolmap
 @pytest.mark.parametrize("kind", ["file", "folder"])
 def test_overwrite_never_replaces_a_foreign_path(inputs, tmp_path, capsys, kind):
-    """#35: --overwrite replaced any non-empty folder. It replaces only an earlier layout (its from_colmap.json);
-    a user's folder or file is refused, before the model is read, and stays byte-identical."""
+    """--overwrite replaces only an earlier layout (its from_colmap.json); a user's folder or file is refused,
+    before the model is read, and stays byte-identical."""
     out = tmp_path / "out"
     if kind == "file":
         out.write_bytes(b"notes\n")

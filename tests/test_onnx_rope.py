@@ -1,4 +1,4 @@
-"""RoPE tables are trace-time constants (#22: an exported or ONNX graph holds them, with no Range/Pow/Cos/Sin).
+"""RoPE tables are trace-time constants (an exported or ONNX graph holds them, with no Range/Pow/Cos/Sin).
 
 ``rope_tables`` must return concrete numpy float32 arrays equal to CroCo's RoPE2D formula, written out here
 element by element in float64 (``math``), and a pass that applies them must trace to no ``cos``/``sin``.

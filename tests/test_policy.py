@@ -262,7 +262,7 @@ def test_policy_names_are_checked(micro_model):
 def test_inference_runs_under_a_training_remat_policy(micro_model):
     """A model configured for training (the released configs set ``remat='heads'``) runs inference, with
     the outputs of the same model without remat. Outside training the descriptor heads run image by image
-    under ``lax.map``; their remat units once raised ``TraceContextError`` there (issue #18)."""
+    under ``lax.map``, where their remat units must not raise ``TraceContextError``."""
     micro_model.set_bn_mode("official")
     set_precision(micro_model, "float32")
     img0, img1 = _fixture_pair()

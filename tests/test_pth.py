@@ -341,7 +341,7 @@ def damaged_copy(dst: Path, member: str = "micro_spider_two/data/197") -> Path:
 
 
 def test_damaged_member_is_refused_naming_it(tmp_path):
-    """#35: 4 KiB overwritten inside a storage used to load (and convert) silently; zipfile.testzip names it."""
+    """A .pth with 4 KiB overwritten inside a storage is refused, naming the member (zipfile.testzip)."""
     bad = damaged_copy(tmp_path / "bad.pth")
     with zipfile.ZipFile(bad) as zf:
         assert zf.testzip() == "micro_spider_two/data/197"

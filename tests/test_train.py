@@ -61,7 +61,7 @@ def test_killed_run_resumes_identically(full_run, tmp_path):
     workdir = str(tmp_path)
     killed = trainer.train(_cfg(), workdir, stop_at=KILL)  # dies 3 steps after its checkpoint at CKPT
     assert max(_train_rows(killed.rows)) == KILL
-    # ... and as if SIGKILLed mid-write (#21.3): a step it was saving (orbax's temporary directory, which
+    # ... and as if SIGKILLed mid-write: a step it was saving (orbax's temporary directory, which
     # latest_step skips) and a torn last line of metrics.jsonl; the resume starts from CKPT all the same
     ckpts = os.path.join(workdir, "checkpoints")
     shutil.copytree(os.path.join(ckpts, str(CKPT)), os.path.join(ckpts, f"{KILL}.orbax-checkpoint-tmp-1766300000"))
@@ -193,8 +193,8 @@ def test_overrides():
 
 
 def test_override_typo_names_the_closest_key(tmp_path, capsys):
-    """#35: ``optim.lrr=3e-4`` said only ``'lrr'`` (a bare KeyError): now the level, the closest key, the valid
-    ones; a bad index says how many entries there are. Refused by train.py before anything is built."""
+    """A mistyped override (``optim.lrr=3e-4``) names the level, the closest key and the valid ones, not a bare
+    KeyError; a bad index says how many entries there are. Refused by train.py before anything is built."""
     import train
 
     assert train.main(["--config", "warp_head", "--workdir", str(tmp_path / "run"), "optim.lrr=3e-4"]) == 2

@@ -1,4 +1,4 @@
-"""Deployment export of SPIDER (issue #22): ``python -m spider_jax.export`` writes a ``jax.export`` artefact
+"""Deployment export of SPIDER: ``python -m spider_jax.export`` writes a ``jax.export`` artefact
 (:mod:`spider_jax.export.write`); :func:`load` runs it with nothing but jax and numpy
 (:mod:`spider_jax.export.artifact`). Importing this package imports only the loader: no Flax, no model code.
 """

@@ -207,7 +207,7 @@ def rope_tables(h: int, w: int, head_dim: int, base: float) -> tuple[np.ndarray,
     The first half of each head encodes the row ``y``, the second half the column ``x``; inside each
     half the rotate-half convention with ``inv_freq_j = base^(-j / (D/4))``, ``j < D/4``. The grid is
     static, so the tables are computed in numpy (float64, cast to float32) at trace time: a jitted or
-    exported pass holds them as constants (no Range/Pow/Cos/Sin in an ONNX graph, #22).
+    exported pass holds them as constants (no Range/Pow/Cos/Sin in an exported or ONNX graph).
     """
     h, w, head_dim = int(h), int(w), int(head_dim)
     if head_dim % 4:

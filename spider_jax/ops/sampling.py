@@ -93,9 +93,9 @@ def _resize_axis(x, axis: int, n_out: int):
 
 def _upsample2_axis(x, axis: int):
     """:func:`_resize_axis` to twice the length, from shifted copies instead of gathers (the same taps and
-    weights; equal to the gathers within one rounding, 2.4e-7 on unit-normal inputs): XLA fuses it into
-    one pass, where the gathers of a 2x upsampling held three full-size copies at once (0.3 GB per
-    128-channel 384x512 map in the descriptor head).
+    weights; equal to the gathers within one rounding on unit-normal inputs): XLA fuses it into one pass,
+    where the gathers of a 2x upsampling hold three full-size copies of the map at once (the memory it
+    saves: docs/PERFORMANCE.md).
 
     Even outputs ``2i``: ``x[i - 1] * 0.25 + x[i] * 0.75`` (``2i = 0``: ``x[0] * 1 + x[1] * 0``); odd
     outputs ``2i + 1``: ``x[i] * 0.75 + x[min(i + 1, n - 1)] * 0.25``.
