@@ -14,9 +14,7 @@ from __future__ import annotations
 import datetime
 import importlib.metadata
 import json
-import os
 import platform as platform_module
-import shutil
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -26,7 +24,7 @@ import numpy as np
 from flax import nnx
 
 from spider_jax.api import SpiderMatcher
-from spider_jax.config import TINY_MODEL, SpiderConfig
+from spider_jax.config import config_from_name
 from spider_jax.export.artifact import (
     _BIT_VIEWS,
     FORMAT,
@@ -38,11 +36,10 @@ from spider_jax.export.artifact import (
 )
 from spider_jax.fixtures import fixture_matcher
 from spider_jax.inference import low_pass
-from spider_jax.io import atomic_write_json, check_output_dir, replace_own_dir
+from spider_jax.io import atomic_write_json, check_output_dir, staged_dir
 from spider_jax.preprocess import normalize
 
 PLATFORMS = ("cpu", "cuda", "tpu")
-CONFIGS = {"tiny": TINY_MODEL, "released": SpiderConfig()}
 PREPROCESSING = (
     "uint8 RGB [B, H, W, 3] at exactly the export size HxW; resizing is the caller's job: "
     "spider_jax.preprocess.resize_image_with_intrinsics(img, max(H, W)) (Pillow bicubic, long side to "
@@ -165,11 +162,10 @@ def write(
     earlier artefact, which is replaced only once the new one is complete (:func:`check_out`)."""
     check_out(out, overwrite)
     exported, weights = export_pass(matcher, size, batch, platforms)
-    out = Path(out)
-    tmp = out.parent / f".{out.name}.tmp{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    try:
+    # the rule is checked again at the swap: ``out`` may have appeared (or changed) while we exported
+    rule = {"overwrite": overwrite, "marker": MANIFEST_FILE, "fmt": FORMAT, "what": "export artefact"}
+    with staged_dir(out, **rule) as tmp:
+        tmp = Path(tmp)
         module = exported.serialize()
         (tmp / MODULE_FILE).write_bytes(module)
         np.savez(tmp / WEIGHTS_FILE, **{k: _storable(v) for k, v in weights.items()})
@@ -177,10 +173,6 @@ def write(
         manifest["module"] = {"file": MODULE_FILE, "bytes": len(module)}
         manifest["weights"]["bytes"] = (tmp / WEIGHTS_FILE).stat().st_size
         atomic_write_json(tmp / MANIFEST_FILE, manifest, default=str)
-        # checked again: ``out`` may have appeared (or changed) while we exported
-        replace_own_dir(tmp, out, overwrite=overwrite, marker=MANIFEST_FILE, fmt=FORMAT, what="export artefact")
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)  # only left when something above failed
     return manifest
 
 
@@ -226,6 +218,8 @@ def make_matcher(
         return SpiderMatcher.from_pretrained(weights, **kw), {"weights": str(weights)}
     if fixture is not None:
         return fixture_matcher(fixture, **kw), {"fixture": str(fixture)}
-    if config not in CONFIGS:
-        raise ExportError(f"--config must be one of {sorted(CONFIGS)}, got {config!r}")
-    return SpiderMatcher.from_config(CONFIGS[config], seed=seed, **kw), {"random_weights": config, "seed": seed}
+    try:
+        cfg = config_from_name(config)
+    except ValueError as err:
+        raise ExportError(f"--config: {err}") from None
+    return SpiderMatcher.from_config(cfg, seed=seed, **kw), {"random_weights": config, "seed": seed}
