@@ -134,3 +134,15 @@ def pytest_configure(config):
 def pytest_collection_modifyitems(config, items):
     rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: each file keeps its order
+
+
+@pytest.fixture(scope="session")
+def scene12(tmp_path_factory):
+    """A synthetic arc of 12 views (96x128, one PINHOLE camera) written as ``images/`` and its true model
+    ``gt/``: ``(scene, root)``. Calibration tests share it; none writes into ``root``."""
+    from spider_jax.testing.scenes import make_multiview_scene, write_scene
+
+    root = tmp_path_factory.mktemp("scene12")
+    s = make_multiview_scene(12, H=96, W=128, seed=0)
+    write_scene(s, root / "images", root / "gt")
+    return s, root

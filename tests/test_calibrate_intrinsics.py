@@ -132,16 +132,6 @@ def test_mapper_options_hold_known_intrinsics_fixed():
         assert refine_flags(user) == off | {"focal_length": True} and intrinsics_mode(known, user) == "refined"
 
 
-@pytest.fixture(scope="module")
-def scene12(tmp_path_factory):
-    from spider_jax.testing.scenes import make_multiview_scene, write_scene
-
-    root = tmp_path_factory.mktemp("scene12")
-    s = make_multiview_scene(12, H=96, W=128, seed=0)
-    write_scene(s, root / "images", root / "gt")
-    return s, root
-
-
 def _calibrate_known_K(scene12, out, **kw):
     from spider_jax.sfm.pipeline import calibrate
     from spider_jax.testing.scenes import OracleMatcher, colmap_params

@@ -25,16 +25,6 @@ N_VIEWS, N_PAIRS = 12, 66
 GLOG_LINE = re.compile(r"^[IW]\d{4}", re.M)  # COLMAP's glog INFO / WARNING lines ("I20251225 01:23:45 ...")
 
 
-@pytest.fixture(scope="module")
-def scene12(tmp_path_factory):
-    from spider_jax.testing.scenes import make_multiview_scene, write_scene
-
-    root = tmp_path_factory.mktemp("scene12")
-    s = make_multiview_scene(N_VIEWS, H=96, W=128, seed=0)
-    write_scene(s, root / "images", root / "gt")
-    return s, root
-
-
 def _oracle_cli(monkeypatch, matcher, argv) -> int:
     """``calibrate.py ARGV`` with ``matcher`` as the pair matcher."""
     import calibrate as cli
