@@ -1,8 +1,8 @@
 """Inference benchmark of the full released SPIDER configuration (random weights).
 
-    python -m spider_jax.bench [--size 384x512] [--runs 3] [--precision float32|official|bfloat16] [--stages]
-                               [--batch 1,max] [--model full|tiny] [--matmul-precision P] [--cache-dir DIR]
-                               [--[no-]loop-hoisting] [--out FILE]
+    spider-bench [--size 384x512] [--runs 3] [--precision float32|official|bfloat16] [--stages]
+                  [--batch 1,max] [--model full|tiny] [--matmul-precision P] [--cache-dir DIR]
+                  [--[no-]loop-hoisting] [--out FILE]
 
 BothOrders inference (both orders, both heads) on ``--batch`` pairs per call: compile time, median wall time
 of ``--runs`` runs, pairs/s, peak RSS (and what it was after the model's build, the compile and the first
@@ -21,13 +21,10 @@ same-run ratios mean anything on a shared machine); on a GPU host: ``bench/gpu/r
 
 from __future__ import annotations
 
-import argparse
 import functools
-import json
 import math
 import resource
 import statistics
-import sys
 import time
 
 import jax
@@ -38,7 +35,7 @@ from flax import nnx
 from spider_jax import inference
 from spider_jax.config import SpiderConfig
 from spider_jax.models.params import inference_dtypes, random_model
-from spider_jax.models.policy import PRECISIONS, apply_policy
+from spider_jax.models.policy import apply_policy
 from spider_jax.models.spider import BothOrders
 
 OFFICIAL_FLOPS_384x512 = 4.244414548992e12
@@ -228,32 +225,6 @@ def _is_oom(err: BaseException) -> bool:
     return "RESOURCE_EXHAUSTED" in text or "Out of memory" in text or "out of memory" in text
 
 
-def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="python -m spider_jax.bench", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--size", default="384x512", help="HxW of both images (multiples of 16)")
-    ap.add_argument("--runs", type=int, default=3)
-    ap.add_argument("--precision", choices=PRECISIONS, default="float32", help="spider_jax.models.policy")
-    ap.add_argument("--stages", action="store_true", help="also time the per-image work and the decoders alone")
-    ap.add_argument(
-        "--float32-weights",
-        action="store_true",
-        help="keep float32 kernels under a bfloat16 precision (default: bfloat16, as the matcher)",
-    )
-    ap.add_argument("--batch", default="1", help="comma list of pairs per call; 'max': the largest that fits")
-    ap.add_argument("--max-batch", type=int, default=64, help="cap of 'max' (its value without a memory limit)")
-    ap.add_argument("--model", choices=("full", "tiny"), default="full", help="tiny: the micro fixture's widths")
-    ap.add_argument("--matmul-precision", help="set jax_default_matmul_precision (e.g. highest: no TF32 on GPU)")
-    ap.add_argument(
-        "--loop-hoisting",
-        action=argparse.BooleanOptionalAction,
-        help="compile the pass with (--loop-hoisting) or without (--no-loop-hoisting) XLA's while-loop invariant "
-        "code motion; default: as the matcher compiles it (inference.compiler_options: off for bfloat16 on CPU)",
-    )
-    ap.add_argument("--cache-dir", help="persistent compilation cache directory")
-    ap.add_argument("--out", help="also append every JSON line to this file")
-    return ap
-
-
 def _bench_batch(fns, state, spec: str, args, mem1: dict, rng, emit, base: dict):
     """Time the whole pass at the batch ``spec`` (``'max'``: halve from the cap until it fits); returns
     ``(report, x0, x1)``, or ``(None, None, None)`` after emitting an error row."""
@@ -315,8 +286,9 @@ def _bench_stages(fns, state, x0, x1, runs: int, emit, options: dict | None) -> 
     emit({**row, "median_s": round(statistics.median(t), 3)})
 
 
-def main(argv=None) -> int:
-    args = _parser().parse_args(argv)
+def run(args, emit) -> int:
+    """The benchmark of ``args`` (``spider-bench``'s options, :mod:`spider_jax.cli.bench`): every row goes to
+    ``emit(row)``; returns the exit status."""
     h, w = (int(v) for v in args.size.lower().split("x"))
     batches = [b.strip() for b in args.batch.split(",") if b.strip()]
     if args.matmul_precision:
@@ -324,13 +296,6 @@ def main(argv=None) -> int:
     if args.cache_dir:
         jax.config.update("jax_compilation_cache_dir", args.cache_dir)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
-
-    def emit(row: dict) -> None:
-        line = json.dumps(row)
-        print(line, flush=True)
-        if args.out:
-            with open(args.out, "a") as f:
-                f.write(line + "\n")
 
     t0 = time.perf_counter()
     graphdef, state = make_model(args.precision, _model_config(args.model), compact_weights=not args.float32_weights)
@@ -372,5 +337,7 @@ def main(argv=None) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+if __name__ == "__main__":  # python -m spider_jax.bench: the command (spider-bench) lives in spider_jax.cli
+    import importlib
+
+    raise SystemExit(importlib.import_module("spider_jax.cli.bench").main())

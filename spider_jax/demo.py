@@ -1,7 +1,8 @@
 """Draw SPIDER matches between two images.
 
-    python -m spider_jax.demo A.jpg B.jpg --weights weights/spider --out matches.png [--warp-out warp.png]
-    python -m spider_jax.demo --synthetic --random-weights --out matches.png     # no data, no weights
+    spider-match A.jpg B.jpg --weights weights/spider --out matches.png [--warp-out warp.png]
+    spider-match --synthetic --random-weights --out matches.png     # no data, no weights
+    python -m spider_jax.demo ...                                   # the same command (spider_jax.cli.match)
 
 ``matches.png``: both original images side by side and at most ``--max-draw`` matches (default 300) as lines,
 spread over image 0 (the most confident match of each cell of a grid first), coloured by confidence
@@ -14,19 +15,12 @@ descriptor / 1 warp), and the demo prints where. ``--warp-out``: image 1 warped 
 
 from __future__ import annotations
 
-import argparse
-import os
-import sys
-
 import cv2
-import jax
 import jax.numpy as jnp
 import numpy as np
 
-from spider_jax.api import Matches, MatchResult, SpiderMatcher
-from spider_jax.matchers import make_matcher
+from spider_jax.api import Matches, MatchResult
 from spider_jax.ops.sampling import grid_sample
-from spider_jax.preprocess import load_image
 
 
 def side_by_side(img0, img1) -> np.ndarray:
@@ -136,87 +130,7 @@ def draw_warp(img0, img1, result: MatchResult) -> np.ndarray:
     return side_by_side(a, np.clip(blend, 0, 255).astype(np.uint8))
 
 
-def _images(args):
-    if args.synthetic:
-        from spider_jax.data.synthetic import make_pair
+if __name__ == "__main__":  # python -m spider_jax.demo: the command (spider-match) lives in spider_jax.cli
+    import importlib
 
-        pair = make_pair(0, H=384, W=512)
-        return pair["image0"], pair["image1"]
-    if not (args.image0 and args.image1):
-        raise ValueError("give two images, or --synthetic for a generated pair")
-    return load_image(args.image0), load_image(args.image1)
-
-
-def _check_outputs(args) -> str:
-    """The output paths, checked before the model is built: image files (a format OpenCV writes), not a
-    folder, not one of the input images, not each other. Returns the ``--matches-out`` path."""
-    matches_out = args.matches_out or f"{os.path.splitext(args.out)[0]}_matches.npz"
-    inputs = [p for p in (args.image0, args.image1) if p and not args.synthetic and os.path.exists(p)]
-    outs = [("--out", args.out), ("--warp-out", args.warp_out), ("--matches-out", matches_out)]
-    outs = [(flag, path) for flag, path in outs if path]
-    for k, (flag, path) in enumerate(outs):
-        if os.path.isdir(path):
-            raise ValueError(f"{flag} {path} is a folder; give a file name")
-        if any(os.path.samefile(path, p) for p in inputs if os.path.exists(path)):
-            raise ValueError(f"{flag} {path} is an input image; refusing to overwrite it")
-        if flag != "--matches-out" and not cv2.haveImageWriter(path):
-            raise ValueError(f"{flag} {path}: no image format for this extension (use .png or .jpg)")
-        for other_flag, other in outs[:k]:
-            if os.path.abspath(other) == os.path.abspath(path):
-                raise ValueError(f"{flag} and {other_flag} are the same file ({path})")
-    return matches_out
-
-
-def _matcher(args) -> SpiderMatcher:
-    if not args.weights and not args.random_weights:
-        raise ValueError("--weights DIR is required (random weights draw noise); --random-weights forces them")
-    return make_matcher("spider", args.weights, args.random_weights, args.config, args.res).matcher
-
-
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m spider_jax.demo", description=__doc__.split("\n\n")[0])
-    ap.add_argument("image0", nargs="?")
-    ap.add_argument("image1", nargs="?")
-    ap.add_argument("--weights", help="converted spider_jax checkpoint directory")
-    ap.add_argument("--random-weights", action="store_true", help="random weights (pipeline smoke test)")
-    ap.add_argument("--config", help="SpiderConfig/fixture JSON for --random-weights")
-    ap.add_argument("--synthetic", action="store_true", help="use a generated pair instead of two images")
-    ap.add_argument("--res", default="low", choices=("low", "high"))
-    ap.add_argument("--ensemble", default="concat", choices=("concat", "balanced"))
-    ap.add_argument(
-        "--max-draw",
-        "--max-lines",
-        dest="max_draw",
-        type=int,
-        default=300,
-        help="matches drawn, spread over image 0 (default 300; all are written to --matches-out)",
-    )
-    ap.add_argument("--colour", default="conf", choices=("conf", "head"), help="colour by confidence or by head")
-    ap.add_argument("--matches-out", help="the full match list (.npz; default: <out>_matches.npz)")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", default="matches.png")
-    ap.add_argument("--warp-out", help="also write the warp visualisation here")
-    args = ap.parse_args(argv)
-    try:
-        img0, img1 = _images(args)
-        matches_out = _check_outputs(args)
-        matcher = _matcher(args)
-    except (ValueError, OSError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    result = matcher.match(img0, img1, res=args.res)
-    matches = matcher.match_keypoints(result, jax.random.key(args.seed), ensemble=args.ensemble)
-    cv2.imwrite(args.out, draw_matches(img0, img1, matches, args.max_draw, args.seed, args.colour)[..., ::-1])
-    save_matches(matches_out, matches)
-    if args.warp_out:
-        cv2.imwrite(args.warp_out, draw_warp(img0, img1, result)[..., ::-1])
-    n_desc = int((matches.source == 0).sum())
-    print(
-        f"{len(matches)} matches ({n_desc} descriptor, {len(matches) - n_desc} warp); drew "
-        f"{min(args.max_draw, len(matches))} in {args.out}; all of them in {matches_out}"
-    )
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(importlib.import_module("spider_jax.cli.match").main())

@@ -189,13 +189,14 @@ def test_ensemble_functions():
 
 def test_demo_drawings(matcher, low, pair):
     from spider_jax import demo
+    from spider_jax.cli import match as match_cli
 
     m = matcher.match_keypoints(low, jax.random.key(0), num=100)
     canvas = demo.draw_matches(pair["image0"], pair["image1"], m, max_draw=50)
     assert canvas.shape == (96, 256, 3) and canvas.dtype == np.uint8
     assert (canvas != demo.side_by_side(pair["image0"], pair["image1"])).any()
     assert demo.draw_warp(pair["image0"], pair["image1"], low).shape == (48, 128, 3)
-    assert demo.main(["--synthetic"]) == 2  # refuses random weights unless asked
+    assert match_cli.main(["--synthetic"]) == 2  # refuses random weights unless asked
 
 
 @pytest.mark.parametrize(
@@ -211,7 +212,7 @@ def test_demo_drawings(matcher, low, pair):
 )
 def test_demo_refuses_outputs_over_its_inputs(tmp_path, capsys, flags, message):
     """#35: ``--out A.jpg`` overwrote the input picture after the match; now refused before the model is built."""
-    from spider_jax import demo
+    from spider_jax.cli import match as match_cli
 
     names = {"a": str(tmp_path / "a.png"), "b": str(tmp_path / "b.png"), "tmp": str(tmp_path)}
     for key in ("a", "b"):
@@ -219,7 +220,7 @@ def test_demo_refuses_outputs_over_its_inputs(tmp_path, capsys, flags, message):
     before = {key: Path(names[key]).read_bytes() for key in ("a", "b")}
     argv = [names["a"], names["b"], "--random-weights", "--config", str(DATA / "micro.json")]
     argv += [f.format(**names) for f in flags]
-    assert demo.main(argv) == 2
+    assert match_cli.main(argv) == 2
     assert message.format(**names) in capsys.readouterr().err
     assert {key: Path(names[key]).read_bytes() for key in ("a", "b")} == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.png", "b.png"]
@@ -227,6 +228,7 @@ def test_demo_refuses_outputs_over_its_inputs(tmp_path, capsys, flags, message):
 
 def test_demo_draws_a_spread_subset_and_writes_every_match(tmp_path, capsys):
     from spider_jax import demo
+    from spider_jax.cli import match as match_cli
 
     rng = np.random.default_rng(0)
     n = 2000
@@ -241,7 +243,7 @@ def test_demo_draws_a_spread_subset_and_writes_every_match(tmp_path, capsys):
                                  colour_by=colour_by).shape == (96, 256, 3)  # fmt: skip
     out = tmp_path / "m.png"
     args = ["--synthetic", "--random-weights", "--config", str(DATA / "micro.json"), "--out", str(out)]
-    assert demo.main([*args, "--max-draw", "50"]) == 0
+    assert match_cli.main([*args, "--max-draw", "50"]) == 0
     printed = capsys.readouterr().out
     saved = np.load(tmp_path / "m_matches.npz")
     assert str(tmp_path / "m_matches.npz") in printed and "drew 50" in printed

@@ -16,7 +16,7 @@ ROOT = Path(__file__).resolve().parents[1]
 NO_GRAIN = """
 import sys
 sys.modules["grain"] = None  # import grain -> ImportError, as on an image without it
-import spider_jax.aot.__main__, spider_jax.api, spider_jax.bench, spider_jax.parity, spider_jax.train.trainer
+import spider_jax.cli.aot, spider_jax.api, spider_jax.cli.bench, spider_jax.cli.parity, spider_jax.train.trainer
 sys.path.insert(0, "bench")
 import train_bench
 from spider_jax.data.pipeline import fixed_batches, make_dataset

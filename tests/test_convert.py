@@ -19,7 +19,8 @@ import pytest
 from flax import nnx
 
 import convert_weights
-from spider_jax import checkpoint, parity
+from spider_jax import checkpoint
+from spider_jax.cli import parity as parity_cli
 from spider_jax.config import SpiderConfig, config_from_shapes
 from spider_jax.convert import convert as conv
 from spider_jax.convert.load import MappingError, torch_to_pure_dict
@@ -95,7 +96,7 @@ def test_converted_micro_equals_the_fixture_rule(micro, converted):
 
 def test_parity_passes_with_converted_weights(converted, capsys):
     out, _ = converted
-    assert parity.main([str(DATA / "micro.npz"), "--weights", str(out), "--mode", "eval"]) == 0
+    assert parity_cli.main([str(DATA / "micro.npz"), "--weights", str(out), "--mode", "eval"]) == 0
     assert "0 failed" in capsys.readouterr().out
 
 

@@ -9,8 +9,8 @@ import json
 import cv2
 import numpy as np
 
+from spider_jax.cli import report as report_cli
 from spider_jax.data import synthetic as S
-from spider_jax.eval import report
 from spider_jax.eval.zeb import DATASETS as ZEB
 from spider_jax.testing import layouts as L
 
@@ -43,7 +43,7 @@ def test_table_markdown_csv_and_charts(tmp_path, capsys):
         _write(tmp_path, "hp", _result("hpatches", auc3=1.0, auc5=2.0, auc10=3.0)),
     ]
     out = tmp_path / "table"
-    assert report.main([*files, "--out", str(out)]) == 0
+    assert report_cli.main([*files, "--out", str(out)]) == 0
     captured = capsys.readouterr()
     assert "hpatches is not a Table-1 benchmark" in captured.err
     md = (out / "table.md").read_text()
@@ -68,13 +68,13 @@ def test_table_markdown_csv_and_charts(tmp_path, capsys):
     }
     img = cv2.imread(str(out / "MegaDepth-1500.png"))
     assert img is not None and img.shape[1] == 760 and img.shape[0] > 4 * 36
-    assert report.main([*files[:1], "--metric", "auc20", "--out", str(out)]) == 0
+    assert report_cli.main([*files[:1], "--metric", "auc20", "--out", str(out)]) == 0
     assert "| original | SIFT | 70.0* | 70.0 |" in (out / "table.md").read_text()
 
 
 def test_refusals(tmp_path, capsys):
-    assert report.main([str(tmp_path / "missing.json"), "--out", str(tmp_path)]) == 2
-    assert report.main([_write(tmp_path, "hp", _result("hpatches", auc5=1.0)), "--out", str(tmp_path)]) == 2
+    assert report_cli.main([str(tmp_path / "missing.json"), "--out", str(tmp_path)]) == 2
+    assert report_cli.main([_write(tmp_path, "hp", _result("hpatches", auc5=1.0)), "--out", str(tmp_path)]) == 2
     assert "no Table-1 results" in capsys.readouterr().err
 
 
@@ -93,6 +93,6 @@ def test_real_results_files(tmp_path, capsys):
         files.append(str(out))
     assert "evaluating all 2 pairs" in capsys.readouterr().err
     assert "300" in json.loads(open(files[1]).read())["config"]["pairs_note"]
-    assert report.main([*files, "--out", str(tmp_path / "t")]) == 0
+    assert report_cli.main([*files, "--out", str(tmp_path / "t")]) == 0
     row = next(csv.DictReader(open(tmp_path / "t" / "table.csv")))
     assert row["method"] == "SIFT" and row["MegaDepth-1500"] and row["Aerial-MegaDepth"] and not row["GL3"]

@@ -179,7 +179,7 @@ def test_incomplete_folder_is_refused(artefact, tmp_path):
 
 
 def test_cli_refuses_bad_size(tmp_path, capsys):
-    from spider_jax.export.__main__ import main
+    from spider_jax.cli.export import main
 
     assert main(["--fixture", str(FIXTURE), "--size", "50x64", "--out", str(tmp_path / "x")]) == 2
     assert "multiples of 16" in capsys.readouterr().err
@@ -192,7 +192,7 @@ def _snapshot(path: Path) -> dict:
 
 
 def _export_cli(out: Path, *extra: str) -> int:
-    from spider_jax.export.__main__ import main
+    from spider_jax.cli.export import main
 
     return main(["--fixture", str(FIXTURE), "--size", "48x64", "--platforms", "cpu", "--out", str(out), *extra])
 

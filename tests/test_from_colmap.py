@@ -12,6 +12,7 @@ import shutil
 import numpy as np
 import pytest
 
+from spider_jax.cli import from_colmap as from_colmap_cli
 from spider_jax.data import from_colmap
 from spider_jax.data.sources import GenericPairs, read_depth
 from spider_jax.geometry.gt import get_gt_warp
@@ -167,7 +168,7 @@ def test_intrinsics_convention_and_distortion():
 def test_mvs_depth_own_scale_gives_the_true_warp(scene, inputs, tmp_path, capsys):
     out = str(tmp_path / "root")
     argv = [inputs["model"], inputs["images"], "--depth", inputs["mvs"], "--out", out, "--max-overlap", "1"]
-    assert from_colmap.main(argv) == 0
+    assert from_colmap_cli.main(argv) == 0
     printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     summary = json.load(open(os.path.join(out, "from_colmap.json")))
     assert summary["depth_kind"] == "mvs" and summary["scale"] == 1.0 and printed["scale"] == 1.0
@@ -195,9 +196,9 @@ def test_mvs_depth_own_scale_gives_the_true_warp(scene, inputs, tmp_path, capsys
         open(os.path.join(out, "images", scene.names[0]), "rb").read()
         == open(os.path.join(inputs["images"], scene.names[0]), "rb").read()
     )
-    assert from_colmap.main(argv) == 2
+    assert from_colmap_cli.main(argv) == 2
     assert "an earlier from_colmap layout); pass --overwrite" in capsys.readouterr().err
-    assert from_colmap.main([*argv, "--overwrite", "--link", "symlink", "--max-overlap", "0.7"]) == 0
+    assert from_colmap_cli.main([*argv, "--overwrite", "--link", "symlink", "--max-overlap", "0.7"]) == 0
     assert os.path.islink(os.path.join(out, "images", scene.names[0]))
     views = from_colmap.read_model(inputs["model"])[0]
     assert all(p[3] <= 0.7 for p in from_colmap.covisible_pairs(views, 30, 0.1, 0.7))
@@ -232,7 +233,7 @@ def test_overwrite_never_replaces_a_foreign_path(inputs, tmp_path, capsys, kind)
     before = out.read_bytes() if kind == "file" else (out / "pairs.txt").read_bytes()
     argv = [inputs["model"], inputs["images"], "--depth", inputs["mvs"], "--out", str(out), "--max-overlap", "1"]
     for extra in (["--overwrite"], []):
-        assert from_colmap.main([*argv, *extra]) == 2
+        assert from_colmap_cli.main([*argv, *extra]) == 2
         assert (out.read_bytes() if kind == "file" else (out / "pairs.txt").read_bytes()) == before
         assert kind == "file" or sorted(p.name for p in out.iterdir()) == ["pairs.txt"]
         assert "did not write" in capsys.readouterr().err
@@ -251,7 +252,9 @@ def test_inconsistent_depth_and_distorted_camera_are_refused(scene, inputs, tmp_
     with pytest.raises(from_colmap.ConversionError, match="min-points"):
         from_colmap.convert(inputs["model"], inputs["images"], inputs["npy"], str(tmp_path / "a"), min_points=10**6)
     distorted = write_model_with_points(str(tmp_path / "k1"), scene, stride=24, camera="SIMPLE_RADIAL", extra=(0.05,))
-    assert from_colmap.main([distorted, inputs["images"], "--depth", inputs["npy"], "--out", str(tmp_path / "c")]) == 2
+    assert (
+        from_colmap_cli.main([distorted, inputs["images"], "--depth", inputs["npy"], "--out", str(tmp_path / "c")]) == 2
+    )
     with pytest.raises(from_colmap.ConversionError, match="non-zero distortion.*image_undistorter"):
         from_colmap.read_model(distorted)
     zero = write_model_with_points(str(tmp_path / "radial0"), scene, stride=24, camera="SIMPLE_RADIAL", extra=(0.0,))

@@ -10,6 +10,7 @@ import pytest
 from flax import nnx
 
 from spider_jax import parity
+from spider_jax.cli import parity as parity_cli
 from spider_jax.config import SpiderConfig, config_from_shapes
 from spider_jax.geometry.coords import normalized_grid
 from spider_jax.models.warp_head import GP, cls_to_flow_refine
@@ -25,14 +26,14 @@ def nhwc(x):
 
 
 def test_parity_micro_both_modes(capsys):
-    assert parity.main([str(DATA / "micro.npz")]) == 0
+    assert parity_cli.main([str(DATA / "micro.npz")]) == 0
     assert "0 failed" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("name", ["tiny", "tiny_portrait", "tiny_mixed"])
 def test_parity_tiny_fixtures(name, capsys):
     path = shared_fixture(f"{name}.npz")
-    assert parity.main([str(path)]) == 0, capsys.readouterr().out
+    assert parity_cli.main([str(path)]) == 0, capsys.readouterr().out
     assert "tolerance: stored noise" in capsys.readouterr().out  # the fixture has a noise-table entry
 
 
@@ -107,7 +108,7 @@ def test_parity_catches_injected_mistakes(bug, first_wrong, still_right, monkeyp
         _inject(monkeypatch, lambda m: _half_pixel_shift_refiner2(m, monkeypatch))
     else:
         _inject(monkeypatch, {"bn_eps_10x": _bn_eps_10x, "swapped_decoder_blocks": _swap_decoder_blocks}[bug])
-    assert parity.main([str(DATA / "micro.npz"), "--mode", "official"]) == 1
+    assert parity_cli.main([str(DATA / "micro.npz"), "--mode", "official"]) == 1
     failed = _failed(capsys.readouterr().out)
     assert first_wrong in failed and still_right not in failed, sorted(failed)
 
@@ -290,7 +291,7 @@ def test_released_configuration_shapes_without_allocation():
 
 
 def test_parity_tool_reports_bad_fixture(tmp_path, capsys):
-    assert parity.main([str(tmp_path / "missing.npz")]) == 2
+    assert parity_cli.main([str(tmp_path / "missing.npz")]) == 2
     assert "not found" in capsys.readouterr().err
 
 

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from spider_jax import parity
+from spider_jax.cli import parity as parity_cli
 
 DATA = Path(__file__).parent / "data"
 UNSEEN = DATA / "micro_32x48_48x32.npz"
@@ -67,7 +68,7 @@ def test_noise_classes_and_learnt_bounds():
 def test_measure_noise_refuses_other_fixtures(tmp_path, capsys):
     for suffix in (".npz", ".json"):
         shutil.copy(UNSEEN.with_suffix(suffix), tmp_path / ("mine" + suffix))
-    assert parity.main([str(tmp_path / "mine.npz"), "--measure-noise"]) == 2
+    assert parity_cli.main([str(tmp_path / "mine.npz"), "--measure-noise"]) == 2
     assert "pass itself" in capsys.readouterr().err
 
 
@@ -77,7 +78,7 @@ def _failures(out: str) -> set:
 
 def test_unseen_official_dump_passes_both_modes(cached_runs, capsys):
     assert parity.fixture_noise(UNSEEN) is None, "the unseen-fixture test data must not have stored noise"
-    rc = parity.main([str(UNSEEN)])
+    rc = parity_cli.main([str(UNSEEN)])
     out = capsys.readouterr().out
     assert rc == 0, out
     last = out.strip().splitlines()[-1]
@@ -111,11 +112,11 @@ def test_planted_errors_fail_exactly_there(cached_runs, tmp_path, capsys):
     tolerance is the 1e-4 floor; its noise ~1e-6) and 3e-3 at a match certainty (tolerance ~1.2e-3, set by
     e_max; its noise ~5e-5). Exactly those two fail, and the tolerances are the faithful file's: they never
     look at the reference arrays."""
-    assert parity.main([str(UNSEEN), "--mode", "official", "-v"]) == 0
+    assert parity_cli.main([str(UNSEEN), "--mode", "official", "-v"]) == 0
     faithful = _tolerances(capsys.readouterr().out)
     planted = {"official/decoder/img1/out": 2e-4, "official/post/match21_inverse/certainty": 3e-3}
     bad = plant(UNSEEN, tmp_path, planted)
-    assert parity.main([str(bad), "--mode", "official", "-v"]) == 1
+    assert parity_cli.main([str(bad), "--mode", "official", "-v"]) == 1
     out = capsys.readouterr().out
     assert _failures(out) == set(planted), out
     assert _tolerances(out) == faithful

@@ -1,6 +1,7 @@
 """A COLMAP model and depth maps to the fine-tuning layout of :class:`spider_jax.data.sources.GenericPairs`.
 
-    python -m spider_jax.data.from_colmap MODEL_DIR IMAGE_DIR --depth DEPTH_DIR --out ROOT
+    spider-from-colmap MODEL_DIR IMAGE_DIR --depth DEPTH_DIR --out ROOT
+    python -m spider_jax.data.from_colmap ...     # the same command (spider_jax.cli.from_colmap)
 
 ``MODEL_DIR`` is any COLMAP model (``cameras/images/points3D`` as ``.bin`` or ``.txt``; ``calibrate.py``'s
 ``OUT/sparse/0`` included), read with pycolmap (the ``sfm`` extra). ``ROOT`` gets, for every registered
@@ -29,17 +30,14 @@ unknown); ``pairs.txt`` (co-visible pairs) and ``from_colmap.json`` (what was do
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import json
 import os
 import shutil
-import sys
 from typing import NamedTuple
 
 import numpy as np
 
-from spider_jax.data.sources import DEPTH_EXTS, SampleError, read_depth, read_image
+from spider_jax.data.sources import DEPTH_EXTS, read_depth, read_image
 from spider_jax.io import OutputExistsError, atomic_write_json, atomic_write_text, check_output_dir, replace_own_dir
 
 # COLMAP camera model -> (index of fx, index of fy (= fx for one focal), cx, cy, first distortion index)
@@ -399,51 +397,7 @@ def _write_layout(out: str, image_dir: str, depths: _Depths, scale: float, pairs
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m spider_jax.data.from_colmap",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    parser.add_argument("model_dir", help="COLMAP model folder (cameras/images/points3D .bin or .txt)")
-    parser.add_argument("image_dir", help="the images the model's names are relative to")
-    parser.add_argument("--depth", required=True, help="folder of depth maps, by image name (module docstring)")
-    parser.add_argument("--out", required=True, help="the layout's root (a new or empty folder)")
-    parser.add_argument(
-        "--overwrite", action="store_true", help="replace an earlier layout at --out (its from_colmap.json), no other"
-    )
-    parser.add_argument("--link", choices=("copy", "symlink"), default="copy", help="how images get into --out")
-    parser.add_argument("--mvs", choices=tuple(MVS_SUFFIXES), default="geometric", help="preferred MVS depth map")
-    parser.add_argument("--depth-scale", type=float, default=1e-3, help="metres per unit of 16-bit .png depth")
-    parser.add_argument("--min-shared", type=int, default=30, help="fewest shared 3D points of a pair")
-    parser.add_argument("--min-overlap", type=float, default=0.1, help="smallest shared / smaller image's points")
-    parser.add_argument("--max-overlap", type=float, default=0.9, help="largest shared / smaller image's points")
-    parser.add_argument("--max-pairs", type=int, default=0, help="keep the N most overlapping pairs (0: all)")
-    parser.add_argument(
-        "--min-points", type=int, default=100, help="fewest observations of 3D points on depth for the scale"
-    )
-    parser.add_argument("--max-spread", type=float, default=0.1, help="largest relative MAD of the scale")
-    args = parser.parse_args(argv)
-    options = ConversionOptions(
-        link=args.link,
-        mvs=args.mvs,
-        depth_scale=args.depth_scale,
-        min_shared=args.min_shared,
-        min_overlap=args.min_overlap,
-        max_overlap=args.max_overlap,
-        max_pairs=args.max_pairs,
-        min_points=args.min_points,
-        max_spread=args.max_spread,
-        overwrite=args.overwrite,
-    )
-    try:
-        summary = convert(args.model_dir, args.image_dir, args.depth, args.out, options)
-    except (ConversionError, SampleError, FileNotFoundError, ImportError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    print(json.dumps({k: summary[k] for k in ("written", "pairs", "scale", "measured_scale", "scale_spread")}))
-    return 0
+if __name__ == "__main__":  # python -m spider_jax.data.from_colmap: the command lives in spider_jax.cli
+    import importlib
 
-
-if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(importlib.import_module("spider_jax.cli.from_colmap").main())

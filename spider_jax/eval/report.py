@@ -1,6 +1,7 @@
 """Results files laid out as the paper's Table 1, in Markdown and CSV, plus one PNG bar chart per benchmark.
 
-    python -m spider_jax.eval.report results/*.json [--metric auc5|auc10|auc20] [--out results/table]
+    spider-report results/*.json [--metric auc5|auc10|auc20] [--out results/table]
+    python -m spider_jax.eval.report ...     # the same command (spider_jax.cli.report)
 
 Columns: resolution, method, mean, the in-domain benchmarks (MegaDepth-1500, ScanNet-1500,
 Aerial-MegaDepth), then ZEB's twelve datasets (GL3 ... GTA, from one ``--bench zeb`` results file's
@@ -13,10 +14,8 @@ results (HPatches) are not part of Table 1 and are skipped with a note. AUC@5 by
 
 from __future__ import annotations
 
-import argparse
 import csv
 import io
-import json
 import os
 import sys
 
@@ -153,29 +152,7 @@ def write_report(rows, out_dir: str, metric: str = "auc5") -> list[str]:
     return written
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("results", nargs="+", help="results JSON files written by eval.py")
-    ap.add_argument("--metric", default="auc5", choices=METRICS)
-    ap.add_argument("--out", default="results/table", help="folder for table.md, table.csv and the PNG charts")
-    args = ap.parse_args(argv)
-    results = []
-    for path in args.results:
-        try:
-            with open(path) as f:
-                results.append((path, json.load(f)))
-        except (OSError, ValueError) as e:
-            print(f"error: {path}: {e}", file=sys.stderr)
-            return 2
-    rows = build_table(results, args.metric)
-    if not rows:
-        print("error: no Table-1 results among the files", file=sys.stderr)
-        return 2
-    written = write_report(rows, args.out, args.metric)
-    print(to_markdown(rows, args.metric))
-    print("wrote " + ", ".join(written))
-    return 0
+if __name__ == "__main__":  # python -m spider_jax.eval.report: the command (spider-report) lives in spider_jax.cli
+    import importlib
 
-
-if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(importlib.import_module("spider_jax.cli.report").main())

@@ -1,6 +1,6 @@
 """A training run's model as a ``--weights`` directory (what ``eval.py``, ``calibrate.py``, the API and the
-export read): ``python -m spider_jax.train.weights WORKDIR --out DIR [--step N]`` (also
-``python convert_weights.py WORKDIR --out DIR``).
+export read): ``spider-train-weights WORKDIR --out DIR [--step N]`` (also ``python -m spider_jax.train.weights``
+and ``spider-convert WORKDIR --out DIR``; :mod:`spider_jax.cli.train_weights`).
 
 A workdir's checkpoints hold the train state without the frozen part of the model (``train/step.py``: the
 backbone, and the fine encoder unless it trains). That part is rebuilt as the run built it
@@ -13,10 +13,8 @@ The workdir is only read.
 
 from __future__ import annotations
 
-import argparse
 import logging
 import os
-import sys
 from pathlib import Path
 
 import orbax.checkpoint as ocp
@@ -97,37 +95,7 @@ def export_weights(
     return checkpoint.save(out, model, cfg.model, dtype=dtype, metadata=meta, overwrite=overwrite), step
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--step", type=int, help="the checkpoint step (default: the newest that restores)")
+if __name__ == "__main__":  # python -m spider_jax.train.weights: the command lives in spider_jax.cli
+    import importlib
 
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("workdir", help="a train.py --workdir")
-    parser.add_argument("--out", required=True, help="the weights directory to write (must not exist)")
-    parser.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32", help="stored weight dtype")
-    parser.add_argument(
-        "--overwrite",
-        action="store_true",
-        help="replace an earlier spider_jax checkpoint at --out (never a file or another folder)",
-    )
-    add_arguments(parser)
-    parser.add_argument("overrides", nargs="*", help="config overrides, key=value (init=PATH for a moved backbone)")
-    args = parser.parse_args(argv)
-    return run(args.workdir, args.out, step=args.step, dtype=args.dtype, overrides=tuple(args.overrides),
-               overwrite=args.overwrite)  # fmt: skip
-
-
-def run(workdir, out, **kw) -> int:
-    """:func:`export_weights` for a command line: its errors printed, the exit status returned."""
-    try:
-        out, step = export_weights(workdir, out, **kw)
-    except (WorkdirError, FileExistsError, checkpoint.CheckpointError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    print(f"wrote {out} (step {step} of {workdir})")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(importlib.import_module("spider_jax.cli.train_weights").main())
