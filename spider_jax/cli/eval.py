@@ -131,6 +131,8 @@ def main(argv=None) -> int:
         note = f"all {len(pairs)} pairs; the official script scores only the first 300 (--max-pairs 300)"
         if distributed.is_main_process():
             print(f"aerialmega: evaluating {note}", file=sys.stderr)
+    if args.matcher == "spider" and distributed.is_main_process():
+        print("the first batch compiles SPIDER's pass first (XLA); later batches reuse it", file=sys.stderr, flush=True)
     summary, rows = run_benchmark(args.bench, pairs, matcher, seed=args.seed, batch=batch, estimator=estimator)
     if not distributed.is_main_process():
         return 0

@@ -53,6 +53,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         sharding = {"mesh": args.mesh, "shard_backbone": args.shard_backbone, "min_shard_bytes": args.min_shard_bytes}
+        if distributed.is_main_process():
+            print("building the model; the first step compiles the train step (XLA) before the first progress line",
+                  file=sys.stderr, flush=True)  # fmt: skip
         train(cfg, args.workdir, **sharding)
     except NonFiniteError as err:
         print(f"training stopped: {err}", file=sys.stderr)
