@@ -61,6 +61,12 @@ def test_help_documents_every_option(name, capsys):
         if not isinstance(a, argparse._HelpAction) and not (a.help or "").strip()
     ]
     assert not undocumented, f"{name}: options without help: {undocumented}"
+    no_default = [  # an option with a default says what it is
+        a.option_strings[0]
+        for a in parser._actions
+        if a.default not in (None, False, [], "", argparse.SUPPRESS) and "default" not in (a.help or "")
+    ]
+    assert not no_default, f"{name}: options whose help does not give the default: {no_default}"
     with pytest.raises(SystemExit) as exit_:
         getattr(module, func)(["--help"])
     assert exit_.value.code == 0

@@ -28,7 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", required=True, help="config name in spider_jax/configs/ or a path to a .py file")
     p.add_argument("--target", required=True, help="cpu, gpu, or tpu:<topology> (e.g. tpu:v5e:2x4)")
     p.add_argument("--size", default="384x512", help="image size HxW, multiples of 16 (default 384x512)")
-    p.add_argument("--batch", type=int, default=1, help="global batch in pairs (a multiple of the devices)")
+    p.add_argument("--batch", type=int, default=1, help="global batch in pairs, a multiple of the devices (default 1)")
     p.add_argument("--mesh", default="auto", help="data x fsdp, as train.py (default auto; infer: data only)")
     p.add_argument("--precision", choices=PRECISIONS, help="compute precision: %(choices)s (default: the config's)")
     p.add_argument("--remat", choices=REMATS, help="rematerialisation policy: %(choices)s (default: the config's)")

@@ -57,37 +57,44 @@ def build_parser() -> argparse.ArgumentParser:
                     help="COLMAP camera model of every camera: %(choices)s (default SIMPLE_RADIAL)")  # fmt: skip
     ap.add_argument("--camera-mode", default="auto", choices=("auto", "single", "per-folder", "per-image"),
                     help="which images share a camera: auto (EXIF make/model/focal and size; without EXIF, "
-                    "folder and size), single, per-folder (folder and size), per-image")  # fmt: skip
+                    "folder and size; the default), single, per-folder (folder and size), per-image")  # fmt: skip
     ap.add_argument("--single-camera", action="store_true", help="= --camera-mode single")
     ap.add_argument("--camera-params", default="", metavar="P1,P2,...",
                     help="known intrinsics of every image: COLMAP's parameters of --camera-model, in its order\n"
                     f"{CAMERA_PARAMS_HELP}\n(pixels; the image's corner is 0,0, so the centre of a 640x480 "
                     "image is 320,240);\nchecked before matching, held fixed by bundle adjustment "
-                    "(see --refine-intrinsics)")  # fmt: skip
+                    "(see --refine-intrinsics); default: none, self-calibrated")  # fmt: skip
     ap.add_argument("--refine-intrinsics", action="store_true",
                     help="let bundle adjustment refine the --camera-params (default: held fixed); an explicit\n"
                     "--mapper-option ba_refine_focal_length=... (global: mapper.bundle_adjustment.refine_focal_length) "
                     "wins")  # fmt: skip
-    ap.add_argument("--res", default="low", choices=("low", "high"), help="SPIDER: 512, or 512 + 1600 refinement")
-    ap.add_argument("--num-matches", type=int, default=5000, help="SPIDER warp samples per pair")
+    ap.add_argument(
+        "--res", default="low", choices=("low", "high"), help="SPIDER: low (default): 512; high: 512 + 1600 refinement"
+    )
+    ap.add_argument("--num-matches", type=int, default=5000, help="SPIDER warp samples per pair (default 5000)")
     ap.add_argument("--coarse-size", type=int, default=512,
                     help="SPIDER: long side of the low-resolution pass in pixels (default 512)")  # fmt: skip
     ap.add_argument("--encode-once", action=argparse.BooleanOptionalAction, default=True,
                     help="SPIDER: each image's per-image work once while the cache holds it (default); "
                     "--no-encode-once: both images of every pair, the pair-by-pair pass")  # fmt: skip
-    ap.add_argument("--cache-gb", type=float, default=1.0, help="SPIDER: bound of that per-image cache (GiB)")
+    ap.add_argument(
+        "--cache-gb", type=float, default=1.0, help="SPIDER: bound of that per-image cache (GiB, default 1)"
+    )
     ap.add_argument("--bn-mode", default="official", choices=("official", "eval"),
                     help="SPIDER BatchNorm: official (per-pair statistics, as the released evaluation) or eval "
-                    "(running statistics: the VGG trunks are then per-image work that encode once reuses)")  # fmt: skip
+                    "(running statistics: the VGG trunks are then per-image work that encode once reuses); "
+                    "default official")  # fmt: skip
     ap.add_argument("--cell", type=float, help="keypoint cell in pixels (default: SIFT exact, SPIDER max(W,H)/192)")
-    ap.add_argument("--min-conf", type=float, default=0.0, help="drop matches below this confidence")
-    ap.add_argument("--max-error", type=float, default=4.0, help="RANSAC threshold of the verification (px)")
+    ap.add_argument(
+        "--min-conf", type=float, default=0.0, help="drop matches below this confidence (default 0: keep all)"
+    )
+    ap.add_argument("--max-error", type=float, default=4.0, help="RANSAC threshold of the verification (px, default 4)")
     ap.add_argument("--gt", help="COLMAP model (text or binary) with the true poses: adds scores")
     ap.add_argument("--batch", type=int, help="pairs per forward pass per process (default: local devices)")
     ap.add_argument("--seed", type=int, default=0,
                     help="seed of the match sampling, the retrieval descriptor, the verification and the mapper "
                     "(default 0)")  # fmt: skip
-    ap.add_argument("--min-registered", type=int, default=3, help="fewer registered images is a failure")
+    ap.add_argument("--min-registered", type=int, default=3, help="fewer registered images is a failure (default 3)")
     ap.add_argument("--rematch", action="store_true", help="delete the match cache first (a finished --out "
                     "also needs --overwrite)")  # fmt: skip
     ap.add_argument("--overwrite", action="store_true", help="replace the finished model in --out (kept until the "

@@ -68,7 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
         default="opencv",
         choices=ESTIMATORS,
         help="robust estimator: opencv (the paper's RANSAC protocol; 'ransac' is its old name), usac_magsac, "
-        "poselib, pycolmap (the last two: pip install -e '.[estimators]')",
+        "poselib, pycolmap (the last two: pip install -e '.[estimators]'); default opencv",
     )
     ap.add_argument("--ransac-thresh", type=float, help="inlier threshold in px (default per estimator)")
     ap.add_argument("--ransac-conf", type=float, help="estimator confidence (default 0.99999)")
