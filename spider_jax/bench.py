@@ -1,8 +1,8 @@
 """Inference benchmark of the full released SPIDER configuration (random weights).
 
     spider-bench [--size 384x512] [--runs 3] [--precision float32|official|bfloat16] [--stages]
-                  [--batch 1,max] [--model full|tiny] [--matmul-precision P] [--cache-dir DIR]
-                  [--[no-]loop-hoisting] [--out FILE]
+                 [--batch 1,max] [--model full|tiny] [--matmul-precision P] [--cache-dir DIR]
+                 [--[no-]loop-hoisting] [--out FILE]
 
 BothOrders inference (both orders, both heads) on ``--batch`` pairs per call: compile time, median wall time
 of ``--runs`` runs, pairs/s, peak RSS (and what it was after the model's build, the compile and the first

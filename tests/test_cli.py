@@ -47,6 +47,8 @@ def test_one_naming_convention():
     assert all(f"* ``{name}``" in listed for name in SCRIPTS), "spider_jax/cli/__init__.py lists every command"
     modules = {target.partition(":")[0].rpartition(".")[2] for target in SCRIPTS.values()}
     assert set(ROOT_SCRIPTS.values()) | set(PYTHON_M.values()) <= modules
+    files = {p.stem for p in (ROOT / "spider_jax" / "cli").glob("*.py") if not p.name.startswith("_")}
+    assert files == modules, f"cli modules without an entry point: {sorted(files - modules)}"
 
 
 @pytest.mark.parametrize("name", sorted(SCRIPTS))
