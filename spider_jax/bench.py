@@ -330,6 +330,6 @@ def run(args, emit) -> int:
 
 
 if __name__ == "__main__":  # python -m spider_jax.bench: the command (spider-bench) lives in spider_jax.cli
-    import importlib
+    from spider_jax.cli.bench import main
 
-    raise SystemExit(importlib.import_module("spider_jax.cli.bench").main())
+    raise SystemExit(main())

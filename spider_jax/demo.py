@@ -131,6 +131,6 @@ def draw_warp(img0, img1, result: MatchResult) -> np.ndarray:
 
 
 if __name__ == "__main__":  # python -m spider_jax.demo: the command (spider-match) lives in spider_jax.cli
-    import importlib
+    from spider_jax.cli.match import main
 
-    raise SystemExit(importlib.import_module("spider_jax.cli.match").main())
+    raise SystemExit(main())

@@ -404,6 +404,6 @@ def _write_json_atomic(path: Path, obj) -> None:
 
 
 if __name__ == "__main__":  # python -m spider_jax.parity: the command (spider-parity) lives in spider_jax.cli
-    import importlib
+    from spider_jax.cli.parity import main
 
-    raise SystemExit(importlib.import_module("spider_jax.cli.parity").main())
+    raise SystemExit(main())

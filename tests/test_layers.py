@@ -52,7 +52,9 @@ def _imports(module: str, path: Path, modules: dict[str, Path] = MODULES) -> set
     submodule counts as that submodule)."""
     package = module if path.name == "__init__.py" else module.rpartition(".")[0]
     found = set()
-    for node in ast.walk(ast.parse(path.read_text())):
+    tree = ast.parse(path.read_text())
+    in_script_guard = {id(n) for guard in tree.body if _is_script_guard(guard) for n in ast.walk(guard)}
+    for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             names = [a.name for a in node.names]
         elif isinstance(node, ast.ImportFrom):
@@ -66,9 +68,18 @@ def _imports(module: str, path: Path, modules: dict[str, Path] = MODULES) -> set
         for name in names:
             while name and name not in modules:
                 name = name.rpartition(".")[0]
+            if id(node) in in_script_guard and name.startswith("spider_jax.cli"):
+                continue  # ``python -m MODULE`` runs its command: the script, not the library, imports the CLI
             if name.startswith("spider_jax") and name != module:
                 found.add(name)
     return found
+
+
+def _is_script_guard(node) -> bool:
+    """``if __name__ == "__main__":`` at a module's top level."""
+    test = getattr(node, "test", None) if isinstance(node, ast.If) else None
+    return (isinstance(test, ast.Compare) and isinstance(test.left, ast.Name) and test.left.id == "__name__"
+            and len(test.comparators) == 1 and getattr(test.comparators[0], "value", None) == "__main__")  # fmt: skip
 
 
 IMPORTS = {m: _imports(m, p) for m, p in MODULES.items()}
@@ -280,3 +291,17 @@ def test_no_import_circles_among_bench_modules():
     assert any(graph.values()), "the bench import reader sees no import at all"  # it can fail
     cycles = find_cycles(graph)
     assert not cycles, _report(cycles)
+
+
+def test_script_guard_may_import_only_its_command(tmp_path):
+    """Inside ``if __name__ == "__main__":`` an import of ``spider_jax.cli`` is the script's, not the library's;
+    the same import outside the guard, or any other import inside it, still counts."""
+    path = tmp_path / "mod.py"
+    path.write_text(
+        "from spider_jax.cli.export import build_parser\n"
+        "if __name__ == '__main__':\n"
+        "    from spider_jax.cli.aot import main\n"
+        "    from spider_jax import testing\n"
+    )
+    modules = {"spider_jax.cli.export": path, "spider_jax.cli.aot": path, "spider_jax.testing": path}
+    assert _imports("spider_jax.demo", path, modules) == {"spider_jax.cli.export", "spider_jax.testing"}

@@ -397,6 +397,6 @@ def _write_views(tmp: str, image_dir: str, depths: _Depths, scale: float, opts) 
 
 
 if __name__ == "__main__":  # python -m spider_jax.data.from_colmap: the command lives in spider_jax.cli
-    import importlib
+    from spider_jax.cli.from_colmap import main
 
-    raise SystemExit(importlib.import_module("spider_jax.cli.from_colmap").main())
+    raise SystemExit(main())

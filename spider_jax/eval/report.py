@@ -153,6 +153,6 @@ def write_report(rows, out_dir: str, metric: str = "auc5") -> list[str]:
 
 
 if __name__ == "__main__":  # python -m spider_jax.eval.report: the command (spider-report) lives in spider_jax.cli
-    import importlib
+    from spider_jax.cli.report import main
 
-    raise SystemExit(importlib.import_module("spider_jax.cli.report").main())
+    raise SystemExit(main())

@@ -97,6 +97,6 @@ def export_weights(
 
 
 if __name__ == "__main__":  # python -m spider_jax.train.weights: the command lives in spider_jax.cli
-    import importlib
+    from spider_jax.cli.train_weights import main
 
-    raise SystemExit(importlib.import_module("spider_jax.cli.train_weights").main())
+    raise SystemExit(main())
