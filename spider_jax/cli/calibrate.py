@@ -4,10 +4,13 @@
         [--pairs exhaustive | sequential:K | retrieval:K] [--mapper incremental | global]
         [--camera-model PINHOLE|SIMPLE_RADIAL|OPENCV] [--camera-mode auto|single|per-folder|per-image]
         [--camera-params P1,P2,... [--refine-intrinsics]]
-        [--res low|high] [--gt MODEL_DIR] [--overwrite] [--rematch] [--quiet]
+        [--res low|high] [--gt MODEL_DIR] [--overwrite] [--rematch] [--quiet] [--no-preview]
 
 Writes ``OUT_DIR/database.db``, ``OUT_DIR/sparse/0`` (COLMAP model, binary and text; open it with
-``pycolmap.Reconstruction`` or the COLMAP GUI: File > Import model) and ``OUT_DIR/summary.json``. Matches
+``pycolmap.Reconstruction`` or the COLMAP GUI: File > Import model), ``OUT_DIR/preview.png`` (the cameras and
+points from above and from the side, with registered images, reprojection error and, with ``--gt``, AUC@30),
+``OUT_DIR/scene.glb`` (the same scene for a glTF viewer or gradio's ``gr.Model3D``; needs trimesh, else
+skipped with a warning) and ``OUT_DIR/summary.json``. Matches
 are cached per pair in ``OUT_DIR/matches``, each entry bound to its two images' contents: an interrupted run
 resumes (and says so), a re-run re-maps without re-matching, a changed image re-matches only its pairs. An
 ``OUT_DIR`` with a finished model is refused unless ``--overwrite``, which keeps the earlier model until the
@@ -35,7 +38,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="spider-calibrate", description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawTextHelpFormatter)  # fmt: skip
     ap.add_argument("images", help="folder of images (searched recursively; names relative to it)")
-    ap.add_argument("--out", required=True, help="output folder (database.db, sparse/0, summary.json, matches/)")
+    ap.add_argument(
+        "--out", required=True, help="output folder (database.db, sparse/0, preview.png, scene.glb, summary.json, ...)"
+    )
     ap.add_argument("--matcher", default="spider", choices=("spider", "sift"),
                     help="the pair matcher: spider (default; needs --weights or --random-weights) or sift")  # fmt: skip
     ap.add_argument("--weights", help="converted spider_jax checkpoint directory (--matcher spider)")
@@ -101,6 +106,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "new one is complete; the match cache is reused)")  # fmt: skip
     ap.add_argument("--no-progress", action="store_true", help="no progress bars and no COLMAP logging")
     ap.add_argument("--quiet", action="store_true", help="--no-progress, and no notes: only errors and warnings")
+    ap.add_argument("--no-preview", action="store_true",
+                    help="write neither preview.png (cameras and points from above and from the side) nor "
+                    "scene.glb (the same\nscene as glTF binary)")  # fmt: skip
     distributed.add_arguments(ap)
     return ap
 
@@ -134,7 +142,7 @@ def main(argv=None) -> int:
             batch=args.batch or n_dev, seed=args.seed, progress=not args.no_progress, config=extra,
             max_error=args.max_error, rematch=args.rematch, min_registered=args.min_registered,
             mapper_options=tuple(args.mapper_option),
-            overwrite=args.overwrite, quiet=args.quiet,
+            overwrite=args.overwrite, quiet=args.quiet, preview=not args.no_preview,
         )  # fmt: skip
         summary = pipeline.calibrate(args.images, args.out, matcher, options)
     except (CalibrationError, ValueError, OSError, ImportError) as e:

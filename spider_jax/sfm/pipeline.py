@@ -4,17 +4,21 @@ Stages, one function each, in order (each timed, each with a progress bar where 
 check and hash the images, check ``out_dir``), pairs, matching (into the per-pair cache: an interrupted
 run resumes, a re-run with other mapping options re-maps without re-matching), keypoints (dense to
 sparse, two streaming passes over the cache), database (cameras, images, keypoints, matches),
-verification, mapping, scores (``gt_dir``), then the model and ``summary.json``. Every stage reads the
-run's :class:`CalibrationOptions`.
+verification, mapping, scores (``gt_dir``), preview (rendered in memory), then the model, the previews and
+``summary.json``. Every stage reads the run's :class:`CalibrationOptions`.
 
-Outputs in ``out_dir``: ``database.db``, ``sparse/0`` (binary and text), ``pairs.txt``, ``matches/``
-and ``summary.json``. ``sparse/0`` and ``summary.json`` (the last file written) are written atomically
-(temporary name, then ``os.replace``) only when a run succeeds, so an interrupted or failed run never leaves
-a model that looks complete. Finished results are kept: a run into an ``out_dir`` that holds ``summary.json``
-or ``sparse/0`` is refused before anything changes, unless ``overwrite``; then the earlier model, its
-``database.db`` and ``pairs.txt`` stay until the new ones are complete (the new database and pairs list are
-written as ``database.db.new`` / ``pairs.txt.new`` and moved in at the end), so a failed ``overwrite`` run
-leaves the earlier model intact. A run into an ``out_dir`` with a match cache and no model (an interrupted
+Outputs in ``out_dir``: ``database.db``, ``sparse/0`` (binary and text), ``pairs.txt``, ``matches/``,
+the previews ``preview.png`` and ``scene.glb`` (:mod:`spider_jax.sfm.preview`; not with ``preview=False``)
+and ``summary.json``. ``sparse/0``, the previews (rendered before anything is replaced, written once
+``sparse/0`` is complete) and ``summary.json`` (the last file written) are written atomically (temporary
+name, then ``os.replace``) only when a run succeeds, so an interrupted or failed run never leaves a model
+or a picture that looks complete; a successful run removes an earlier run's preview file that it did not
+write when it replaces that run (``preview=False``, no ``trimesh``), so no preview shows another model.
+Finished results are kept: a run into an ``out_dir`` that holds ``summary.json`` or ``sparse/0`` is refused
+before anything changes, unless ``overwrite``; then the earlier model, its previews, ``database.db`` and
+``pairs.txt`` stay until the new ones are complete (the new database and pairs list are written as
+``database.db.new`` / ``pairs.txt.new`` and moved in at the end), so a failed ``overwrite`` run leaves the
+earlier model intact. A run into an ``out_dir`` with a match cache and no model (an interrupted
 run) resumes: it says so on stderr and matches only the pairs that the cache does not hold for the images'
 present contents. Nothing in ``out_dir`` that the tool does not write is removed.
 """
@@ -33,7 +37,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from spider_jax.io import atomic_write_json
+from spider_jax.io import atomic_write_bytes, atomic_write_json
 from spider_jax.sfm import CalibrationError
 from spider_jax.sfm.cache import MatchCache
 from spider_jax.sfm.cameras import camera_groups
@@ -43,6 +47,7 @@ from spider_jax.sfm.matching import cached_matches, match_pairs_to_cache
 from spider_jax.sfm.pairs import SiftVladDescriptor, SpiderGlobalDescriptor, make_pairs, parse_pairs_spec
 
 RESULTS = ("summary.json", "sparse/0")  # a finished run's; an earlier run's are kept unless overwrite
+PREVIEWS = ("preview.png", "scene.glb")  # written after sparse/0, before summary.json (preview=True)
 STAGED = ("database.db", "pairs.txt")  # written as NAME.new while an earlier model stays (overwrite)
 
 
@@ -76,6 +81,8 @@ class CalibrationOptions:
         without it such a run is refused and changes nothing). The match cache is reused (``rematch``: not).
       quiet: no progress bars, no notes (resuming, ...) and no COLMAP logging below errors on stderr;
         ``progress=False`` also silences COLMAP's logging.
+      preview: write ``preview.png`` and ``scene.glb`` (:mod:`spider_jax.sfm.preview`; the glb needs
+        ``trimesh``, else it is skipped with a warning).
     """
 
     pairs: str = "exhaustive"
@@ -99,6 +106,7 @@ class CalibrationOptions:
     mapper_options: tuple[str, ...] = ()
     overwrite: bool = False
     quiet: bool = False
+    preview: bool = True
 
 
 def default_cell(matcher_name: str, width: int, height: int) -> float:
@@ -203,6 +211,7 @@ def _run_stages(run: _Run) -> dict:
     rec, n_models = _mapping(run, db_path, ver, db)
     scores = _scores(run, rec) if run.opts.gt_dir is not None else None
     registered = _registered(run, rec, ver, db, db_path)
+    previews = _render_previews(run, rec, scores) if run.opts.preview else {}
     from spider_jax.sfm.mapping import write_model
 
     model_dir = write_model(rec, os.path.join(run.out_dir, "sparse"))
@@ -218,6 +227,7 @@ def _run_stages(run: _Run) -> dict:
     for name in STAGED if run.staged else ():  # this run's database and pairs replace the earlier ones
         if os.path.exists(_out_path(run, name)):
             os.replace(_out_path(run, name), os.path.join(run.out_dir, name))
+    summary["preview"] = _write_previews(run, previews)
     atomic_write_json(os.path.join(run.out_dir, "summary.json"), summary)  # last: the run is finished
     return summary
 
@@ -502,6 +512,38 @@ def _registered(run: _Run, rec, ver: dict, db: _Database, db_path: str) -> set[s
             f"[{ver['verified_pairs']} of {len(db.written)} matched pairs verified; the database is kept in {db_path}]"
         )
     return registered
+
+
+def _render_previews(run: _Run, rec, scores: dict | None) -> dict[str, bytes]:
+    """``{name: bytes}`` of :data:`PREVIEWS` (in memory: nothing in ``out_dir`` changes); without ``trimesh``
+    only ``preview.png``, and one warning line."""
+    from spider_jax.sfm import preview
+
+    with run.timed("preview"):
+        scene = preview.reconstruction_arrays(rec, seed=run.opts.seed)
+        caption = preview.caption_lines(len(scene.names), len(run.images), rec.num_points3D(),
+                                        float(rec.compute_mean_reprojection_error()),
+                                        scores["auc30"] if scores else None,
+                                        n_cameras=len(set(scene.camera_ids.tolist())))  # fmt: skip
+        files = {"preview.png": preview.png_bytes(preview.render_preview(scene, caption, seed=run.opts.seed))}
+        try:
+            files["scene.glb"] = preview.scene_glb(scene, seed=run.opts.seed)
+        except ImportError as e:
+            print(f"warning: scene.glb not written: {e.name or 'trimesh'} is not installed (pip install -e "
+                  "'.[sfm]'; --no-preview skips the previews)", file=sys.stderr, flush=True)  # fmt: skip
+    return files
+
+
+def _write_previews(run: _Run, files: dict[str, bytes]) -> list[str]:
+    """Write the rendered previews atomically; when this run replaces an earlier one (``overwrite``), a preview
+    that it did not render is removed (it shows the earlier model). Returns the names written."""
+    for name in PREVIEWS:
+        path = os.path.join(run.out_dir, name)
+        if name in files:
+            atomic_write_bytes(path, files[name])
+        elif run.staged and os.path.isfile(path) and not os.path.islink(path):  # beside an earlier run's model
+            os.remove(path)
+    return [name for name in PREVIEWS if name in files]
 
 
 def _summary(run: _Run, rec, registered: set[str], counts: dict, cells: list[float]) -> dict:
