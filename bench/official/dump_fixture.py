@@ -1,7 +1,8 @@
 """Dump a parity fixture from the OFFICIAL PyTorch SPIDER code, as ../shared/fixtures/README.md describes.
 
     $DEST/venv/bin/python bench/official/dump_fixture.py OUT.npz --size1 64x96 --size2 64x80 \
-        [--seed1 11 --seed2 12] [--model micro|tiny] [--images-from FIXTURE.npz] [--threads 2]
+        [--seed1 11 --seed2 12] [--model micro|tiny] [--images-from FIXTURE.npz] [--threads 2] \
+        [--res high --fine-size1 128x192 --fine-size2 128x160]
 
 Our own code (not the official one): it runs inside the venv that bench/official/setup.sh builds and
 imports the official sources that setup.sh extracted (``${OFFICIAL_SRC:-$DEST/src}``). Nothing of the
@@ -27,6 +28,9 @@ official code is written into the fixture but its outputs.
   ``post/*``: ``match`` (``match12``; ``match21_inverse`` with ``inverse=True``), mast3r's
   ``extract_correspondences`` (subsample 8, 16) and ``fast_reciprocal_NNs`` (order (1, 2), subsample 8, 4)
   exactly as ``spider.benchmarks`` calls them on CPU.
+- ``--res high --fine-size1 HxW --fine-size2 HxW``: also ``high/*``, the high-resolution path of
+  ``spider.benchmarks.spider_two_match_path`` (:func:`record_high`) on fine images whose bicubic downscales
+  are the ``--size1/2`` images; bench/official/README.md lists its arrays and its three departures.
 """
 
 from __future__ import annotations
@@ -35,6 +39,7 @@ import argparse
 import json
 import math
 import os
+import re
 import sys
 import time
 import types
@@ -211,7 +216,14 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--detail", choices=("full", "min"), default="full",
                     help="min: only inputs, encoder/decoder out, feat16, vgg scales, sym/* and post/* (a small file; "
-                    "warp/out and desc_head*/out equal sym/corresps12 and sym/res11|res21, checked)")  # fmt: skip
+                    "warp/out and desc_head*/out equal sym/corresps12 and sym/res11|res21, checked); with --res "
+                    "high also without the VGG scales and descriptor vectors (desc_conf and matches stay)")  # fmt: skip
+    ap.add_argument("--res", choices=("low", "high"), default="low",
+                    help="high: also the high-resolution path (two_symmetric_inference_upsample, match_upsample, "
+                    "the crop pairs of coarse_to_fine) on fine images of --fine-size1/2, the --size1/2 images being "
+                    "their bicubic downscales")  # fmt: skip
+    ap.add_argument("--fine-size1", default="128x192", help="HxW of fine image 1 (--res high)")
+    ap.add_argument("--fine-size2", default="128x160", help="HxW of fine image 2 (--res high)")
     ap.add_argument("--micro-manifest", default=os.path.join(REPO, "tests", "data", "micro.json"))
     return ap.parse_args(argv)
 
@@ -257,6 +269,10 @@ def load_views(args, official, arrays: dict):
         src = np.load(args.images_from)
         imgs = [src["input/img1_uint8"], src["input/img2_uint8"]]
         seeds = [None, None]
+    elif args.res == "high":  # the coarse images are the fine ones downscaled, as the official resize does
+        seeds = [args.seed1, args.seed2]
+        fine = fine_images(args)
+        imgs = [np.asarray(PIL.Image.fromarray(f).resize((w, h), PIL.Image.BICUBIC)) for f, (h, w) in zip(fine, sizes)]
     else:
         seeds = [args.seed1, args.seed2]
         imgs = [make_image(np, h, w, s) for (h, w), s in zip(sizes, seeds)]
@@ -270,6 +286,39 @@ def load_views(args, official, arrays: dict):
         arrays[f"input/true_shape{i + 1}"] = views[-1]["true_shape"].numpy()
     view1, view2 = official.collate_with_cat([(views[0], views[1])])
     return view1, view2, imgs, seeds
+
+
+def fine_images(args) -> list:
+    """The fine uint8 images of ``--res high``: ``input/fine/img*_uint8`` of ``--images-from``, else made from
+    the seeds at ``--fine-size1/2``."""
+    import numpy as np
+
+    if args.images_from:
+        src = np.load(args.images_from)
+        return [src["input/fine/img1_uint8"], src["input/fine/img2_uint8"]]
+    sizes = [tuple(int(v) for v in s.lower().split("x")) for s in (args.fine_size1, args.fine_size2)]
+    return [make_image(np, h, w, s) for (h, w), s in zip(sizes, (args.seed1, args.seed2))]
+
+
+def load_fine_views(args, official, arrays: dict):
+    """``(fine_view1, fine_view2)`` of ``--res high``, normalised and collated as :func:`load_views`'s; the
+    inputs go to ``arrays`` (``input/fine/*``), with ``input/fine/crop_maxdim``: the crop windows' long side,
+    the coarse images' long side (as the official 512 for its coarse size 512)."""
+    import numpy as np
+    import PIL.Image
+    import torch
+
+    views = []
+    for i, im in enumerate(fine_images(args)):
+        pil = PIL.Image.fromarray(im)
+        views.append(dict(img=official.ImgNorm(pil)[None], true_shape=torch.from_numpy(np.int32([pil.size[::-1]])),
+                          idx=i, instance=str(i)))  # fmt: skip
+        arrays[f"input/fine/img{i + 1}_uint8"] = im
+        arrays[f"input/fine/img{i + 1}"] = views[-1]["img"].numpy()
+        arrays[f"input/fine/true_shape{i + 1}"] = views[-1]["true_shape"].numpy()
+    coarse = [arrays[f"input/img{i}_uint8"].shape[:2] for i in (1, 2)]
+    arrays["input/fine/crop_maxdim"] = np.int64(max(max(c) for c in coarse))
+    return official.collate_with_cat([(views[0], views[1])])
 
 
 def hooked_forward(model, view1, view2):
@@ -401,9 +450,133 @@ def record_post(P: str, c12, c21, res, official, arrays: dict) -> None:
         arrays[p + "xy1"], arrays[p + "xy2"] = np.asarray(xy1).astype(np.int64), np.asarray(xy2).astype(np.int64)
 
 
-def dump_mode(mode: str, model, weights: dict, views: tuple, official, arrays: dict, checks: dict) -> None:
+def crop(img, cell):
+    """Stand-in for ``mast3r.inference.crop``, which ``spider/inference.py`` imports and mast3r @ f5209af lacks
+    (spec §9.4): the window at native resolution and its translation back to the image (MASt3R's later
+    ``crop``)."""
+    import torch
+
+    to_orig = torch.eye(3, device=img.device)
+    to_orig[:2, -1] = torch.tensor(cell[:2])
+    return img[cell[1] : cell[3], cell[0] : cell[2]], to_orig
+
+
+def crop_resolution(official, h: int, w: int, maxdim: int) -> list:
+    """``get_HW_resolution(h, w, 512)`` (the official forced crop resolution), for a smaller ``maxdim`` the
+    same table entry scaled: long side ``maxdim``, short side floored to a multiple of 16 (at least 16)."""
+    res = official.get_HW_resolution(h, w, maxdim=512, patchsize=16)
+    if maxdim == 512:
+        return res
+    long, short = max(res), min(res)
+    short = max(16, maxdim * short // long // 16 * 16)
+    return [maxdim, short] if res[0] == long else [short, maxdim]
+
+
+def crop_views(official, fine_views, cells: list, resolutions: list) -> list:
+    """The query / map crop views of ``coarse_to_fine`` for window pairs ``cells`` (official code, the crop
+    stand-in above)."""
+    import numpy as np
+    import torch
+
+    out = []
+    for k, (view, res) in enumerate(zip(fine_views, resolutions)):
+        big = view["img"][0].permute(1, 2, 0)
+        crops, to_orig = zip(*[crop(big, c[k]) for c in cells])
+        crops = torch.stack(crops)
+        out.append(dict(img=crops.permute(0, 3, 1, 2), instance=[str(k + 1)] * len(crops),
+                        true_shape=torch.from_numpy(np.int32(res)).unsqueeze(0).repeat(len(crops), 1),
+                        to_orig=torch.stack(to_orig)))  # fmt: skip
+    return out
+
+
+def record_crops(P: str, model, fine_views, kpts, official, arrays: dict) -> None:
+    """``coarse_to_fine`` of ``spider/inference.py`` with the crop windows' long side ``input/fine/crop_maxdim``
+    (512 in the official code): the window grids, the selected pairs in order, each pair's descriptors (one
+    order, ``onlyfm_forward``), its reciprocal matches (window pixels) and the merged matches. The crop pairs
+    run one at a time (``max_batch_size=1``): train-mode BatchNorm statistics per crop pair, as the port."""
+    import numpy as np
+    import torch
+
+    maxdim = int(arrays["input/fine/crop_maxdim"])
+    shapes = [tuple(int(v) for v in view["true_shape"][0]) for view in fine_views]
+    res = [crop_resolution(official, h, w, maxdim) for h, w in shapes]
+    for k, ((h, w), r) in enumerate(zip(shapes, res)):
+        grid = official.c2f._make_overlapping_grid(h, w, maxdim, 0.5)
+        arrays[P + f"high/crops/grid{k + 1}"] = official.c2f._norm_windows(grid.astype(float), h, w, r).astype(np.int64)
+    bigs = [view["img"][0].permute(1, 2, 0) for view in fine_views]
+    pts = [kp.numpy() for kp in kpts]
+    pairs = official.c2f.select_pairs_of_crops(*bigs, *pts, maxdim=maxdim, overlap=0.5, forced_resolution=res)
+    cells = [(np.asarray(a), np.asarray(b)) for a, b, _ in pairs]
+    for k in (0, 1):
+        arrays[P + f"high/crops/cells{k + 1}"] = np.array([c[k] for c in cells], np.int64).reshape(-1, 4)
+    if not cells:  # the official fallback: the scaled coarse matches
+        arrays[P + "high/fine/xy1"], arrays[P + "high/fine/xy2"] = pts
+        return
+    qv, mv = crop_views(official, fine_views, cells, res)
+    out = official.crops_inference([qv, mv], model, "cpu", batch_size=1, verbose=False)
+    for k, pred in ((1, out["pred1"]), (2, out["pred2"])):
+        arrays[P + f"high/crops/desc{k}"] = npy(pred["desc"])
+        arrays[P + f"high/crops/desc_conf{k}"] = npy(pred["desc_conf"])
+    xy1, xy2, counts = [], [], []
+    for pp1, pp2 in zip(out["pred1"]["desc"], out["pred2"]["desc"]):
+        m2, m1 = official.fast_reciprocal_NNs(pp2, pp1, subsample_or_initxy1=8, device="cpu", dist="dot",
+                                              block_size=2**13)  # fmt: skip
+        xy1.append(np.asarray(m1, np.int64).reshape(-1, 2))
+        xy2.append(np.asarray(m2, np.int64).reshape(-1, 2))
+        counts.append(len(m1))
+    arrays[P + "high/crops/xy1"], arrays[P + "high/crops/xy2"] = np.concatenate(xy1), np.concatenate(xy2)
+    arrays[P + "high/crops/counts"] = np.array(counts, np.int64)
+    with torch.no_grad():
+        f1, f2, conf = official.fine_matching(qv, mv, model, "cpu", max_batch_size=1)
+    for name, v in (("xy1", f1), ("xy2", f2)):
+        v = npy(v)
+        assert np.array_equal(v, np.rint(v)), name  # window pixels plus integer window offsets
+        arrays[P + f"high/fine/{name}"] = np.rint(v).astype(np.int64)
+    arrays[P + "high/fine/conf"] = npy(conf)
+
+
+def record_high(P: str, model, views: tuple, fine_views: tuple, official, arrays: dict) -> None:
+    """The high-resolution path of one mode (``spider.benchmarks.spider_two_match_path`` with a fine size):
+    ``cnn1`` on the fine images, the upsample-mode warps of both directions, ``match_upsample`` and the crop
+    pairs (:func:`record_crops`)."""
+    import torch
+
+    rec = {}
+    encode = model._encode_image_pairs_upsample
+
+    def grab(*a):
+        rec["cnn1"] = encode(*a)
+        return rec["cnn1"]
+
+    model._encode_image_pairs_upsample = grab
+    try:
+        (low12, c12, low21, c21), res = official.two_symmetric_inference_upsample(model, *views, *fine_views, "cpu")
+    finally:
+        del model._encode_image_pairs_upsample
+    for k, feats in enumerate(rec["cnn1"]):
+        for s, f in zip((1, 2, 4, 8), feats):
+            arrays[P + f"high/vgg_warp/img{k + 1}/s{s}"] = npy(f)
+    put_corresps(arrays, P + "high/corresps12", c12)
+    put_corresps(arrays, P + "high/corresps21", c21)
+    for name, c, low, inv in (("match12", c12, low12, False), ("match21_inverse", c21, low21, True)):
+        warp, cert = official.match_upsample(c, low, inverse=inv)
+        arrays[P + f"high/{name}/warp"], arrays[P + f"high/{name}/certainty"] = npy(warp), npy(cert)
+    # the coarse descriptor matches (stride 8) scaled to the fine images, as spider_two_match_path
+    pts1, pts2, _ = official.extract_correspondences([r["desc"][0] for r in res], [r["desc_conf"][0] for r in res],
+                                                     device="cpu", subsample=8)  # fmt: skip
+    kpts = []
+    for pts, view, fine in zip((pts1, pts2), views, fine_views):
+        (hc, wc), (hf, wf) = view["true_shape"][0], fine["true_shape"][0]
+        kpts.append(torch.stack(((wf / wc) * pts[..., 0], (hf / hc) * pts[..., 1]), -1))
+    arrays[P + "high/coarse/kpts1"], arrays[P + "high/coarse/kpts2"] = npy(kpts[0]), npy(kpts[1])
+    record_crops(P, model, fine_views, kpts, official, arrays)
+
+
+def dump_mode(mode: str, model, weights: dict, views: tuple, official, arrays: dict, checks: dict,
+              fine_views=None) -> None:  # fmt: skip
     """Every array of one BatchNorm mode (``eval``: ``model.eval()``; ``official``: ``model.train()``), each
-    run from freshly loaded weights (train-mode BN updates the running stats)."""
+    run from freshly loaded weights (train-mode BN updates the running stats); with ``fine_views`` also the
+    high-resolution path (:func:`record_high`)."""
     import numpy as np
 
     P = mode + "/"
@@ -425,6 +598,10 @@ def dump_mode(mode: str, model, weights: dict, views: tuple, official, arrays: d
     (c12, c21), res = official.two_symmetric_inference(model, *views, "cpu")
     record_sym(P, c12, c21, res, arrays, checks)
     record_post(P, c12, c21, res, official, arrays)
+    if fine_views is not None:  # the high-resolution path, from freshly loaded weights
+        model.load_state_dict(weights)
+        model.eval() if mode == "eval" else model.train()
+        record_high(P, model, views, fine_views, official, arrays)
 
 
 def write_fixture(args, arrays: dict, checks: dict, info: dict) -> None:
@@ -437,6 +614,13 @@ def write_fixture(args, arrays: dict, checks: dict, info: dict) -> None:
     if args.detail == "min":
         drop = ("/patch_embed/", "/block", "/warp/", "/desc_head", "/decoder/embed/")
         arrays = {k: v for k, v in arrays.items() if k.startswith("input/") or not any(d in k for d in drop)}
+    if args.detail == "min" and args.res == "high":
+        # descriptor vectors are checked through the exact matches; high/match*/warp holds the scale-1 flows
+        drop = ("/vgg_warp/", "/vgg_desc/", "/crops/desc1", "/crops/desc2")
+        flow1 = re.compile(r"/high/corresps\d+/s1/flow$")
+        arrays = {
+            k: v for k, v in arrays.items() if not (any(d in k for d in drop) or k.endswith("/desc") or flow1.search(k))
+        }
     for k, v in arrays.items():
         if np.issubdtype(v.dtype, np.floating):
             assert np.isfinite(v).all(), k
@@ -471,6 +655,14 @@ def write_fixture(args, arrays: dict, checks: dict, info: dict) -> None:
     }
     if args.model == "micro":
         meta["micro_overrides"] = MICRO_OVERRIDES
+    if args.res == "high":
+        meta["high"] = {
+            "fine": {f"img{i}": list(arrays[f"input/fine/img{i}_uint8"].shape[:2]) for i in (1, 2)},
+            "crop_maxdim": int(arrays["input/fine/crop_maxdim"]),
+            "coarse_images": "the fine images downscaled (Pillow bicubic)" if not args.images_from else None,
+            "crops": "coarse_to_fine with crop windows of long side crop_maxdim (official: 512, as its coarse "
+            "size), mast3r.inference.crop replaced by a stand-in (spec 9.4), crop pairs run one at a time",
+        }
     with open(out[:-4] + ".json", "w") as f:
         json.dump(meta, f, indent=0)
     print(f"wrote {out} ({len(arrays)} arrays, {os.path.getsize(out) / 1e6:.2f} MB); checks {checks}")
@@ -488,9 +680,11 @@ def main(argv=None) -> int:
     import torch.nn as nn
 
     torch.set_num_threads(args.threads)
-    from spider.inference import two_symmetric_inference
+    from spider.inference import crops_inference, fine_matching, two_symmetric_inference
+    from spider.inference import two_symmetric_inference_upsample  # isort: skip
 
     # isort: split
+    import mast3r.utils.coarse_to_fine as c2f
     from dust3r.utils.device import collate_with_cat
     from mast3r.cloud_opt.sparse_ga import extract_correspondences
     from mast3r.fast_nn import fast_reciprocal_NNs
@@ -500,19 +694,23 @@ def main(argv=None) -> int:
         import kornia  # noqa: F401
     except ImportError:  # spider.utils.utils imports it at module level; only a pose helper uses it
         sys.modules["kornia"] = types.ModuleType("kornia")
-    from spider.utils.utils import match
+    from dust3r_visloc.datasets.utils import get_HW_resolution
+    from spider.utils.utils import match, match_upsample
 
     official = types.SimpleNamespace(
         two_symmetric_inference=two_symmetric_inference, collate_with_cat=collate_with_cat, ImgNorm=ImgNorm,
         extract_correspondences=extract_correspondences, fast_reciprocal_NNs=fast_reciprocal_NNs, match=match,
+        two_symmetric_inference_upsample=two_symmetric_inference_upsample, match_upsample=match_upsample, c2f=c2f,
+        crops_inference=crops_inference, fine_matching=fine_matching, get_HW_resolution=get_HW_resolution,
     )  # fmt: skip
     t0 = time.perf_counter()
     model, config, manifest, kinds, weights = build_model(args, torch, nn, np)
     arrays: dict = {}
     view1, view2, imgs, seeds = load_views(args, official, arrays)
+    fine_views = load_fine_views(args, official, arrays) if args.res == "high" else None
     checks: dict = {}
     for mode in ("eval", "official"):
-        dump_mode(mode, model, weights, (view1, view2), official, arrays, checks)
+        dump_mode(mode, model, weights, (view1, view2), official, arrays, checks, fine_views)
     info = dict(config=config, imgs=imgs, seeds=seeds, t0=t0, manifest=manifest, kinds=kinds)
     write_fixture(args, arrays, checks, info | {"torch_version": torch.__version__})
     return 0
