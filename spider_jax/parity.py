@@ -40,7 +40,9 @@ planted errors, where our extra noise comes from): docs/PARITY.md, "Measurements
 
 ``--measure-noise`` (maintainers only; it refuses files other than the shared fixtures' names) measures
 and stores a shared fixture's ``(e_ref, e_ours)``. The ``post/*`` arrays (:func:`post_arrays`) are
-recomputed from *our* both-orders outputs, so they test the whole chain.
+recomputed from *our* both-orders outputs, so they test the whole chain. So are a ``--res high`` fixture's
+``high/*`` arrays (:func:`high_arrays`): our fine-size warps seeded by our 512 pass, and our crop pairs
+seeded by our coarse matches; crop windows, pairs and matches are integers and must agree exactly.
 """
 
 from __future__ import annotations
@@ -324,6 +326,87 @@ def post_arrays(both: BothOrders) -> dict:
     return o
 
 
+def _fine_inputs(arrays: dict, dtype) -> tuple:
+    """The fine images (NHWC, ``dtype``), their ``(H, W)`` and the crop windows' long side of a ``--res high``
+    fixture (``input/fine/*``)."""
+    imgs = [np.transpose(arrays[f"input/fine/img{i}"], (0, 2, 3, 1)).astype(dtype) for i in (1, 2)]
+    return imgs, [im.shape[1:3] for im in imgs], int(arrays["input/fine/crop_maxdim"])
+
+
+def _fine_cnn1(model, img0, img1) -> list:
+    """``cnn1`` on the fine images as :meth:`SPIDER.refine_highres` runs it (same-size images as one batch,
+    official-mode statistics pooled over the pair, as the official ``_encode_image_pairs_upsample``)."""
+    if img0.shape == img1.shape:
+        feats = nnx.jit(lambda m, x: m.cnn1(x, 2))(model, np.concatenate([img0, img1]))
+        return [[np.asarray(f)[k : k + 1] for f in feats] for k in (0, 1)]
+    return [[np.asarray(f) for f in nnx.jit(lambda m, x: m.cnn1(x))(model, img)] for img in (img0, img1)]
+
+
+def high_arrays(model, arrays: dict, both: BothOrders, dtype=np.float32) -> dict:
+    """Our high-resolution path (``res='high'``) under a ``--res high`` fixture's ``high/*`` names, seeded by
+    ``both`` (our low-resolution pass of the fixture's coarse images): ``cnn1`` on the fine images, the
+    upsample-mode warps of both directions (:meth:`SPIDER.refine_highres`), ``match_single`` with the
+    low-resolution scale-16 certainty, and the crop pairs (:func:`crop_arrays`) seeded by our stride-8 coarse
+    descriptor matches scaled to the fine images."""
+    (img0, img1), shapes, maxdim = _fine_inputs(arrays, dtype)
+    o: dict = {}
+    for k, feats in enumerate(_fine_cnn1(model, img0, img1), start=1):
+        for s, f in zip((1, 2, 4, 8), feats):
+            o[f"high/vgg_warp/img{k}/s{s}"] = _tokens(f)
+    seeds = [{k: c[1][k] for k in ("flow", "certainty")} for c in (both.warp_0to1, both.warp_1to0)]
+    refine = nnx.jit(lambda m, a, b, s0, s1: m.refine_highres(a, b, s0, s1))
+    c01, c10 = jax.device_get(refine(model, img0, img1, *seeds))
+    for name, c, low, inverse in (("12", c01, both.warp_0to1, False), ("21", c10, both.warp_1to0, True)):
+        _warp_arrays(f"high/corresps{name}", c, o)
+        warp, cert = match_single(c[1]["flow"], c[1]["certainty"], low[16]["certainty"], inverse=inverse)
+        m = "match12" if name == "12" else "match21_inverse"
+        o[f"high/{m}/warp"], o[f"high/{m}/certainty"] = np.asarray(warp[0]), np.asarray(cert[0])
+    orders = (both.desc0_0to1, both.desc1_0to1, both.desc0_1to0, both.desc1_1to0)
+    xy0, xy1, _ = extract_correspondences(
+        *(np.asarray(r[k][0]) for k in ("desc", "desc_conf") for r in orders), subsample=8
+    )
+    coarse = [np.asarray(r["desc"]).shape[1:3] for r in orders[:2]]
+    for k, (xy, (hc, wc), (hf, wf)) in enumerate(zip((xy0, xy1), coarse, shapes), start=1):
+        o[f"high/coarse/kpts{k}"] = np.stack([np.float32(wf / wc) * xy[:, 0], np.float32(hf / hc) * xy[:, 1]], -1)
+    o.update(crop_arrays(model, (img0[0], img1[0]), (o["high/coarse/kpts1"], o["high/coarse/kpts2"]), maxdim))
+    return o
+
+
+def crop_arrays(model, bigs: tuple, kpts: tuple, maxdim: int) -> dict:
+    """The crop pairs of ``res='high'`` under the fixture's ``high/crops/*`` and ``high/fine/*`` names: the
+    window grids of both fine images ``bigs`` (``[H, W, 3]``), the window pairs that coarse matches ``kpts``
+    select (:func:`~spider_jax.matching.crops.select_crop_pairs`, in greedy order), the descriptor heads on each
+    pair (one order), each pair's reciprocal matches (window pixels, seeds in image 1's window) and the merged
+    matches of :func:`spider_jax.inference.crop_pair_matches` (the path ``SpiderMatcher`` runs)."""
+    from spider_jax import inference
+    from spider_jax.matching import crops
+
+    shapes, p, o = [b.shape[:2] for b in bigs], model.cfg.patch_size, {}
+    for k, shape in enumerate(shapes, start=1):
+        size = crops.crop_resolution(*shape, maxdim, p)
+        o[f"high/crops/grid{k}"] = crops.fit_windows(crops.window_grid(*shape, maxdim, 0.5), *shape, size)
+    cells = crops.select_crop_pairs(*shapes, *kpts, maxdim, patch=p)
+    o["high/crops/cells1"], o["high/crops/cells2"] = cells
+    if not len(cells[0]):
+        o["high/fine/xy1"], o["high/fine/xy2"] = kpts
+        return o
+    cut = [np.stack([crops.cut(b, c) for c in cs]) for b, cs in zip(bigs, cells)]
+    d0, q0, d1, q1 = inference.crop_descriptors(model, *cut)
+    o["high/crops/desc1"], o["high/crops/desc_conf1"], o["high/crops/desc2"], o["high/crops/desc_conf2"] = (
+        d0,
+        q0,
+        d1,
+        q1,
+    )
+    pairs = [fast_reciprocal_nns(d1[k], d0[k], subsample=8) for k in range(len(d0))]
+    o["high/crops/xy1"] = np.concatenate([x0 for _, x0 in pairs])
+    o["high/crops/xy2"] = np.concatenate([x1 for x1, _ in pairs])
+    o["high/crops/counts"] = np.array([len(x0) for _, x0 in pairs], np.int64)
+    (m0, m1, conf), _ = inference.crop_pair_matches(model, *bigs, *kpts, maxdim)
+    o["high/fine/xy1"], o["high/fine/xy2"], o["high/fine/conf"] = m0, m1, conf
+    return o
+
+
 def compare(ref: np.ndarray, ours: np.ndarray):
     """``(max_abs, rel)`` with ``rel = max_abs / max|ref|``; integers must match exactly."""
     if ref.shape != ours.shape:
@@ -340,7 +423,8 @@ def run_mode(model, arrays: dict, mode: str, dtype=np.float32):
     img0 = np.transpose(arrays["input/img1"], (0, 2, 3, 1)).astype(dtype)
     img1 = np.transpose(arrays["input/img2"], (0, 2, 3, 1)).astype(dtype)
     both = jax.device_get(nnx.jit(lambda m, a, b: m.both_orders(a, b, collect=True))(model, img0, img1))
-    return {**ours_by_fixture_name(first_order(both), both), **post_arrays(both)}
+    high = high_arrays(model, arrays, both, dtype) if "input/fine/img1" in arrays else {}
+    return {**ours_by_fixture_name(first_order(both), both), **post_arrays(both), **high}
 
 
 def first_order(both: BothOrders) -> dict:

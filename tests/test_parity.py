@@ -119,3 +119,40 @@ def test_planted_errors_fail_exactly_there(cached_runs, tmp_path, capsys):
     out = capsys.readouterr().out
     assert _failures(out) == set(planted), out
     assert _tolerances(out) == faithful
+
+
+HIGH = DATA / "micro_high_48x64_64x48.npz"
+
+
+def test_high_res_official_dump_passes_both_modes(cached_runs, capsys):
+    """``tests/data/micro_high_48x64_64x48``: ``dump_fixture.py --res high`` (coarse 48x64 + 64x48, fine
+    96x128 + 128x96, crop windows of long side 64, several crop pairs in each mode). Every ``high/*`` array is
+    compared; the crop windows, the selected pairs (in order) and the crop matches exactly."""
+    arrays = np.load(HIGH)
+    assert all(len(arrays[f"{m}/high/crops/cells1"]) >= 2 for m in parity.MODES)
+    assert parity.main([str(HIGH), "-v"]) == 0
+    out = capsys.readouterr().out
+    compared = set(re.findall(r"^ok   (\S+)", out, flags=re.M))
+    high = {k for k in arrays if "/high/" in k}
+    assert high <= compared, sorted(high - compared)
+    for m in parity.MODES:
+        for name in ("crops/grid1", "crops/grid2", "crops/cells1", "crops/cells2", "crops/xy1", "fine/xy2"):
+            assert re.search(rf"^ok   {m}/high/{name}\s.* rel=0\.000e\+00 tol=0\.0e\+00", out, flags=re.M), name
+
+
+def test_high_res_planted_errors_fail_exactly_there(cached_runs, tmp_path, capsys):
+    """A crop window of image 1 shifted by one pixel, and an upsample-mode flow (scale 2, image 1 -> 2) moved by
+    about twice its tolerance at three positions: exactly those two arrays fail."""
+    assert parity.main([str(HIGH), "--mode", "official", "-v"]) == 0
+    faithful = _tolerances(capsys.readouterr().out)
+    flow = "official/high/corresps12/s2/flow"
+    bad = plant(HIGH, tmp_path, {flow: 2 * float(faithful[flow])})
+    arrays = dict(np.load(bad))
+    cells = arrays["official/high/crops/cells1"].copy()
+    cells[0, [0, 2]] += 1
+    arrays["official/high/crops/cells1"] = cells
+    np.savez_compressed(bad, **arrays)
+    assert parity.main([str(bad), "--mode", "official", "-v"]) == 1
+    out = capsys.readouterr().out
+    assert _failures(out) == {flow, "official/high/crops/cells1"}, out
+    assert _tolerances(out) == faithful
