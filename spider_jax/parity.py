@@ -60,8 +60,10 @@ import jax
 import numpy as np
 from flax import nnx
 
+from spider_jax import inference
 from spider_jax.config import config_from_meta
 from spider_jax.fixtures import fixture_model
+from spider_jax.matching import crops
 from spider_jax.matching.dense import match_single
 from spider_jax.matching.reciprocal import extract_correspondences, fast_reciprocal_nns
 from spider_jax.models.spider import BothOrders
@@ -378,9 +380,6 @@ def crop_arrays(model, bigs: tuple, kpts: tuple, maxdim: int) -> dict:
     select (:func:`~spider_jax.matching.crops.select_crop_pairs`, in greedy order), the descriptor heads on each
     pair (one order), each pair's reciprocal matches (window pixels, seeds in image 1's window) and the merged
     matches of :func:`spider_jax.inference.crop_pair_matches` (the path ``SpiderMatcher`` runs)."""
-    from spider_jax import inference
-    from spider_jax.matching import crops
-
     shapes, p, o = [b.shape[:2] for b in bigs], model.cfg.patch_size, {}
     for k, shape in enumerate(shapes, start=1):
         size = crops.crop_resolution(*shape, maxdim, p)
@@ -392,12 +391,8 @@ def crop_arrays(model, bigs: tuple, kpts: tuple, maxdim: int) -> dict:
         return o
     cut = [np.stack([crops.cut(b, c) for c in cs]) for b, cs in zip(bigs, cells)]
     d0, q0, d1, q1 = inference.crop_descriptors(model, *cut)
-    o["high/crops/desc1"], o["high/crops/desc_conf1"], o["high/crops/desc2"], o["high/crops/desc_conf2"] = (
-        d0,
-        q0,
-        d1,
-        q1,
-    )
+    for k, (d, q) in enumerate(((d0, q0), (d1, q1)), start=1):
+        o[f"high/crops/desc{k}"], o[f"high/crops/desc_conf{k}"] = d, q
     pairs = [fast_reciprocal_nns(d1[k], d0[k], subsample=8) for k in range(len(d0))]
     o["high/crops/xy1"] = np.concatenate([x0 for _, x0 in pairs])
     o["high/crops/xy2"] = np.concatenate([x1 for x1, _ in pairs])
