@@ -131,7 +131,7 @@ def test_high_res_official_dump_passes_both_modes(cached_runs, capsys):
     compared; the crop windows, the selected pairs (in order) and the crop matches exactly."""
     arrays = np.load(HIGH)
     assert all(len(arrays[f"{m}/high/crops/cells1"]) >= 2 for m in parity.MODES)
-    assert parity.main([str(HIGH), "-v"]) == 0
+    assert parity_cli.main([str(HIGH), "-v"]) == 0
     out = capsys.readouterr().out
     compared = set(re.findall(r"^ok   (\S+)", out, flags=re.M))
     high = {k for k in arrays if "/high/" in k}
@@ -144,7 +144,7 @@ def test_high_res_official_dump_passes_both_modes(cached_runs, capsys):
 def test_high_res_planted_errors_fail_exactly_there(cached_runs, tmp_path, capsys):
     """A crop window of image 1 shifted by one pixel, and an upsample-mode flow (scale 2, image 1 -> 2) moved by
     about twice its tolerance at three positions: exactly those two arrays fail."""
-    assert parity.main([str(HIGH), "--mode", "official", "-v"]) == 0
+    assert parity_cli.main([str(HIGH), "--mode", "official", "-v"]) == 0
     faithful = _tolerances(capsys.readouterr().out)
     flow = "official/high/corresps12/s2/flow"
     bad = plant(HIGH, tmp_path, {flow: 2 * float(faithful[flow])})
@@ -153,7 +153,7 @@ def test_high_res_planted_errors_fail_exactly_there(cached_runs, tmp_path, capsy
     cells[0, [0, 2]] += 1
     arrays["official/high/crops/cells1"] = cells
     np.savez_compressed(bad, **arrays)
-    assert parity.main([str(bad), "--mode", "official", "-v"]) == 1
+    assert parity_cli.main([str(bad), "--mode", "official", "-v"]) == 1
     out = capsys.readouterr().out
     assert _failures(out) == {flow, "official/high/crops/cells1"}, out
     assert _tolerances(out) == faithful
