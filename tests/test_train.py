@@ -176,7 +176,7 @@ def test_non_finite_step_stops_before_saving(tmp_path, monkeypatch):
     assert os.listdir(tmp_path / "checkpoints") == ["2"]
 
 
-@pytest.mark.parametrize("name", ["warp_head", "desc_head", "warp_head_tiny", "desc_head_tiny"])
+@pytest.mark.parametrize("name", ["warp_head", "desc_head", "warp_head_tiny", "desc_head_tiny", "full_finetune"])
 def test_config_json_roundtrip(name):
     """A workdir's config.json reads back into the same TrainConfig (bench/real_pair_eval.py uses it)."""
     cfg = configs.load(name)
@@ -292,7 +292,9 @@ def test_warp_loss_settings_are_part_of_the_config():
 def test_configs_load_by_name_from_the_package(tmp_path):
     """Every config is a module of the installed package (``spider_jax.configs``), found by name through the
     import system rather than a path next to a checkout; a ``.py`` path anywhere loads the same way."""
-    assert set(configs.names()) == {"warp_head", "desc_head", "warp_head_tiny", "desc_head_tiny"}
+    assert set(configs.names()) == {
+        *("warp_head", "desc_head", "warp_head_tiny", "desc_head_tiny", "full_finetune", "full_finetune_tiny")
+    }
     for name in configs.names():
         assert isinstance(configs.load(name), TrainConfig)
         assert sys.modules[f"spider_jax.configs.{name}"].__name__ == f"spider_jax.configs.{name}"
@@ -310,12 +312,13 @@ def test_every_config_builds_its_train_state(name):
     """``jax.eval_shape`` of the fresh train state (model, optimizer state) of every packaged config."""
     cfg = configs.load(name)
     graphdef, abstract = abstract_model(cfg.model)
-    tx = make_optimizer(cfg.optim, cfg.steps)
+    tx = make_optimizer(cfg.optim, cfg.steps, cfg.train_backbone)
     state = jax.eval_shape(lambda s: init_state(nnx.merge(graphdef, s), cfg, tx)[2], abstract)
     assert set(state) == {"step", "params", "opt_state", "batch_stats", "frozen"}
     n_params = sum(x.size for x in jax.tree.leaves(state["params"]))
     n_all = sum(x.size for x in jax.tree.leaves(abstract))
-    assert 0 < n_params < n_all  # the frozen backbone is not trained
+    assert 0 < n_params < n_all  # the other head (and a frozen backbone) is not trained
+    assert ("backbone" in state["params"]) == bool(cfg.train_backbone)
 
 
 @pytest.mark.xla_level0

@@ -126,7 +126,7 @@ def lower_train(cfg, devices, mesh_spec: str, batch: int, size, *, shard_backbon
     from spider_jax.train.trainer import build_model
 
     mesh = meshes.make_mesh(mesh_spec, devices=devices)
-    tx = make_optimizer(cfg.optim, cfg.steps)
+    tx = make_optimizer(cfg.optim, cfg.steps, cfg.train_backbone)
     graphdefs = {}
 
     def init():

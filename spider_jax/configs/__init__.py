@@ -2,8 +2,8 @@
 their look-up, :func:`load` / :func:`names`.
 
 ``train.py --config NAME`` (and ``python -m spider_jax.aot --config NAME``) takes a module name of this package
-(:func:`names`: ``warp_head``, ``desc_head``, ``warp_head_tiny``, ``desc_head_tiny``) or a path to any ``.py``
-file with a ``get_config()``.
+(:func:`names`: ``warp_head``, ``desc_head``, ``warp_head_tiny``, ``desc_head_tiny``, ``full_finetune``,
+``full_finetune_tiny``) or a path to any ``.py`` file with a ``get_config()``.
 """
 
 from __future__ import annotations

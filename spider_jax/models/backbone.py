@@ -98,8 +98,16 @@ def features16(enc, dec, grid):
     return jnp.concatenate([enc, dec], -1).reshape(enc.shape[0], *grid, -1)
 
 
+# The backbone's trainable parts (``TrainConfig.train_backbone``): part -> its submodules.
+BACKBONE_PARTS = {
+    "encoder": ("patch_embed", "enc_blocks", "enc_norm"),
+    "decoder": ("decoder_embed", "dec_blocks", "dec_blocks2", "dec_norm"),
+}
+
+
 class Backbone(nnx.Module):
-    """Frozen CroCo/MASt3R ViT: ``encode`` one image batch, ``decode`` a pair of token batches."""
+    """CroCo/MASt3R ViT: ``encode`` one image batch, ``decode`` a pair of token batches. ``remat``
+    recomputes each scanned encoder / decoder block in the backward pass (:mod:`spider_jax.models.policy`)."""
 
     def __init__(self, cfg: SpiderConfig, *, rngs: nnx.Rngs):
         self.cfg = cfg
@@ -117,6 +125,7 @@ class Backbone(nnx.Module):
         self.dec_blocks = make_stack(dec_block, cfg.dec_depth, rngs)
         self.dec_blocks2 = make_stack(dec_block, cfg.dec_depth, rngs)
         self.dec_norm = _ln(cfg.dec_dim, rngs)
+        self.remat = False
 
     def _rope(self, grid_hw, dim: int, heads: int):
         return rope_tables(*grid_hw, dim // heads, self.cfg.rope_base)
@@ -127,7 +136,8 @@ class Backbone(nnx.Module):
         b, gh, gw, c = x.shape
         tokens = x.reshape(b, gh * gw, c)
         rope = self._rope((gh, gw), c, self.cfg.enc_heads)
-        out, per_block = scan_stack(self.enc_blocks, lambda blk, t: blk(t, rope), tokens, collect=collect)
+        out, per_block = scan_stack(self.enc_blocks, lambda blk, t: blk(t, rope), tokens, collect=collect,
+                                     remat=self.remat)  # fmt: skip
         return {"patch_tokens": tokens, "out": self.enc_norm(out), "blocks": per_block}
 
     def decode(self, enc0, enc1, grid0, grid1, *, collect: bool = False):
@@ -146,5 +156,5 @@ class Backbone(nnx.Module):
             x0, x1 = carry
             return blocks[0](x0, x1, rope0, rope1), blocks[1](x1, x0, rope1, rope0)
 
-        (d0, d1), per_block = scan_stack(pair, step, (f0, f1), collect=collect)
+        (d0, d1), per_block = scan_stack(pair, step, (f0, f1), collect=collect, remat=self.remat)
         return {"embed": (f0, f1), "out": (self.dec_norm(d0), self.dec_norm(d1)), "blocks": per_block}

@@ -24,9 +24,12 @@ Rematerialisation (``set_remat``) trades compute for memory in the backward pass
            heads' bottleneck and fusion-gate blocks (``jax.checkpoint``, nothing saved inside a unit)
 ``full``   ``heads`` plus every conv + BatchNorm + ReLU layer of both VGG19-BN trunks (trained with the
            heads; only each layer's input is kept)
+``all``    ``full`` plus every scanned ViT block of the backbone (encoder and both decoders: only each
+           block's input is kept), for training the backbone (``TrainConfig.train_backbone``)
 =========  =============================================================================================
 
-The frozen backbone never has a backward pass (it is not differentiated), so it is never rematerialised.
+A frozen backbone has no backward pass (it is not differentiated), so only ``all`` rematerialises it, and
+only a trained one has anything to recompute.
 """
 
 from __future__ import annotations
@@ -34,13 +37,14 @@ from __future__ import annotations
 import jax.numpy as jnp
 from flax import nnx
 
+from spider_jax.models.backbone import Backbone
 from spider_jax.models.desc_head import FusionGate, ResidualBottleneck
 from spider_jax.models.layers import Conv2d
 from spider_jax.models.vgg import VGG19BN
 from spider_jax.models.warp_head import GP, ConvRefiner, EmbeddingDecoder, RefineBlock
 
 PRECISIONS = ("float32", "official", "bfloat16")
-REMATS = ("none", "heads", "full")
+REMATS = ("none", "heads", "full", "all")
 _BF16_PARTS = {
     "float32": (),
     "official": ("warp_head", "head1", "head2"),
@@ -50,6 +54,7 @@ _REMAT_TYPES = {
     "none": (),
     "heads": (ConvRefiner, RefineBlock, EmbeddingDecoder, ResidualBottleneck, FusionGate),
     "full": (ConvRefiner, RefineBlock, EmbeddingDecoder, ResidualBottleneck, FusionGate, VGG19BN),
+    "all": (ConvRefiner, RefineBlock, EmbeddingDecoder, ResidualBottleneck, FusionGate, VGG19BN, Backbone),
 }
 
 
@@ -125,7 +130,7 @@ def set_remat(model: nnx.Module, remat: str) -> None:
     """Apply a rematerialisation policy (module docstring) to a SPIDER model."""
     validate(remat=remat)
     for _, m in nnx.iter_graph(model):
-        if isinstance(m, _REMAT_TYPES["full"]):
+        if isinstance(m, _REMAT_TYPES["all"]):
             m.remat = isinstance(m, _REMAT_TYPES[remat])
 
 

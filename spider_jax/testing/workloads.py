@@ -120,7 +120,7 @@ def build_real(batch_size: int = 8, size_hw=(64, 64), steps: int = 2):
     data = DataConfig(sources=(source,), batch_size=batch_size, resolutions=(size_hw,))
     cfg = TrainConfig(head="warp", model=MICRO_MODEL, data=data, eval_source=source, steps=100,
                       optim=OptimConfig(lr=1e-3, warmup_steps=1))  # fmt: skip
-    tx = make_optimizer(cfg.optim, cfg.steps)
+    tx = make_optimizer(cfg.optim, cfg.steps, cfg.train_backbone)
     graphdef, _, state = init_state(SPIDER(MICRO_MODEL, rngs=nnx.Rngs(0)), cfg, tx)
     batches = fixed_batches(source, batch_size * steps, size_hw, batch_size)
     return make_train_step(graphdef, tx, cfg), state, batches

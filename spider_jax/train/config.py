@@ -17,6 +17,7 @@ from typing import Any
 from spider_jax.config import SpiderConfig
 from spider_jax.data.pipeline import DataConfig, SourceConfig
 from spider_jax.models import policy
+from spider_jax.models.backbone import BACKBONE_PARTS
 from spider_jax.models.spider import HEADS
 from spider_jax.train.losses import ROMA_CONFIG, WarpLossConfig
 
@@ -27,7 +28,10 @@ class OptimConfig:
     ``adjust_learning_rate``).
 
     Betas and weight decay are dust3r/croco's (``(0.9, 0.95)``, 0.05, none on biases and norms);
-    ``fine_lr_mult`` scales the learning rate of a trained VGG trunk (RoMa: head lr / 20).
+    ``fine_lr_mult`` scales the learning rate of a trained VGG trunk (RoMa: head lr / 20);
+    ``encoder_lr_mult`` / ``decoder_lr_mult`` those of a trained backbone's encoder / decoders
+    (``TrainConfig.train_backbone``), and ``layer_decay`` (1 = off) scales the encoder's ViT block ``i`` of
+    ``L`` by a further ``layer_decay ** (L - i)`` (``patch_embed``: ``** (L + 1)``; :mod:`spider_jax.train.optim`).
     """
 
     lr: float = 1e-4
@@ -38,6 +42,9 @@ class OptimConfig:
     b2: float = 0.95
     clip_norm: float = 1.0
     fine_lr_mult: float = 0.05
+    encoder_lr_mult: float = 0.1
+    decoder_lr_mult: float = 0.1
+    layer_decay: float = 1.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,7 +52,9 @@ class TrainConfig:
     """One training run. ``head``: ``'warp'`` (warp head on ``cnn1``) or ``'desc'`` (the descriptor heads
     ``head1``/``head2`` on ``cnn2``; a ``config.json`` written when it was called ``'feature'`` reads as
     ``'desc'``). ``init``: a converted checkpoint (``spider_jax.checkpoint.load``) for the frozen backbone,
-    ``init_vgg`` one for the VGG trunks ('' = random init). ``precision``: ``'float32'``, ``'official'``
+    ``init_vgg`` one for the VGG trunks ('' = random init). ``train_backbone``: the backbone parts that train
+    too (:data:`~spider_jax.models.backbone.BACKBONE_PARTS`: ``'encoder'``, ``'decoder'``; ``()`` = the frozen
+    backbone), each at its ``optim`` learning-rate multiplier. ``precision``: ``'float32'``, ``'official'``
     (heads in bfloat16) or ``'bfloat16'`` (every matmul and convolution), and ``remat``: ``'none'``,
     ``'heads'`` or ``'full'`` (:mod:`spider_jax.models.policy`). ``grad_accum``: run each batch
     of ``data.batch_size`` pairs as that many micro-batches, one optimizer update per batch (the batch must
@@ -62,6 +71,7 @@ class TrainConfig:
     warp_loss: WarpLossConfig = ROMA_CONFIG
     steps: int = 1000
     train_fine_encoder: bool = True
+    train_backbone: tuple[str, ...] = ()
     init: str = ""
     init_vgg: str = ""
     precision: str = "float32"
@@ -81,6 +91,10 @@ class TrainConfig:
         if self.head not in HEADS:
             raise ValueError(f"head must be one of {HEADS}, got {self.head!r}")
         policy.validate(self.precision, self.remat)
+        unknown = set(self.train_backbone) - set(BACKBONE_PARTS)
+        if unknown or len(set(self.train_backbone)) != len(self.train_backbone):
+            parts = tuple(BACKBONE_PARTS)
+            raise ValueError(f"train_backbone={self.train_backbone!r}: name each of {parts} at most once")
         if self.grad_accum < 1 or self.data.batch_size % self.grad_accum:
             raise ValueError(
                 f"grad_accum={self.grad_accum} must be >= 1 and divide data.batch_size={self.data.batch_size}"

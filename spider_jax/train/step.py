@@ -5,11 +5,12 @@ The train state is a dict pytree of jax arrays, so a step can be jitted with in/
 ================  ======================================================================================
 ``step``          int32 ``[]``, updates applied so far
 ``params``        ``nnx.State`` of the trainable ``Param``\\ s only: the trained head (``warp_head``, or
-                  ``head1`` + ``head2``) and, when ``train_fine_encoder``, its VGG trunk (``cnn1``/``cnn2``)
+                  ``head1`` + ``head2``), when ``train_fine_encoder`` its VGG trunk (``cnn1``/``cnn2``),
+                  and the backbone parts of ``train_backbone`` (``backbone.enc_*``, ``backbone.dec_*``)
 ``opt_state``     optax state over ``params``
 ``batch_stats``   ``nnx.State`` of every ``BatchStat`` (only the trained modules' change)
-``frozen``        ``nnx.State`` of everything else, the backbone first: never differentiated, not in the
-                  optimizer, not checkpointed (it is rebuilt from the initialisation on resume)
+``frozen``        ``nnx.State`` of everything else (the backbone unless it trains): never differentiated,
+                  not in the optimizer, not checkpointed (it is rebuilt from the initialisation on resume)
 ================  ======================================================================================
 
 ``train_step(state, batch) -> (state, metrics)`` with ``batch`` the device form of the schema in
@@ -33,6 +34,7 @@ import optax
 from flax import nnx
 
 from spider_jax.geometry.gt import get_gt_warp
+from spider_jax.models.backbone import BACKBONE_PARTS
 from spider_jax.models.layers import set_bn_mode
 from spider_jax.models.policy import apply_policy
 from spider_jax.models.spider import HEADS, micro_batches
@@ -58,9 +60,19 @@ def trainable_modules(cfg: TrainConfig) -> tuple[str, ...]:
     return HEAD_MODULES[cfg.head] + fine
 
 
+def _trained_backbone(cfg: TrainConfig):
+    """The ``nnx`` filter of the backbone submodules that ``cfg.train_backbone`` trains."""
+    names = {m for part in cfg.train_backbone for m in BACKBONE_PARTS[part]}
+    return lambda path, _: len(path) > 1 and path[0] == "backbone" and path[1] in names
+
+
 def _split(model, cfg: TrainConfig):
-    """``(graphdef, params, batch_stats, frozen)``; the graphdef carries the BatchNorm modes."""
-    trainable = nnx.All(nnx.Param, nnx.Any(*(nnx.PathContains(m) for m in trainable_modules(cfg))))
+    """``(graphdef, params, batch_stats, frozen)``; the graphdef carries the BatchNorm modes. The backbone has
+    LayerNorms only (no statistics), so training it changes no BatchNorm mode."""
+    modules = [nnx.PathContains(m) for m in trainable_modules(cfg)]
+    if cfg.train_backbone:
+        modules.append(_trained_backbone(cfg))
+    trainable = nnx.All(nnx.Param, nnx.Any(*modules))
     return nnx.split(model, trainable, nnx.BatchStat, ...)
 
 
@@ -104,8 +116,9 @@ def both_orders_fields(batch, key0: str, key1: str):
 def forward(model, batch, head: str) -> dict:
     """The model's own :meth:`~spider_jax.models.spider.SPIDER.both_orders_stacked` pass (the one inference and
     the parity tool run) for the ``2B`` ordered pairs of ``batch``, with only ``head``'s modules: ``'warp'`` →
-    ``{'corresps': ...}``, ``'desc'`` → ``{'desc_view0', 'desc_view1'}``. The frozen backbone is not differentiated
-    (its state is not among the arguments ``jax.grad`` takes), so no backward pass runs through it."""
+    ``{'corresps': ...}``, ``'desc'`` → ``{'desc_view0', 'desc_view1'}``. A frozen backbone is not differentiated
+    (its state is not among the arguments ``jax.grad`` takes), so no backward pass runs through it; a trained
+    one (``train_backbone``) is, through the same pass."""
     return model.both_orders_stacked(batch["img0"], batch["img1"], heads=(head,))
 
 
@@ -152,16 +165,18 @@ def loss_function(cfg: TrainConfig):
 
 def step_fields(cfg: TrainConfig) -> tuple:
     """The :class:`TrainConfig` fields the steps depend on (two configs equal here share compiled steps)."""
-    return cfg.head, cfg.optim, cfg.steps, cfg.warp_loss, cfg.grad_accum  # precision and remat travel in the graphdef
+    # precision and remat travel in the graphdef; train_backbone changes no BatchNorm mode, so it is named here
+    return cfg.head, cfg.optim, cfg.steps, cfg.warp_loss, cfg.grad_accum, cfg.train_backbone
 
 
 def make_train_step(graphdef, tx: optax.GradientTransformation, cfg: TrainConfig):
     """The pure ``train_step(state, batch) -> (state, metrics)`` (module docstring); jit it with donation.
 
-    ``tx`` is ``make_optimizer(cfg.optim, cfg.steps)``; ``cfg`` also gives the head, the loss settings, the
-    logged learning-rate schedule and ``grad_accum``: with ``n > 1`` the batch is run as ``n`` micro-batches
-    (:func:`micro_batches`) in a ``lax.scan``, their gradients, losses and metrics averaged in float32 before
-    the one optimizer update, so a step holds the activations of one micro-batch only (docs/SCALING.md).
+    ``tx`` is ``make_optimizer(cfg.optim, cfg.steps, cfg.train_backbone)``; ``cfg`` also gives the head, the loss
+    settings, the logged learning-rate schedule and ``grad_accum``: with ``n > 1`` the batch is run as ``n``
+    micro-batches (:func:`micro_batches`) in a ``lax.scan``, their gradients, losses and metrics averaged in
+    float32 before the one optimizer update, so a step holds the activations of one micro-batch only
+    (docs/SCALING.md).
     """
     loss_fn, lr = loss_function(cfg), schedule(cfg.optim, cfg.steps)
 

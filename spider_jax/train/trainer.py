@@ -283,7 +283,7 @@ def train(
     pipeline = describe(cfg.data)
 
     # ---- Model, initialisation, mesh and update step
-    tx = make_optimizer(cfg.optim, cfg.steps)
+    tx = make_optimizer(cfg.optim, cfg.steps, cfg.train_backbone)
     graphdef, eval_graphdef, state = init_state(build_model(cfg), cfg, tx)
     device_mesh = None if mesh is None else meshes.make_mesh(mesh)
     steps = compile_steps(graphdef, eval_graphdef, cfg, tx, state, device_mesh, shard_backbone, min_shard_bytes)

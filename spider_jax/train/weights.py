@@ -3,7 +3,7 @@ export read): ``python -m spider_jax.train.weights WORKDIR --out DIR [--step N]`
 ``python convert_weights.py WORKDIR --out DIR``).
 
 A workdir's checkpoints hold the train state without the frozen part of the model (``train/step.py``: the
-backbone, and the fine encoder unless it trains). That part is rebuilt as the run built it
+backbone unless ``train_backbone`` trains it, and the fine encoder unless it trains). That part is rebuilt as the run built it
 (:func:`~spider_jax.train.trainer.build_model`: ``cfg.seed``, then ``cfg.init`` / ``cfg.init_vgg``, the
 converted checkpoints the run started from, which must still be readable: ``init=PATH`` points at a moved
 one), the checkpoint's trained parameters and BatchNorm statistics replace the rest, and the whole model is
@@ -87,7 +87,7 @@ def export_weights(
     returns ``(out, step)``."""
     cfg = read_train_config(workdir, overrides)
     checkpoint.check_out(out, overwrite)  # before the model is built: that takes a while
-    graphdef, _, state = init_state(build_model(cfg), cfg, make_optimizer(cfg.optim, cfg.steps))
+    graphdef, _, state = init_state(build_model(cfg), cfg, make_optimizer(cfg.optim, cfg.steps, cfg.train_backbone))
     options = ocp.CheckpointManagerOptions(read_only=True, create=False, enable_async_checkpointing=False)
     directory = os.path.join(os.path.abspath(workdir), "checkpoints")
     with ocp.CheckpointManager(directory, options=options, item_names=("state", "data")) as mgr:
