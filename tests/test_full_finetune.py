@@ -118,6 +118,7 @@ def test_train_backbone_is_validated_and_remat_all_covers_the_backbone():
     assert not model.backbone.remat and model.cnn1.remat
 
 
+@pytest.mark.slow  # two whole-model gradient compiles
 def test_remat_all_keeps_the_trained_backbones_gradients():
     """``remat='all'`` (every scanned ViT block recomputed in the backward pass) against ``'full'``: the same
     loss and gradients of every trained leaf, backbone included, with more optimisation barriers."""

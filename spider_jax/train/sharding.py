@@ -109,11 +109,11 @@ def state_shardings(
     """``NamedSharding`` for every leaf of a state pytree (same structure; leaves may be abstract).
 
     Trainable parameters (a trained backbone's too: ``TrainConfig.train_backbone`` puts it in ``params``),
-    optimizer moments and any other large leaf follow :func:`leaf_spec` on the ``'fsdp'`` axis; scalars (step, optax ``count``), rng keys and small leaves are replicated — a
-    replicated ``count`` also avoids the "incompatible devices" error of an optax counter left on one
-    device. Leaves under a key in ``frozen_keys`` (the frozen backbone) are replicated unless
-    ``shard_frozen``: replicated, the backbone is gathered never; sharded, it costs 1/fsdp of its memory
-    and one all-gather per use.
+    optimizer moments and any other large leaf follow :func:`leaf_spec` on the ``'fsdp'`` axis; scalars
+    (step, optax ``count``), rng keys and small leaves are replicated — a replicated ``count`` also avoids
+    the "incompatible devices" error of an optax counter left on one device. Leaves under a key in
+    ``frozen_keys`` (the frozen backbone) are replicated unless ``shard_frozen``: replicated, the backbone
+    is gathered never; sharded, it costs 1/fsdp of its memory and one all-gather per use.
     """
     fsdp = mesh.shape["fsdp"]
     frozen_keys = set(frozen_keys)

@@ -3,8 +3,8 @@ export read): ``python -m spider_jax.train.weights WORKDIR --out DIR [--step N]`
 ``python convert_weights.py WORKDIR --out DIR``).
 
 A workdir's checkpoints hold the train state without the frozen part of the model (``train/step.py``: the
-backbone unless ``train_backbone`` trains it, and the fine encoder unless it trains). That part is rebuilt as the run built it
-(:func:`~spider_jax.train.trainer.build_model`: ``cfg.seed``, then ``cfg.init`` / ``cfg.init_vgg``, the
+backbone unless ``train_backbone`` trains it, and the fine encoder unless it trains). That part is rebuilt as
+the run built it (:func:`~spider_jax.train.trainer.build_model`: ``cfg.seed``, then ``cfg.init`` / ``cfg.init_vgg``, the
 converted checkpoints the run started from, which must still be readable: ``init=PATH`` points at a moved
 one), the checkpoint's trained parameters and BatchNorm statistics replace the rest, and the whole model is
 written with :func:`spider_jax.checkpoint.save`, its provenance (workdir, step, train config) in the metadata.
