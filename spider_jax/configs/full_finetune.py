@@ -13,8 +13,9 @@ convolution in bfloat16 with float32 master weights, the warp head, the VGG laye
 rematerialised (``remat='all'``), ``grad_accum=2`` micro-batches of 16 (one pair per chip of a v5e-16).
 Parameters, gradients and Adam moments are FSDP-split over the mesh's ``'fsdp'`` axis: give ``--mesh 1xN``
 (``--mesh auto`` is data parallel only and replicates them; docs/SCALING.md, "Whole-model fine-tune", for the
-slices it fits). Expected result: the per-chip memory and step-time estimates of docs/SCALING.md (compiled ahead
-of time, not run: no accelerator was available).
+slices it fits). Expected result (compiled ahead of time, not run: no accelerator was available):
+``python -m spider_jax.aot --program train --config full_finetune --target tpu:v5e:4x4 --mesh 1x16 --size
+384x512 --batch 32`` fits at 11.65 GiB per v5e chip (27 % headroom).
 """
 
 import dataclasses
