@@ -121,6 +121,7 @@ def micro_model(micro_meta):
 # end while the other worker idled). Longest first keeps both busy to the end.
 LONGEST_FIRST = (
     "test_model.py", "test_aot.py", "test_train.py", "test_policy.py", "test_train_mesh.py", "test_parity.py",
+    "test_full_finetune.py",
     "test_compat.py", "test_api.py", "test_eval_distributed.py", "test_encode_once.py", "test_sharding.py",
     "test_convert.py", "test_calibrate.py", "test_export.py", "test_from_colmap.py", "test_calibrate_distributed.py",
 )  # fmt: skip
@@ -131,9 +132,17 @@ def pytest_configure(config):
         config.option.loadscopereorder = False
 
 
+HEAVY_ENV = "SPIDER_HEAVY_TESTS"
+
+
 def pytest_collection_modifyitems(config, items):
     rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: each file keeps its order
+    if not os.environ.get(HEAVY_ENV):
+        skip = pytest.mark.skip(reason=f"heavy (over 5 minutes on 2 cores, outside CI's budget): set {HEAVY_ENV}=1")
+        for item in items:
+            if "heavy" in item.keywords:
+                item.add_marker(skip)
 
 
 @pytest.fixture(scope="session")

@@ -118,7 +118,8 @@ def test_train_backbone_is_validated_and_remat_all_covers_the_backbone():
     assert not model.backbone.remat and model.cnn1.remat
 
 
-@pytest.mark.slow  # two whole-model gradient compiles
+@pytest.mark.heavy  # two whole-model gradient compiles
+@pytest.mark.slow
 def test_remat_all_keeps_the_trained_backbones_gradients():
     """``remat='all'`` (every scanned ViT block recomputed in the backward pass) against ``'full'``: the same
     loss and gradients of every trained leaf, backbone included, with more optimisation barriers."""
@@ -217,6 +218,7 @@ def _run(workdir: Path, *args: str) -> list[float]:
     return [r["loss"] for r in rows if r["split"] == "train"]
 
 
+@pytest.mark.heavy
 @pytest.mark.slow
 def test_mesh_4x2_matches_one_device(tmp_path):
     """The whole model trained on a 4x2 mesh, parameters and Adam moments FSDP-split (leaves of 4 KiB and more),
