@@ -96,8 +96,8 @@ def test_bad_settings_are_clear_errors(monkeypatch):
         lowering.parse_size("384")
     with pytest.raises(analysis.AotError, match="multiples of 16"):
         lowering.parse_size("380x512")
-    with pytest.raises(analysis.AotError, match="unknown remat policy 'all'"):
-        lowering.check_policy("bfloat16", "all")
+    with pytest.raises(analysis.AotError, match="unknown remat policy 'everything'"):
+        lowering.check_policy("bfloat16", "everything")
     lowering.check_policy("bfloat16", "full")
     monkeypatch.setattr(lowering, "has_libtpu", lambda: False)
     with pytest.raises(analysis.AotError, match=r'pip install -e "\.\[tpu\]"'):

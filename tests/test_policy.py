@@ -253,7 +253,7 @@ def test_policy_names_are_checked(micro_model):
     with pytest.raises(ValueError, match="unknown precision 'fp16'"):
         set_precision(micro_model, "fp16")
     with pytest.raises(ValueError, match="unknown remat policy"):
-        validate(remat="all")
+        validate(remat="everything")
     with pytest.raises(ValueError, match="unknown precision"):
         TrainConfig(head="warp", model=MICRO_MODEL, data=DataConfig(sources=()), eval_source=None, precision="x")
 
