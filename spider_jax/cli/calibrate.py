@@ -108,7 +108,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--quiet", action="store_true", help="--no-progress, and no notes: only errors and warnings")
     ap.add_argument("--no-preview", action="store_true",
                     help="write neither preview.png (cameras and points from above and from the side) nor "
-                    "scene.glb (the same\nscene as glTF binary)")  # fmt: skip
+                    "scene.glb (the same scene as glTF binary)")  # fmt: skip
     distributed.add_arguments(ap)
     return ap
 
