@@ -159,9 +159,15 @@ def run_mapper(db_path, image_dir, work_dir, *, mapper="incremental", n_images: 
     models = fn(str(db_path), str(image_dir), str(work_dir), options)
     models = [m for m in models.values() if m.num_reg_images() > 0]
     if not models:
+        why = (
+            "it found no pair to start from (one of about 100 verified inliers and a triangulation angle of "
+            "several degrees: a small or forward baseline, as in a rectified stereo pair, has too small an angle)"
+            if mapper == "incremental"
+            else "too few consistent verified matches between them"
+        )
         raise CalibrationError(
-            f"the {mapper} mapper built no model from {n_images} images: too few verified matches between them; "
-            "try --pairs exhaustive, --matcher spider, or more overlapping images"
+            f"the {mapper} mapper built no model from {n_images} images: {why}; try more images from other "
+            "viewpoints, --pairs exhaustive or --matcher spider"
         )
     best = max(models, key=lambda m: (m.num_reg_images(), m.num_points3D()))
     if best.num_reg_images() < 2:
