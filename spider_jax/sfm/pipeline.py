@@ -69,7 +69,8 @@ class CalibrationOptions:
       cell: keypoint cell in pixels (:mod:`spider_jax.sfm.features`); ``None``: :func:`default_cell`.
       min_conf: matches below this confidence are dropped before the keypoints are built.
       batch: pairs per matcher call (SPIDER: one forward of same-size pairs over the data mesh).
-      progress: progress bars on stderr (process 0).
+      progress: progress bars on stderr (process 0); or a factory ``(total, label) -> bar`` whose bars have
+        ``update(n)``, called instead of the stderr bars (the web app's progress, :mod:`spider_jax.app`).
       config: extra entries of the summary's ``config`` and of the match cache's key (e.g. the weights).
       max_error: RANSAC threshold of the verification (pixels).
       rematch: delete the match cache first.
@@ -98,7 +99,7 @@ class CalibrationOptions:
     min_conf: float = 0.0
     batch: int = 1
     seed: int = 0
-    progress: bool = True
+    progress: Any = True  # bool, or a bar factory (see the docstring)
     config: Mapping[str, Any] | None = None
     max_error: float = 4.0
     rematch: bool = False
@@ -121,9 +122,11 @@ def default_cell(matcher_name: str, width: int, height: int) -> float:
     return max(1.0, max(width, height) / 192)
 
 
-def _progress(enabled: bool):
+def _progress(enabled):
     if not enabled:
         return None
+    if callable(enabled):  # a caller's bar factory
+        return enabled
     from spider_jax.matchers import PairProgress
 
     return PairProgress
@@ -198,7 +201,7 @@ def _run_stages(run: _Run) -> dict:
     import jax
 
     main = run.main = jax.process_index() == 0
-    run.progress = _progress(run.opts.progress and not run.opts.quiet and main)
+    run.progress = _progress(run.opts.progress if main and not run.opts.quiet else False)
     t_all = time.perf_counter()
     run.images = _images(run, main)
     pair_list = _pairs(run)
