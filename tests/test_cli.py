@@ -31,6 +31,7 @@ PYTHON_M = {
     "spider_jax.data.from_colmap": "from_colmap",
     "spider_jax.train.weights": "train_weights",
     "spider_jax.eval.report": "report",
+    "spider_jax.app": "app",
 }
 
 

@@ -25,7 +25,8 @@ FLOORS = {
     "api": 5, "convert": 5, "train": 5,
     "matchers": 6, "fixtures": 6, "configs": 6,
     "eval": 7, "sfm": 7, "parity": 7, "aot": 7, "bench": 7, "demo": 7, "export": 7,
-    "testing": 8, "cli": 8,
+    "testing": 8, "app": 8,
+    "cli": 9,
 }  # fmt: skip
 MAX_FLOORS = 9
 MAX_PARAMS, MAX_LINES = 8, 80

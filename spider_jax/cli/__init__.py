@@ -17,6 +17,8 @@ library imports it.
 * ``spider-aot`` (:mod:`.aot`): ahead-of-time compiles (memory and collectives per chip).
 * ``spider-parity`` (:mod:`.parity`): compare every stage with the official code's outputs.
 * ``spider-bench`` (:mod:`.bench`): speed and memory of the full released model.
+* ``spider-app`` (:mod:`.app`): the web app, a Match and a Calibrate tab (:mod:`spider_jax.app`; the ``[app]``
+  extra).
 * ``spider-onnx`` (:mod:`.onnx`): the pass converted to ONNX and checked in ONNX Runtime (the ``[onnx]``
   extra's environment).
 """
