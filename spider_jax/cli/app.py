@@ -16,7 +16,8 @@ import sys
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="spider-app", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="spider-app", description="The SPIDER web app: a Match and a Calibrate tab in "
+                                 "the browser (docs/APP.md).")  # fmt: skip
     ap.add_argument("--weights", help="converted spider_jax checkpoint directory (required unless --random-weights)")
     ap.add_argument("--random-weights", action="store_true", help="random SPIDER weights (to try the app; the "
                     "matches are noise)")  # fmt: skip
