@@ -157,6 +157,22 @@ def test_sift_calibration_handler(tmp_path, sift_app):
     assert os.listdir(app.settings.work_root) == []
 
 
+def test_spider_calibration_handler_uses_the_loaded_model(tmp_path, scene12):
+    """The SPIDER matcher of the Calibrate tab is the app's one model (micro, random weights, 64 px pass):
+    random weights match nothing consistently, so the request ends in the pipeline's message, and its
+    folders are gone."""
+    from spider_jax.api import SpiderMatcher
+    from spider_jax.config import config_from_name
+
+    s, root = scene12
+    model = SpiderMatcher.from_config(config_from_name("micro"), coarse_size=64)
+    app = SpiderApp(model, AppSettings(work_root=str(tmp_path / "work"), num_matches=300))
+    views = [str(root / "images" / name) for name in s.names[:3]]
+    with pytest.raises(AppError, match="calibration failed: .*(verification|mapper|only [0-2] of 3 images registered)"):
+        app.calibrate(views, "spider", "exhaustive", "PINHOLE")
+    assert os.listdir(tmp_path / "work") == []
+
+
 # ---------------------------------------------------------------------------------------------- the page
 BROWSER_ARGS = ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--disable-gpu",
                 "--enable-unsafe-swiftshader", "--window-size=1280,1900")  # fmt: skip
