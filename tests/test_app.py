@@ -173,6 +173,18 @@ def test_spider_calibration_handler_uses_the_loaded_model(tmp_path, scene12):
     assert os.listdir(tmp_path / "work") == []
 
 
+def test_page_queues_model_requests_and_sends_no_analytics(tmp_path):
+    """Both tabs' requests share one concurrency slot (one at a time on the model, the rest queue); no
+    analytics; gradio's cache is swept."""
+    gr = pytest.importorskip("gradio", reason="the web app needs gradio (pip install -e '.[app]')")
+    from spider_jax.app.ui import CACHE_SECONDS, build_page
+
+    page = build_page(SpiderApp(None, AppSettings(work_root=str(tmp_path))), gr)
+    runs = [f for f in page.fns.values() if f.name == "run"]
+    assert len(runs) == 2 and all(f.concurrency_id == "model" and f.concurrency_limit == 1 for f in runs)
+    assert page.analytics_enabled is False and page.delete_cache == (CACHE_SECONDS, CACHE_SECONDS)
+
+
 # ---------------------------------------------------------------------------------------------- the page
 BROWSER_ARGS = ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--disable-gpu",
                 "--enable-unsafe-swiftshader", "--window-size=1280,1900")  # fmt: skip
