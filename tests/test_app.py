@@ -189,6 +189,7 @@ def test_page_queues_model_requests_and_sends_no_analytics(tmp_path):
 BROWSER_ARGS = ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--disable-gpu",
                 "--enable-unsafe-swiftshader", "--window-size=1280,1900")  # fmt: skip
 START_TIMEOUT, MATCH_TIMEOUT, CALIBRATE_TIMEOUT = 180, 420, 240
+DRIVER_TIMEOUT = 600  # one chromedriver command (selenium's default, 120 s, ran out on a host at load 19)
 
 
 def _needs_browser():
@@ -269,7 +270,8 @@ def browser(server):
         options.add_argument(arg)
     options.binary_location = shutil.which("chromium")
     driver = webdriver.Chrome(service=Service(shutil.which("chromedriver")), options=options)
-    driver.set_page_load_timeout(60)
+    driver.command_executor.client_config.timeout = DRIVER_TIMEOUT
+    driver.set_page_load_timeout(DRIVER_TIMEOUT)
     yield driver
     driver.quit()
 
@@ -298,7 +300,7 @@ def _wait(driver, condition, timeout: float, what: str):
     from selenium.webdriver.support.ui import WebDriverWait
 
     try:
-        return WebDriverWait(driver, timeout, poll_frequency=0.5).until(lambda d: condition())
+        return WebDriverWait(driver, timeout, poll_frequency=1.0).until(lambda d: condition())
     except TimeoutException:
         pytest.fail(f"{what}: nothing within {timeout} s")
 
@@ -411,8 +413,9 @@ def test_calibrate_tab(server, browser, artifacts, tmp_path):
     _wait(browser, lambda: os.listdir(requests) == [], 30, "the requests' folders removed")
 
 
-def test_temporary_files_are_removed_at_exit(server):
+def test_temporary_files_are_removed_at_exit(server, browser):
     roots = [p for p in os.listdir(server.tmp) if p.startswith("spider-app-")]
     assert len(roots) == 1, roots
+    browser.get("about:blank")  # the page's open connections would hold up the server's shutdown
     assert server.stop() == 0, server.output()
     assert not os.listdir(server.tmp), os.listdir(server.tmp)
