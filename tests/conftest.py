@@ -124,7 +124,7 @@ LONGEST_FIRST = (
     "test_full_finetune.py",
     "test_compat.py", "test_api.py", "test_eval_distributed.py", "test_encode_once.py", "test_sharding.py",
     "test_convert.py", "test_calibrate.py", "test_export.py", "test_from_colmap.py", "test_calibrate_distributed.py",
-    "test_app.py",  # measured alone: 159 s (warm cache), 272 s (cold) on 2 busy cores; the app and chromium beside it
+    "test_app.py",  # measured alone: 166 s (warm cache), 343 s (cold) on 2 busy cores; the app and chromium beside it
 )  # fmt: skip
 
 
