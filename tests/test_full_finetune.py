@@ -118,33 +118,30 @@ def test_train_backbone_is_validated_and_remat_all_covers_the_backbone():
     assert not model.backbone.remat and model.cnn1.remat
 
 
-@pytest.mark.heavy  # two whole-model gradient compiles
-@pytest.mark.slow
 def test_remat_all_keeps_the_trained_backbones_gradients():
-    """``remat='all'`` (every scanned ViT block recomputed in the backward pass) against ``'full'``: the same
-    loss and gradients of every trained leaf, backbone included, with more optimisation barriers."""
+    """``remat='all'`` (every scanned ViT block recomputed in the backward pass) against ``'full'``, the
+    backbone trained: the same value and gradients of every trained backbone leaf, with one optimization
+    barrier per scanned stack. ``'all'`` differs from ``'full'`` in the backbone alone (the heads' and VGG's
+    units are ``'full'``'s, tests/test_policy.py), so the loss here is a scalar of the backbone's outputs
+    (encoder, both decoders): its backward is the one remat changes, without compiling the heads' (two
+    whole-model gradient compiles took 385 s; this, ~50 s). A remat that dropped the blocks' parameter
+    gradients (``jax.checkpoint`` of the scan body with ``stop_gradient`` on the block weights) fails here."""
     import chex
 
     from spider_jax.data.pipeline import fixed_batches, put_batch
-    from spider_jax.train import step as S
+    from spider_jax.testing.workloads import remat_loss_and_grads
 
     grads, barriers = {}, {}
     for remat in ("full", "all"):
         cfg = _cfg([f"remat={remat!r}", "data.batch_size=1"])
         batch = put_batch(fixed_batches(cfg.data.sources[0], 1, (48, 64), 1)[0])
-        tx = optim.make_optimizer(cfg.optim, cfg.steps, cfg.train_backbone)
-        graphdef, _, state = S.init_state(trainer.build_model(cfg), cfg, tx)
-
-        def loss(params, batch_stats, frozen, batch, graphdef=graphdef):
-            m = nnx.merge(graphdef, *jax.tree.map(jnp.asarray, (params, batch_stats, frozen)))
-            return S.warp_loss(m, batch)[0]
-
-        args = (state["params"], state["batch_stats"], state["frozen"], batch)
-        lowered = jax.jit(jax.value_and_grad(loss)).lower(*args)
-        barriers[remat] = lowered.as_text().count("optimization_barrier")
-        grads[remat] = lowered.compile()(*args)
-    assert barriers["full"] < barriers["all"], barriers
-    assert "enc_blocks" in grads["all"][1]["backbone"]
+        model, barriers[remat], grads[remat] = remat_loss_and_grads(cfg, batch, backbone_only=True)
+        assert model.backbone.remat == (remat == "all") and model.cnn1.remat
+    assert barriers == {"full": 0, "all": 3}, barriers  # the encoder's scan (each image) and the decoders'
+    backbone = grads["all"][1]["backbone"]
+    assert set(BACKBONE_PARTS["encoder"] + BACKBONE_PARTS["decoder"]) <= set(backbone)
+    for name in ("enc_blocks", "dec_blocks", "dec_blocks2"):  # every scanned block gets a gradient
+        assert all(float(jnp.abs(g).max()) > 0 for g in jax.tree.leaves(backbone[name])), name
     chex.assert_trees_all_close(grads["all"], grads["full"], rtol=1e-4, atol=1e-6)
 
 

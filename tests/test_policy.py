@@ -25,10 +25,9 @@ from spider_jax.data.pipeline import DataConfig, SourceConfig, fixed_batches, pu
 from spider_jax.models import params as P
 from spider_jax.models.layers import Conv2d, _einsum_attention
 from spider_jax.models.policy import set_precision, set_remat, store_weights_in_compute_dtype, validate
+from spider_jax.testing.workloads import remat_loss_and_grads
 from spider_jax.train import step as S
 from spider_jax.train.config import TrainConfig
-from spider_jax.train.optim import make_optimizer
-from spider_jax.train.trainer import build_model
 
 from .conftest import DATA
 
@@ -299,19 +298,10 @@ def test_remat_keeps_gradients():
     grads, barriers = {}, {}
     for remat in ("none", "heads", "full"):
         cfg, batch = _tiny_cfg(remat)
-        model = build_model(cfg)
-        graphdef, _, state = S.init_state(model, cfg, make_optimizer(cfg.optim, cfg.steps))
+        model, barriers[remat], result = remat_loss_and_grads(cfg, batch, run=remat != "heads")
         assert model.warp_head.refiners["s1"].remat == (remat != "none")
         assert model.cnn1.remat == (remat == "full")
-
-        def loss(params, batch_stats, frozen, batch, graphdef=graphdef):
-            m = nnx.merge(graphdef, *jax.tree.map(jnp.asarray, (params, batch_stats, frozen)))
-            return S.warp_loss(m, batch)[0]
-
-        args = (state["params"], state["batch_stats"], state["frozen"], batch)
-        lowered = jax.jit(jax.value_and_grad(loss)).lower(*args)
-        barriers[remat] = lowered.as_text().count("optimization_barrier")
-        if remat != "heads":
-            grads[remat] = lowered.compile()(*args)
+        if result is not None:
+            grads[remat] = result
     assert barriers["none"] == 0 < barriers["heads"] < barriers["full"], barriers
     chex.assert_trees_all_close(grads["full"], grads["none"], rtol=1e-4, atol=1e-6)

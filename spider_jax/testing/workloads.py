@@ -1,5 +1,5 @@
-"""Small training workloads for the multi-device checks (``tests/workers/sharding_worker.py``) and
-``bench/scaling_bench.py``.
+"""Small training workloads for the multi-device checks (``tests/workers/sharding_worker.py``),
+``bench/scaling_bench.py`` and the remat checks (:func:`remat_loss_and_grads`).
 
 :func:`build_standin` is a stand-in with the trainer's shape: a state pytree (trainable ``params``, a ``frozen``
 backbone subtree that gets no gradient, BatchNorm ``batch_stats``, AdamW ``opt_state``, ``step``, ``rng``)
@@ -124,3 +124,43 @@ def build_real(batch_size: int = 8, size_hw=(64, 64), steps: int = 2):
     graphdef, _, state = init_state(SPIDER(MICRO_MODEL, rngs=nnx.Rngs(0)), cfg, tx)
     batches = fixed_batches(source, batch_size * steps, size_hw, batch_size)
     return make_train_step(graphdef, tx, cfg), state, batches
+
+
+def remat_loss_and_grads(cfg, batch, *, run: bool = True, backbone_only: bool = False):
+    """The gradients of the trained parameters as the train step takes them (the model merged from
+    ``init_state``'s state, ``cfg.remat`` applied there), lowered once: ``barriers``, the number of
+    ``optimization_barrier`` ops of the lowered program (one per remat unit) and ``(loss, grads)`` of the
+    compiled program (``None`` unless ``run``). The loss is the warp loss of ``batch``, or with ``backbone_only``
+    a scalar of the backbone's outputs (encoder and both decoders, for ``batch``'s two images): its gradients
+    of the trained backbone's leaves are the backbone's own backward pass, without compiling the heads'.
+    Returns ``(model, barriers, result)``, ``model`` with its remat flags as ``init_state`` set them."""
+    import jax
+    import jax.numpy as jnp
+    from flax import nnx
+
+    from spider_jax.train import step as S
+    from spider_jax.train.optim import make_optimizer
+    from spider_jax.train.trainer import build_model
+
+    tx = make_optimizer(cfg.optim, cfg.steps, cfg.train_backbone)
+    model = build_model(cfg)
+    graphdef, _, state = S.init_state(model, cfg, tx)
+
+    def backbone_loss(m, batch):
+        bb, grids = m.backbone, []
+        enc = []
+        for img in (batch["img0"], batch["img1"]):
+            e = bb.encode(img)["out"]
+            enc.append(e)
+            grids.append((img.shape[1] // bb.cfg.patch_size, img.shape[2] // bb.cfg.patch_size))
+        outs = [*enc, *bb.decode(*enc, *grids)["out"]]
+        return sum(jnp.mean(jnp.sin(3.0 * o)) for o in outs)  # a cotangent that varies across every output
+
+    def loss(params, batch_stats, frozen, batch):
+        m = nnx.merge(graphdef, *jax.tree.map(jnp.asarray, (params, batch_stats, frozen)))
+        return backbone_loss(m, batch) if backbone_only else S.warp_loss(m, batch)[0]
+
+    args = (state["params"], state["batch_stats"], state["frozen"], batch)
+    lowered = jax.jit(jax.value_and_grad(loss)).lower(*args)
+    barriers = lowered.as_text().count("optimization_barrier")
+    return model, barriers, (lowered.compile()(*args) if run else None)
