@@ -118,9 +118,10 @@ def micro_model(micro_meta):
 # The files that take longest (measured: a full run's --durations=0, summed per file), first: `pytest -n 2 --dist
 # loadfile` hands whole files to its two workers in this order (pytest_configure turns off xdist's own reorder,
 # which sorts files by their number of tests and so ran the one-test test_train_mesh.py, ~5 min, alone at the
-# end while the other worker idled). Longest first keeps both busy to the end.
+# end while the other worker idled). Longest first keeps both busy to the end: test_train_mesh.py (the whole-model
+# fine-tune's two train.py runs, ~12 min, one test) starts on one worker while the other takes the next files.
 LONGEST_FIRST = (
-    "test_model.py", "test_aot.py", "test_train.py", "test_policy.py", "test_train_mesh.py", "test_parity.py",
+    "test_train_mesh.py", "test_model.py", "test_aot.py", "test_train.py", "test_policy.py", "test_parity.py",
     "test_full_finetune.py",
     "test_compat.py", "test_api.py", "test_eval_distributed.py", "test_encode_once.py", "test_sharding.py",
     "test_convert.py", "test_calibrate.py", "test_export.py", "test_from_colmap.py", "test_calibrate_distributed.py",
@@ -132,17 +133,9 @@ def pytest_configure(config):
         config.option.loadscopereorder = False
 
 
-HEAVY_ENV = "SPIDER_HEAVY_TESTS"
-
-
 def pytest_collection_modifyitems(config, items):
     rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: each file keeps its order
-    if not os.environ.get(HEAVY_ENV):
-        skip = pytest.mark.skip(reason=f"heavy (over 5 minutes on 2 cores, outside CI's budget): set {HEAVY_ENV}=1")
-        for item in items:
-            if "heavy" in item.keywords:
-                item.add_marker(skip)
 
 
 @pytest.fixture(scope="session")

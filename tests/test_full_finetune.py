@@ -1,15 +1,10 @@
 """The whole-model fine-tune (``TrainConfig.train_backbone``, ``full_finetune_tiny``): per-part learning rates
 and weight decay, the backbone's encoder and decoders trained (they move, the loss falls), a killed run
-resumes identically, the exported weights directory holds the trained backbone, and a 4x2 fake-device mesh
-equals one device. One tiny run (compiled once, shared through ``compile_steps``) serves most tests."""
+resumes identically, the exported weights directory holds the trained backbone; ``remat='all'`` keeps the
+backbone's gradients. One tiny run (compiled once, shared through ``compile_steps``) serves most tests. The
+fine-tune on a 4x2 fake-device mesh against one device is tests/test_train_mesh.py."""
 
 from __future__ import annotations
-
-import json
-import os
-import subprocess
-import sys
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -23,11 +18,8 @@ from spider_jax.models.policy import set_remat
 from spider_jax.train import optim, trainer, weights
 from spider_jax.train.config import OptimConfig, apply_overrides
 
-from .conftest import xla_flags
-
 pytestmark = pytest.mark.xla_level0  # every comparison here is of two runs of one program
 
-REPO = Path(__file__).resolve().parents[1]
 STEPS, CKPT, KILL = 16, 8, 11
 OVERRIDES = [
     *(f"steps={STEPS}", "log_every=1", f"ckpt_every={CKPT}", "eval_pairs=0"),
@@ -198,41 +190,3 @@ def test_exported_weights_hold_the_trained_backbone(full_run, tmp_path):
         for k, v in _flat(trained[name]).items():
             np.testing.assert_array_equal(_flat(got[name])[k], v, err_msg=f"{name}{k}")
         assert any(not np.array_equal(_flat(fresh[name])[k], v) for k, v in _flat(got[name]).items()), name
-
-
-# ----------------------------------------------------------------------------------------------------------
-# 4x2 mesh against one device
-# ----------------------------------------------------------------------------------------------------------
-
-
-def _run(workdir: Path, *args: str) -> list[float]:
-    env = {**os.environ, "XLA_FLAGS": xla_flags(8, compile_only=True), "PYTHONPATH": str(REPO)}
-    cmd = [sys.executable, str(REPO / "train.py"), "--config", "full_finetune_tiny", "--workdir", str(workdir),
-           "--steps", "2", *args, "data.batch_size=8", "log_every=1", "eval_pairs=0"]  # fmt: skip
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    rows = [json.loads(r) for r in (workdir / "metrics.jsonl").read_text().splitlines()]
-    return [r["loss"] for r in rows if r["split"] == "train"]
-
-
-@pytest.mark.heavy
-@pytest.mark.slow
-def test_mesh_4x2_matches_one_device(tmp_path):
-    """The whole model trained on a 4x2 mesh, parameters and Adam moments FSDP-split (leaves of 4 KiB and more),
-    against one device on the same global batch of 8: the same losses and final parameters. Tolerances as
-    tests/test_train_mesh.py's (float32 reduction-order noise of the partitioned program; leaves whose Adam first
-    moment is below 1e-7 are gradient rounding noise normalised by Adam, left out)."""
-    from .test_train_mesh import _final_states, _fsdp_split, _leaf
-
-    one = _run(tmp_path / "one")
-    sharded = _run(tmp_path / "mesh", "--mesh", "4x2", "--min-shard-bytes", "4096")
-    assert len(one) == len(sharded) == 2 and np.isfinite(one + sharded).all()
-    np.testing.assert_allclose(sharded, one, rtol=1e-4)
-    ref, got = _final_states(tmp_path / "one", tmp_path / "mesh")
-    assert got.keys() == ref.keys()
-    assert _fsdp_split(tmp_path / "mesh") > 0 == _fsdp_split(tmp_path / "one")
-    noise = {_leaf(k) for k in ref if "['mu']" in k and np.abs(ref[k]).max() < 1e-7}
-    checked = [k for k in ref if _leaf(k) not in noise]
-    assert any("enc_blocks" in k for k in checked) and any("dec_blocks2" in k for k in checked)
-    for k in checked:
-        np.testing.assert_allclose(got[k], ref[k], rtol=1e-4, atol=5e-5, err_msg=k)
