@@ -1,15 +1,10 @@
 """The whole-model fine-tune (``TrainConfig.train_backbone``, ``full_finetune_tiny``): per-part learning rates
 and weight decay, the backbone's encoder and decoders trained (they move, the loss falls), a killed run
-resumes identically, the exported weights directory holds the trained backbone, and a 4x2 fake-device mesh
-equals one device. One tiny run (compiled once, shared through ``compile_steps``) serves most tests."""
+resumes identically, the exported weights directory holds the trained backbone; ``remat='all'`` keeps the
+backbone's gradients. One tiny run (compiled once, shared through ``compile_steps``) serves most tests. The
+fine-tune on a 4x2 fake-device mesh against one device is tests/test_train_mesh.py."""
 
 from __future__ import annotations
-
-import json
-import os
-import subprocess
-import sys
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -23,11 +18,8 @@ from spider_jax.models.policy import set_remat
 from spider_jax.train import optim, trainer, weights
 from spider_jax.train.config import OptimConfig, apply_overrides
 
-from .conftest import xla_flags
-
 pytestmark = pytest.mark.xla_level0  # every comparison here is of two runs of one program
 
-REPO = Path(__file__).resolve().parents[1]
 STEPS, CKPT, KILL = 16, 8, 11
 OVERRIDES = [
     *(f"steps={STEPS}", "log_every=1", f"ckpt_every={CKPT}", "eval_pairs=0"),
@@ -118,33 +110,30 @@ def test_train_backbone_is_validated_and_remat_all_covers_the_backbone():
     assert not model.backbone.remat and model.cnn1.remat
 
 
-@pytest.mark.heavy  # two whole-model gradient compiles
-@pytest.mark.slow
 def test_remat_all_keeps_the_trained_backbones_gradients():
-    """``remat='all'`` (every scanned ViT block recomputed in the backward pass) against ``'full'``: the same
-    loss and gradients of every trained leaf, backbone included, with more optimisation barriers."""
+    """``remat='all'`` (every scanned ViT block recomputed in the backward pass) against ``'full'``, the
+    backbone trained: the same value and gradients of every trained backbone leaf, with one optimization
+    barrier per scanned stack. ``'all'`` differs from ``'full'`` in the backbone alone (the heads' and VGG's
+    units are ``'full'``'s, tests/test_policy.py), so the loss here is a scalar of the backbone's outputs
+    (encoder, both decoders): its backward is the one remat changes, without compiling the heads' (two
+    whole-model gradient compiles took 385 s; this, ~50 s). A remat that dropped the blocks' parameter
+    gradients (``jax.checkpoint`` of the scan body with ``stop_gradient`` on the block weights) fails here."""
     import chex
 
     from spider_jax.data.pipeline import fixed_batches, put_batch
-    from spider_jax.train import step as S
+    from spider_jax.testing.workloads import remat_loss_and_grads
 
     grads, barriers = {}, {}
     for remat in ("full", "all"):
         cfg = _cfg([f"remat={remat!r}", "data.batch_size=1"])
         batch = put_batch(fixed_batches(cfg.data.sources[0], 1, (48, 64), 1)[0])
-        tx = optim.make_optimizer(cfg.optim, cfg.steps, cfg.train_backbone)
-        graphdef, _, state = S.init_state(trainer.build_model(cfg), cfg, tx)
-
-        def loss(params, batch_stats, frozen, batch, graphdef=graphdef):
-            m = nnx.merge(graphdef, *jax.tree.map(jnp.asarray, (params, batch_stats, frozen)))
-            return S.warp_loss(m, batch)[0]
-
-        args = (state["params"], state["batch_stats"], state["frozen"], batch)
-        lowered = jax.jit(jax.value_and_grad(loss)).lower(*args)
-        barriers[remat] = lowered.as_text().count("optimization_barrier")
-        grads[remat] = lowered.compile()(*args)
-    assert barriers["full"] < barriers["all"], barriers
-    assert "enc_blocks" in grads["all"][1]["backbone"]
+        model, barriers[remat], grads[remat] = remat_loss_and_grads(cfg, batch, backbone_only=True)
+        assert model.backbone.remat == (remat == "all") and model.cnn1.remat
+    assert barriers == {"full": 0, "all": 3}, barriers  # the encoder's scan (each image) and the decoders'
+    backbone = grads["all"][1]["backbone"]
+    assert set(BACKBONE_PARTS["encoder"] + BACKBONE_PARTS["decoder"]) <= set(backbone)
+    for name in ("enc_blocks", "dec_blocks", "dec_blocks2"):  # every scanned block gets a gradient
+        assert all(float(jnp.abs(g).max()) > 0 for g in jax.tree.leaves(backbone[name])), name
     chex.assert_trees_all_close(grads["all"], grads["full"], rtol=1e-4, atol=1e-6)
 
 
@@ -201,41 +190,3 @@ def test_exported_weights_hold_the_trained_backbone(full_run, tmp_path):
         for k, v in _flat(trained[name]).items():
             np.testing.assert_array_equal(_flat(got[name])[k], v, err_msg=f"{name}{k}")
         assert any(not np.array_equal(_flat(fresh[name])[k], v) for k, v in _flat(got[name]).items()), name
-
-
-# ----------------------------------------------------------------------------------------------------------
-# 4x2 mesh against one device
-# ----------------------------------------------------------------------------------------------------------
-
-
-def _run(workdir: Path, *args: str) -> list[float]:
-    env = {**os.environ, "XLA_FLAGS": xla_flags(8, compile_only=True), "PYTHONPATH": str(REPO)}
-    cmd = [sys.executable, str(REPO / "train.py"), "--config", "full_finetune_tiny", "--workdir", str(workdir),
-           "--steps", "2", *args, "data.batch_size=8", "log_every=1", "eval_pairs=0"]  # fmt: skip
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    rows = [json.loads(r) for r in (workdir / "metrics.jsonl").read_text().splitlines()]
-    return [r["loss"] for r in rows if r["split"] == "train"]
-
-
-@pytest.mark.heavy
-@pytest.mark.slow
-def test_mesh_4x2_matches_one_device(tmp_path):
-    """The whole model trained on a 4x2 mesh, parameters and Adam moments FSDP-split (leaves of 4 KiB and more),
-    against one device on the same global batch of 8: the same losses and final parameters. Tolerances as
-    tests/test_train_mesh.py's (float32 reduction-order noise of the partitioned program; leaves whose Adam first
-    moment is below 1e-7 are gradient rounding noise normalised by Adam, left out)."""
-    from .test_train_mesh import _final_states, _fsdp_split, _leaf
-
-    one = _run(tmp_path / "one")
-    sharded = _run(tmp_path / "mesh", "--mesh", "4x2", "--min-shard-bytes", "4096")
-    assert len(one) == len(sharded) == 2 and np.isfinite(one + sharded).all()
-    np.testing.assert_allclose(sharded, one, rtol=1e-4)
-    ref, got = _final_states(tmp_path / "one", tmp_path / "mesh")
-    assert got.keys() == ref.keys()
-    assert _fsdp_split(tmp_path / "mesh") > 0 == _fsdp_split(tmp_path / "one")
-    noise = {_leaf(k) for k in ref if "['mu']" in k and np.abs(ref[k]).max() < 1e-7}
-    checked = [k for k in ref if _leaf(k) not in noise]
-    assert any("enc_blocks" in k for k in checked) and any("dec_blocks2" in k for k in checked)
-    for k in checked:
-        np.testing.assert_allclose(got[k], ref[k], rtol=1e-4, atol=5e-5, err_msg=k)
