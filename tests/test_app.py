@@ -213,7 +213,10 @@ class _Server:
         self.tmp, self.port = tmp, _free_port()
         self.url = f"http://127.0.0.1:{self.port}/"
         self.log = open(tmp.parent / "app.log", "w")  # noqa: SIM115 (closed in stop)
-        env = {**os.environ, "PYTHONPATH": str(ROOT), "TMPDIR": str(tmp), "JAX_PLATFORMS": "cpu"}
+        # At XLA's least effort (as the GPU script's dry run): the page's plumbing is checked here, not numbers,
+        # and the micro model's passes compile in about half the time.
+        env = {**os.environ, "PYTHONPATH": str(ROOT), "TMPDIR": str(tmp), "JAX_PLATFORMS": "cpu",
+               "JAX_DISABLE_MOST_OPTIMIZATIONS": "1"}  # fmt: skip
         argv = [sys.executable, "-m", "spider_jax.app", "--random-weights", "--config", "micro",
                 "--port", str(self.port), "--max-upload-mb", "4", "--num-matches", "2000"]  # fmt: skip
         self.proc = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=self.log, stderr=subprocess.STDOUT)
