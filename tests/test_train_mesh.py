@@ -2,13 +2,13 @@
 (the tiny config's warp head, VGG trunk and the backbone's encoder and decoders trained: the whole model
 forward and backward) on a 4x2 mesh of fake CPU devices, parameters and Adam moments FSDP-split, against one
 device on the same global batch of 8: the same train losses, held-out losses and final train state, backbone
-included (issue #37). The held-out evaluation is on: 8 pairs in batches of 4, which the 8-device run sizes up
+included. The held-out evaluation is on: 8 pairs in batches of 4, which the 8-device run sizes up
 to one batch of 8 (the one-device run is given batches of 8: a warp loss is a ratio of sums over a batch, so
 only equal groupings give equal means).
 
-One pair of runs serves both the frozen-backbone head training (``warp_head_tiny``, which this file ran before)
-and the fine-tune: the fine-tune's program is the frozen one's plus the backbone's backward and its FSDP-split
-parameters (each ~6 minutes of compile and run a side on 2 cores, too much twice). What it leaves to others:
+One pair of runs serves both the frozen-backbone head training (``warp_head_tiny``) and the fine-tune: the
+fine-tune's program is the frozen one's plus the backbone's backward and its FSDP-split parameters (each ~6
+minutes of compile and run a side on 2 cores, too much twice). What it leaves to others:
 a *frozen* backbone split too (``--shard-backbone``), whose numerics the stand-in's 1x8 run checks
 (tests/test_sharding.py, ``shard_frozen``) and whose collectives the AOT sweep's FSDP compile reads
 (tests/test_aot.py)."""
