@@ -41,15 +41,24 @@ def _internal_error(what: str) -> str:
     return f"error: {what} failed unexpectedly ({sys.exc_info()[1].__class__.__name__}); see the server's log"
 
 
+def _served(what: str, request, n_outputs: int) -> tuple:
+    """``request()``'s outputs, or the status line of its refusal (then ``None`` for the other outputs)."""
+    try:
+        return request()
+    except AppError as e:
+        line = f"error: {e}"
+    except Exception:
+        line = _internal_error(what)
+    return (line,) + (None,) * (n_outputs - 1)
+
+
 def _on_match(app: SpiderApp):
-    def run(file0, file1, intrinsics0, intrinsics1):
-        try:
-            out = app.match(file0, file1, intrinsics0, intrinsics1)
-        except AppError as e:
-            return f"error: {e}", None, None, None, None, None
-        except Exception:
-            return _internal_error("matching"), None, None, None, None, None
+    def request(*inputs):
+        out = app.match(*inputs)
         return out.status, out.drawing, out.certainty_0to1, out.certainty_1to0, out.warp, out.pose
+
+    def run(file0, file1, intrinsics0, intrinsics1):
+        return _served("matching", lambda: request(file0, file1, intrinsics0, intrinsics1), 6)
 
     return run
 
@@ -71,13 +80,13 @@ def _on_calibrate(app: SpiderApp, gr):
     def run(files, matcher, pairs, camera_model, progress=gr.Progress()):  # noqa: B008 (gradio's convention)
         progress(0, desc="checking the uploads")
         files = [getattr(f, "name", f) for f in files or []]
-        try:
-            out = app.calibrate(files, matcher, pairs, camera_model, lambda total, label: _Bar(progress, total, label))
-        except AppError as e:
-            return f"error: {e}", None, None, None, None, None
-        except Exception:
-            return _internal_error("calibration"), None, None, None, None, None
-        return out.status, out.scene, out.preview, out.summary, out.model_zip, out.folder
+
+        def request():
+            bars = lambda total, label: _Bar(progress, total, label)  # noqa: E731
+            out = app.calibrate(files, matcher, pairs, camera_model, bars)
+            return out.status, out.scene, out.preview, out.summary, out.model_zip, out.folder
+
+        return _served("calibration", request, 6)
 
     return run
 
